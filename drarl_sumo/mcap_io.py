@@ -1,0 +1,731 @@
+"""Disengagement cases to and from MCAP (schema ``drarl.case/1``); the only module importing mcap.
+
+File layout (profile ``"drarl"``, library ``"drarl-sumo"``, ZSTD chunks, data-section CRC):
+
+* metadata record ``drarl.case`` with string values ``schema_version``, ``case_id``,
+  ``vehicle_id``, ``net``, ``net_sha256``, ``dt``, ``ego_route`` (a JSON list),
+  ``disengagement_time``, ``source``, ``created_at``;
+* channel ``/ego`` (JSON, schema ``drarl.EgoState``): one message per frame,
+  ``{"t", "x", "y", "yaw", "vx", "vy", "length", "width"}``;
+* channel ``/objects`` (JSON, schema ``drarl.ObjectList``): one message per frame,
+  ``{"t", "objects": [{"id", "kind", "x", "y", "yaw", "vx", "vy", "length", "width"}]}``
+  listing only the objects present in that frame;
+* channel ``/disengagement`` (JSON, schema ``drarl.Disengagement``): one message ``{"t": d}``.
+
+Every message's log time is ``round(t * 1e9)`` ns. Floats are written with Python's ``json``
+(shortest repr), so they read back bit for bit. Reading takes objects in order of first
+appearance and an object's size from its first frame, so ``read(write(case))`` equals
+``case.canonical()``.
+
+Reading raises only :class:`~drarl_sumo.errors.CaseFormatError`; its message starts with a
+short label (``"truncated MCAP:"``, ``"missing channel:"``, ...) followed by the detail.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import os
+import secrets
+import struct
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zstandard
+from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, DataEnd, Message, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType, Writer
+
+from drarl_sumo import nets
+from drarl_sumo.cases import (
+    DEFAULT_LIMITS,
+    OBJECT_KINDS,
+    SCHEMA_VERSION,
+    Case,
+    CaseLimits,
+    EgoTrack,
+    ObjectTracks,
+)
+from drarl_sumo.errors import CaseFormatError, ConfigError
+
+PROFILE = "drarl"
+LIBRARY = "drarl-sumo"
+METADATA_NAME = "drarl.case"
+METADATA_KEYS = (
+    "schema_version",
+    "case_id",
+    "vehicle_id",
+    "net",
+    "net_sha256",
+    "dt",
+    "ego_route",
+    "disengagement_time",
+    "source",
+    "created_at",
+)
+TOPIC_EGO = "/ego"
+TOPIC_OBJECTS = "/objects"
+TOPIC_DISENGAGEMENT = "/disengagement"
+MAGIC = b"\x89MCAP0\r\n"
+
+# Fixed-size records at the end of an MCAP file: Footer (opcode, length, summary_start,
+# summary_offset_start, summary_crc) and DataEnd (opcode, length, data_section_crc).
+_FOOTER = struct.Struct("<BQQQI")
+_DATA_END = struct.Struct("<BQI")
+
+_STATE = ("x", "y", "yaw", "vx", "vy")
+_BOX = ("length", "width")
+
+
+def _number_schema(description: str) -> dict[str, str]:
+    return {"type": "number", "description": description}
+
+
+_STATE_PROPERTIES = {
+    "t": _number_schema("frame time [s]"),
+    "x": _number_schema("box-centre x, SUMO network coordinates [m]"),
+    "y": _number_schema("box-centre y, SUMO network coordinates [m]"),
+    "yaw": _number_schema("heading, counter-clockwise from +x [rad]"),
+    "vx": _number_schema("world-frame velocity along x [m/s]"),
+    "vy": _number_schema("world-frame velocity along y [m/s]"),
+    "length": _number_schema("box length [m]"),
+    "width": _number_schema("box width [m]"),
+}
+_OBJECT_PROPERTIES = {
+    "id": {"type": "string", "minLength": 1, "description": "object id, unique within a frame"},
+    "kind": {"type": "string", "enum": list(OBJECT_KINDS)},
+    **{k: v for k, v in _STATE_PROPERTIES.items() if k != "t"},
+}
+_DRAFT = "https://json-schema.org/draft/2020-12/schema"
+
+#: topic -> (schema name, JSON schema)
+SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
+    TOPIC_EGO: (
+        "drarl.EgoState",
+        {
+            "$schema": _DRAFT,
+            "title": "drarl.EgoState",
+            "description": "The ego vehicle in one frame.",
+            "type": "object",
+            "properties": _STATE_PROPERTIES,
+            "required": list(_STATE_PROPERTIES),
+        },
+    ),
+    TOPIC_OBJECTS: (
+        "drarl.ObjectList",
+        {
+            "$schema": _DRAFT,
+            "title": "drarl.ObjectList",
+            "description": "Every surrounding object observed in one frame.",
+            "type": "object",
+            "properties": {
+                "t": _STATE_PROPERTIES["t"],
+                "objects": {
+                    "type": "array",
+                    "items": {
+                        "type": "object",
+                        "properties": _OBJECT_PROPERTIES,
+                        "required": list(_OBJECT_PROPERTIES),
+                    },
+                },
+            },
+            "required": ["t", "objects"],
+        },
+    ),
+    TOPIC_DISENGAGEMENT: (
+        "drarl.Disengagement",
+        {
+            "$schema": _DRAFT,
+            "title": "drarl.Disengagement",
+            "description": "The moment the safety driver took over.",
+            "type": "object",
+            "properties": {"t": _number_schema("disengagement time d [s]")},
+            "required": ["t"],
+        },
+    ),
+}
+
+
+# ==================================================================================== writing
+
+
+def _log_time(t: float) -> int:
+    return max(0, round(t * 1e9))
+
+
+def _json(obj: Any) -> bytes:
+    return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode()
+
+
+def _metadata_of(case: Case) -> dict[str, str]:
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "case_id": case.case_id,
+        "vehicle_id": case.vehicle_id,
+        "net": case.net,
+        "net_sha256": case.net_sha256,
+        "dt": repr(case.dt),
+        "ego_route": json.dumps(list(case.ego_route)),
+        "disengagement_time": repr(case.disengagement_time),
+        "source": case.source,
+        "created_at": case.created_at,
+    }
+
+
+def _frame_messages(case: Case) -> Iterator[tuple[int, dict[str, Any], dict[str, Any]]]:
+    """(frame index, /ego message, /objects message) for every frame."""
+    ego, objs = case.ego, case.objects
+    ego_cols = [getattr(ego, k).tolist() for k in _STATE]
+    obj_cols = [getattr(objs, k).tolist() for k in _STATE]
+    lengths, widths = objs.length_m.tolist(), objs.width_m.tolist()
+    present = [np.flatnonzero(col).tolist() for col in objs.valid.T] if objs.num_objects else None
+    for k, t in enumerate(case.t.tolist()):
+        ego_msg = {"t": t, **{name: col[k] for name, col in zip(_STATE, ego_cols, strict=True)}}
+        ego_msg.update(length=ego.length_m, width=ego.width_m)
+        listed = []
+        for i in present[k] if present is not None else ():
+            obj = {"id": objs.ids[i], "kind": objs.kinds[i]}
+            obj.update({name: col[i][k] for name, col in zip(_STATE, obj_cols, strict=True)})
+            obj.update(length=lengths[i], width=widths[i])
+            listed.append(obj)
+        yield k, ego_msg, {"t": t, "objects": listed}
+
+
+def _write_mcap(case: Case, stream: io.BytesIO) -> None:
+    writer = Writer(stream, compression=CompressionType.ZSTD, enable_data_crcs=True)
+    writer.start(profile=PROFILE, library=LIBRARY)
+    channel = {}
+    for topic, (schema_name, schema) in SCHEMAS.items():
+        schema_id = writer.register_schema(
+            name=schema_name, encoding=SchemaEncoding.JSONSchema, data=_json(schema)
+        )
+        channel[topic] = writer.register_channel(
+            topic=topic, message_encoding=MessageEncoding.JSON, schema_id=schema_id
+        )
+    writer.add_metadata(METADATA_NAME, _metadata_of(case))
+
+    d = case.disengagement_time
+    d_written = False
+
+    def write_disengagement() -> None:
+        ns = _log_time(d)
+        writer.add_message(channel[TOPIC_DISENGAGEMENT], log_time=ns, data=_json({"t": d}), publish_time=ns)
+
+    for k, ego_msg, objects_msg in _frame_messages(case):
+        if not d_written and ego_msg["t"] > d:  # keep the file in log-time order
+            write_disengagement()
+            d_written = True
+        ns = _log_time(ego_msg["t"])
+        writer.add_message(channel[TOPIC_EGO], log_time=ns, data=_json(ego_msg), publish_time=ns, sequence=k)
+        writer.add_message(
+            channel[TOPIC_OBJECTS], log_time=ns, data=_json(objects_msg), publish_time=ns, sequence=k
+        )
+    if not d_written:
+        write_disengagement()
+    writer.finish()
+
+
+def case_to_bytes(case: Case, *, limits: CaseLimits | None = None) -> bytes:
+    """Serialise a case to MCAP bytes.
+
+    Args:
+        case: the case; validated first.
+        limits: bounds the case and the resulting bytes must respect (default :class:`CaseLimits`),
+            so that whatever is written can be read back with the same limits.
+
+    Raises:
+        CaseFormatError: the case is invalid or exceeds ``limits``.
+    """
+    limits = DEFAULT_LIMITS if limits is None else limits
+    case.validate(limits)
+    buffer = io.BytesIO()
+    _write_mcap(case, buffer)
+    data = buffer.getvalue()
+    if len(data) > limits.max_bytes:
+        raise CaseFormatError(f"too many bytes: case is {len(data)} bytes > max_bytes = {limits.max_bytes}")
+    return data
+
+
+def write_case(case: Case, path: str | os.PathLike[str], *, limits: CaseLimits | None = None) -> Path:
+    """Write a case to an MCAP file atomically.
+
+    The bytes go to a temporary file in the same folder, which is flushed, fsynced and then
+    renamed over ``path``; on any failure the temporary file is removed and an existing
+    ``path`` is left untouched.
+
+    Args:
+        case: the case; validated before anything touches the disk.
+        path: destination file; its folder must exist.
+        limits: see :func:`case_to_bytes`.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        CaseFormatError: the case is invalid (nothing is written).
+        OSError: the file system refused the write.
+    """
+    path = Path(path)
+    data = case_to_bytes(case, limits=limits)
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        raise
+    _fsync_dir(path.parent)
+    return path
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Make the rename durable (POSIX); a no-op where folders cannot be opened."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+# ==================================================================================== reading
+
+
+@dataclass
+class _Records:
+    """What one pass over an MCAP file found, messages per channel in file order."""
+
+    metadata: list[Metadata] = field(default_factory=list)
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    messages: dict[int, list[Message]] = field(default_factory=dict)
+
+    def add(self, record: Any) -> None:
+        if isinstance(record, Message):
+            self.messages.setdefault(record.channel_id, []).append(record)
+        elif isinstance(record, Channel):
+            self.channels.setdefault(record.id, record)
+        elif isinstance(record, Schema):
+            self.schemas.setdefault(record.id, record)
+        elif isinstance(record, Metadata):
+            self.metadata.append(record)
+
+
+def _check_envelope(data: bytes, limits: CaseLimits) -> None:
+    """Checks that need no parsing: size, magic at both ends."""
+    if len(data) == 0:
+        raise CaseFormatError("empty: 0 bytes (not an MCAP file)")
+    if len(data) > limits.max_bytes:
+        raise CaseFormatError(f"too many bytes: case is {len(data)} bytes > max_bytes = {limits.max_bytes}")
+    head = data[: len(MAGIC)]
+    if head != MAGIC:
+        if len(data) < len(MAGIC) and MAGIC.startswith(head):
+            raise CaseFormatError(f"truncated MCAP: only {len(data)} bytes, cut inside the magic")
+        raise CaseFormatError(f"not an MCAP: bad magic {head!r} (expected {MAGIC!r})")
+    if len(data) < 2 * len(MAGIC) or data[-len(MAGIC) :] != MAGIC:
+        raise CaseFormatError(f"truncated MCAP: {len(data)} bytes and no closing magic (file cut short?)")
+    _check_crcs(data)
+
+
+def _check_crcs(data: bytes) -> None:
+    """Check the summary and data-section CRCs named by the footer before parsing anything.
+
+    Structures that do not look like a plain MCAP v0 footer / DataEnd are left to the
+    stream reader, which validates the data-section CRC itself.
+    """
+    footer_pos = len(data) - len(MAGIC) - _FOOTER.size
+    if footer_pos < len(MAGIC):
+        raise CaseFormatError(f"truncated MCAP: {len(data)} bytes is too short for a footer")
+    opcode, length, summary_start, _, summary_crc = _FOOTER.unpack_from(data, footer_pos)
+    if opcode != Opcode.FOOTER or length != _FOOTER.size - 9:
+        return
+    if summary_start:
+        if not len(MAGIC) + _DATA_END.size <= summary_start <= footer_pos:
+            raise CaseFormatError(
+                f"corrupt MCAP: footer points at summary offset {summary_start} outside the file"
+            )
+        if summary_crc and zlib.crc32(data[summary_start : len(data) - len(MAGIC) - 4]) != summary_crc:
+            raise CaseFormatError("crc mismatch: the summary section does not match its CRC")
+        data_end_pos = summary_start - _DATA_END.size
+    else:
+        data_end_pos = footer_pos - _DATA_END.size
+    opcode, length, data_crc = _DATA_END.unpack_from(data, data_end_pos)
+    if opcode != Opcode.DATA_END or length != _DATA_END.size - 9:
+        return
+    if data_crc and zlib.crc32(data[:data_end_pos]) != data_crc:
+        raise CaseFormatError("crc mismatch: the data section does not match its CRC")
+
+
+def _scan(data: bytes, limits: CaseLimits) -> _Records:
+    """Read every record, validating the data-section CRC before any chunk is decompressed."""
+    reader = StreamReader(io.BytesIO(data), emit_chunks=True, validate_crcs=True, record_size_limit=len(data))
+    chunks: list[Chunk] = []
+    found = _Records()
+    data_end_seen = False
+    try:
+        for record in reader.records:
+            if isinstance(record, Chunk):
+                chunks.append(record)
+            elif isinstance(record, DataEnd):
+                data_end_seen = True
+            else:
+                found.add(record)
+    except CRCValidationError as exc:
+        raise CaseFormatError(f"crc mismatch: {exc}") from None
+    except (EndOfFile, RecordLengthLimitExceeded) as exc:
+        raise CaseFormatError(
+            f"truncated MCAP: a record runs past the end of the file ({exc or 'EOF'})"
+        ) from None
+    except (McapError, ValueError, struct.error) as exc:
+        raise CaseFormatError(f"corrupt MCAP: {exc}") from None
+    if not data_end_seen:  # every MCAP ends its data section with one; without it no CRC was checked
+        raise CaseFormatError("corrupt MCAP: no DataEnd record closes the data section")
+    _unpack_chunks(chunks, found, limits)
+    return found
+
+
+def _unpack_chunks(chunks: list[Chunk], found: _Records, limits: CaseLimits) -> None:
+    """Decompress the chunks in file order, checking each one's CRC, into ``found``."""
+    for n, chunk in enumerate(chunks):
+        if chunk.uncompressed_size > limits.max_bytes:
+            raise CaseFormatError(
+                f"too many bytes: chunk {n} holds {chunk.uncompressed_size} bytes "
+                f"> max_bytes = {limits.max_bytes}"
+            )
+        try:
+            inner = breakup_chunk(chunk, validate_crc=True)
+        except CRCValidationError as exc:
+            raise CaseFormatError(f"crc mismatch: chunk {n}: {exc}") from None
+        except (zstandard.ZstdError, RuntimeError, McapError, ValueError, struct.error) as exc:
+            # a flipped byte in compressed data often breaks decompression before the CRC check
+            raise CaseFormatError(
+                f"crc mismatch: chunk {n} is corrupt ({type(exc).__name__}: {exc})"
+            ) from None
+        for record in inner:
+            found.add(record)
+
+
+def _metadata(found: _Records) -> dict[str, str]:
+    records = [m for m in found.metadata if m.name == METADATA_NAME]
+    if not records:
+        raise CaseFormatError(f"missing metadata: no {METADATA_NAME!r} metadata record")
+    if len(records) > 1:
+        raise CaseFormatError(f"duplicate metadata: {len(records)} {METADATA_NAME!r} metadata records")
+    meta = records[0].metadata
+    if "schema_version" not in meta:
+        raise CaseFormatError(f"missing metadata key: 'schema_version' in {METADATA_NAME!r}")
+    if meta["schema_version"] != SCHEMA_VERSION:
+        raise CaseFormatError(
+            f"unknown schema version: schema_version = {meta['schema_version']!r} "
+            f"(supported: {SCHEMA_VERSION!r})"
+        )
+    for key in METADATA_KEYS:
+        if key not in meta:
+            raise CaseFormatError(f"missing metadata key: {key!r} in {METADATA_NAME!r}")
+    return meta
+
+
+def _metadata_float(meta: dict[str, str], key: str) -> float:
+    try:
+        value = float(meta[key])
+    except ValueError:
+        raise CaseFormatError(f"bad metadata: {key} = {meta[key]!r} is not a number") from None
+    if not math.isfinite(value):
+        raise CaseFormatError(f"non-finite value: metadata {key} = {meta[key]!r}")
+    return value
+
+
+def _metadata_route(meta: dict[str, str]) -> tuple[str, ...]:
+    try:
+        route = json.loads(meta["ego_route"])
+    except (ValueError, RecursionError):
+        route = None
+    if not isinstance(route, list) or not all(isinstance(edge, str) for edge in route):
+        raise CaseFormatError(
+            f"bad metadata: ego_route = {meta['ego_route']!r} (expected a JSON list of edge ids)"
+        )
+    return tuple(route)
+
+
+def _channel_messages(found: _Records, topic: str) -> list[Message]:
+    matches = [c for c in found.channels.values() if c.topic == topic]
+    if not matches:
+        raise CaseFormatError(f"missing channel: {topic!r}")
+    if len(matches) > 1:
+        raise CaseFormatError(f"duplicate channel: {topic!r} is declared {len(matches)} times")
+    channel = matches[0]
+    if channel.message_encoding != MessageEncoding.JSON:
+        raise CaseFormatError(
+            f"bad channel: {topic!r} has message encoding {channel.message_encoding!r} (expected 'json')"
+        )
+    expected = SCHEMAS[topic][0]
+    schema = found.schemas.get(channel.schema_id)
+    if schema is None or schema.name != expected:
+        name = None if schema is None else schema.name
+        raise CaseFormatError(f"bad channel: {topic!r} has schema {name!r} (expected {expected!r})")
+    return found.messages.get(channel.id, [])
+
+
+def _load(topic: str, k: int, message: Message) -> dict[str, Any]:
+    try:
+        body = json.loads(message.data)
+    except (ValueError, RecursionError) as exc:
+        raise CaseFormatError(f"bad message: {topic} message {k} is not JSON ({exc})") from None
+    if not isinstance(body, dict):
+        raise CaseFormatError(
+            f"bad message: {topic} message {k} is a JSON {type(body).__name__}, not an object"
+        )
+    return body
+
+
+def _number(body: dict[str, Any], key: str, where: str) -> float:
+    """Field ``key`` of a JSON object as a finite float; ``where`` names the message."""
+    if key not in body:
+        raise CaseFormatError(f"bad message: {where} has no field {key!r}")
+    value = body[key]
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise CaseFormatError(f"bad message: {where} field {key!r} = {value!r} is not a number")
+    try:
+        number = float(value)
+    except OverflowError:
+        number = math.inf
+    if not math.isfinite(number):
+        raise CaseFormatError(f"non-finite value: {where} field {key!r} = {value!r}")
+    return number
+
+
+def _frame_time(topic: str, k: int, body: dict[str, Any]) -> float:
+    return _number(body, "t", f"{topic} message {k}")
+
+
+@dataclass
+class _EgoFrames:
+    t: np.ndarray
+    track: EgoTrack
+
+
+def _parse_ego(messages: list[Message], limits: CaseLimits) -> _EgoFrames:
+    if not messages:
+        raise CaseFormatError(f"empty case: {TOPIC_EGO} has no messages (0 frames)")
+    if len(messages) > limits.max_frames:
+        raise CaseFormatError(f"too many frames: {len(messages)} frames > max_frames = {limits.max_frames}")
+    rows = np.empty((len(messages), 8))
+    for k, message in enumerate(messages):
+        body = _load(TOPIC_EGO, k, message)
+        t = _frame_time(TOPIC_EGO, k, body)
+        if k and t <= rows[k - 1, 0]:
+            raise CaseFormatError(
+                f"time not increasing: {TOPIC_EGO} frame {k} t = {t!r} "
+                f"<= previous t = {float(rows[k - 1, 0])!r}"
+            )
+        where = f"{TOPIC_EGO} t={t!r}"
+        rows[k, 0] = t
+        rows[k, 1:] = [_number(body, key, where) for key in (*_STATE, *_BOX)]
+    track = EgoTrack(*rows[:, 1:6].T, length_m=float(rows[0, 6]), width_m=float(rows[0, 7]))
+    return _EgoFrames(t=rows[:, 0].copy(), track=track)
+
+
+@dataclass
+class _ObjectTable:
+    """Objects by first appearance while /objects is parsed; flat lists of observations."""
+
+    index: dict[str, int] = field(default_factory=dict)
+    kinds: list[str] = field(default_factory=list)
+    sizes: list[tuple[float, float]] = field(default_factory=list)
+    rows: list[int] = field(default_factory=list)
+    frames: list[int] = field(default_factory=list)
+    values: list[list[float]] = field(default_factory=list)
+
+    def add(self, k: int, t: float, obj: Any, limits: CaseLimits, seen: set[str]) -> None:
+        if not isinstance(obj, dict):
+            raise CaseFormatError(f"bad message: {TOPIC_OBJECTS} t={t!r} lists a non-object {obj!r}")
+        obj_id, kind = obj.get("id"), obj.get("kind")
+        if not isinstance(obj_id, str) or not obj_id:
+            raise CaseFormatError(f"empty id: {TOPIC_OBJECTS} t={t!r} object id = {obj_id!r}")
+        where = f"{TOPIC_OBJECTS} t={t!r} object {obj_id!r}"
+        if obj_id in seen:
+            raise CaseFormatError(f"duplicate object id: {obj_id!r} listed twice at {TOPIC_OBJECTS} t={t!r}")
+        seen.add(obj_id)
+        if kind not in OBJECT_KINDS:
+            raise CaseFormatError(f"unknown kind: {where} kind = {kind!r} (known: {', '.join(OBJECT_KINDS)})")
+        values = [_number(obj, key, where) for key in (*_STATE, *_BOX)]
+        row = self.index.get(obj_id)
+        if row is None:
+            if len(self.index) >= limits.max_objects:
+                raise CaseFormatError(
+                    f"too many objects: more than max_objects = {limits.max_objects} "
+                    f"(object {obj_id!r} at t={t!r})"
+                )
+            row = self.index[obj_id] = len(self.kinds)
+            self.kinds.append(kind)
+            self.sizes.append((values[5], values[6]))
+        elif kind != self.kinds[row]:
+            raise CaseFormatError(
+                f"object kind changes: {obj_id!r} was {self.kinds[row]!r}, "
+                f"is {kind!r} at {TOPIC_OBJECTS} t={t!r}"
+            )
+        self.rows.append(row)
+        self.frames.append(k)
+        self.values.append(values[:5])
+
+    def tracks(self, T: int) -> ObjectTracks:
+        N = len(self.kinds)
+        state = np.full((5, N, T), np.nan)
+        valid = np.zeros((N, T), dtype=bool)
+        if self.rows:
+            rows, frames = np.asarray(self.rows), np.asarray(self.frames)
+            state[:, rows, frames] = np.asarray(self.values).T
+            valid[rows, frames] = True
+        sizes = np.asarray(self.sizes, dtype=np.float64).reshape(N, 2)
+        return ObjectTracks(
+            ids=tuple(self.index),
+            kinds=tuple(self.kinds),
+            **dict(zip(_STATE, state, strict=True)),
+            length_m=sizes[:, 0],
+            width_m=sizes[:, 1],
+            valid=valid,
+        )
+
+
+def _parse_objects(messages: list[Message], t: np.ndarray, limits: CaseLimits) -> ObjectTracks:
+    if len(messages) != len(t):
+        raise CaseFormatError(
+            f"frame times disagree: {TOPIC_EGO} has {len(t)} messages, {TOPIC_OBJECTS} has {len(messages)}"
+        )
+    table = _ObjectTable()
+    for k, message in enumerate(messages):
+        body = _load(TOPIC_OBJECTS, k, message)
+        t_k = _frame_time(TOPIC_OBJECTS, k, body)
+        if t_k != t[k]:
+            raise CaseFormatError(
+                f"frame times disagree: frame {k} is t = {float(t[k])!r} on {TOPIC_EGO} "
+                f"but t = {t_k!r} on {TOPIC_OBJECTS}"
+            )
+        listed = body.get("objects")
+        if not isinstance(listed, list):
+            raise CaseFormatError(
+                f"bad message: {TOPIC_OBJECTS} t={t_k!r} field 'objects' = {listed!r} is not a list"
+            )
+        seen: set[str] = set()
+        for obj in listed:
+            table.add(k, t_k, obj, limits, seen)
+    return table.tracks(len(t))
+
+
+def _parse_disengagement(messages: list[Message], metadata_d: float) -> float:
+    if len(messages) != 1:
+        raise CaseFormatError(
+            f"bad disengagement: {TOPIC_DISENGAGEMENT} has {len(messages)} messages (expected exactly 1)"
+        )
+    d = _number(_load(TOPIC_DISENGAGEMENT, 0, messages[0]), "t", f"{TOPIC_DISENGAGEMENT} message 0")
+    if d != metadata_d:
+        raise CaseFormatError(
+            f"bad disengagement: {TOPIC_DISENGAGEMENT} t = {d!r} "
+            f"but metadata disengagement_time = {metadata_d!r}"
+        )
+    return d
+
+
+def _check_net(case: Case) -> None:
+    known = nets.known_nets()
+    if case.net not in known:
+        raise CaseFormatError(f"unknown net: {case.net!r} (known nets: {', '.join(known) or '(none)'})")
+    try:
+        shipped = nets.get_net(case.net).sha256
+    except (ConfigError, OSError) as exc:
+        raise CaseFormatError(f"unknown net: {case.net!r} cannot be hashed ({exc})") from None
+    if shipped != case.net_sha256:
+        raise CaseFormatError(
+            f"net hash mismatch: case net {case.net!r} has net_sha256 = {case.net_sha256!r} "
+            f"but the shipped net has {shipped!r}"
+        )
+
+
+def case_from_bytes(
+    data: bytes | bytearray | memoryview, *, limits: CaseLimits = DEFAULT_LIMITS, check_net: bool = True
+) -> Case:
+    """Parse and validate MCAP bytes.
+
+    Args:
+        data: the whole MCAP file.
+        limits: size bounds; ``max_bytes`` is checked before any parsing.
+        check_net: also require ``net`` to be a shipped network (:mod:`drarl_sumo.nets`) whose
+            hash equals ``net_sha256``.
+
+    Returns:
+        The validated case, objects in order of first appearance.
+
+    Raises:
+        CaseFormatError: for every problem (never a raw mcap, json or zstd error).
+    """
+    data = bytes(data)
+    _check_envelope(data, limits)
+    found = _scan(data, limits)
+    meta = _metadata(found)
+    dt = _metadata_float(meta, "dt")
+    metadata_d = _metadata_float(meta, "disengagement_time")
+    route = _metadata_route(meta)
+    ego_messages = _channel_messages(found, TOPIC_EGO)
+    object_messages = _channel_messages(found, TOPIC_OBJECTS)
+    disengagement_messages = _channel_messages(found, TOPIC_DISENGAGEMENT)
+    ego = _parse_ego(ego_messages, limits)
+    objects = _parse_objects(object_messages, ego.t, limits)
+    d = _parse_disengagement(disengagement_messages, metadata_d)
+    case = Case(
+        case_id=meta["case_id"],
+        vehicle_id=meta["vehicle_id"],
+        net=meta["net"],
+        net_sha256=meta["net_sha256"],
+        dt=dt,
+        t=ego.t,
+        ego_route=route,
+        disengagement_time=d,
+        source=meta["source"],
+        created_at=meta["created_at"],
+        ego=ego.track,
+        objects=objects,
+    ).validate(limits)
+    if check_net:
+        _check_net(case)
+    return case
+
+
+def read_case(
+    path: str | os.PathLike[str], *, limits: CaseLimits = DEFAULT_LIMITS, check_net: bool = True
+) -> Case:
+    """Read and validate an MCAP case file (see :func:`case_from_bytes`).
+
+    The file size is checked against ``limits.max_bytes`` before the file is read.
+
+    Raises:
+        CaseFormatError: the file cannot be read or is not a valid case; the message ends
+            with the path.
+    """
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        if size > limits.max_bytes:  # before reading a byte of it
+            raise CaseFormatError(f"too many bytes: case is {size} bytes > max_bytes = {limits.max_bytes}")
+        return case_from_bytes(path.read_bytes(), limits=limits, check_net=check_net)
+    except OSError as exc:
+        raise CaseFormatError(f"cannot read: {exc.strerror or exc} ({path})") from None
+    except CaseFormatError as exc:
+        raise CaseFormatError(f"{exc} ({path})") from exc

@@ -1,0 +1,280 @@
+"""Static geometry of the shipped networks (sumolib): lane shapes and route reference lines."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cache
+
+import numpy as np
+
+from drarl_sumo.errors import SimError
+from drarl_sumo.nets import get_net
+from drarl_sumo.sim.ego import ReferenceLine
+from drarl_sumo.sim.geometry import FloatArray
+
+
+@cache
+def load_net(name: str):  # noqa: ANN201 - sumolib.net.Net
+    """The sumolib network of a shipped net, with internal lanes and pedestrian connections."""
+    import sumolib  # sim/ is the only place that imports sumolib
+
+    return sumolib.net.readNet(str(get_net(name).net_file), withInternal=True, withPedestrianConnections=True)
+
+
+@dataclass(frozen=True)
+class LaneShape:
+    """One lane's centre line ``(P, 2)`` [m], width [m] and role."""
+
+    lane_id: str
+    points: FloatArray
+    width_m: float
+    role: str  # "road", "sidewalk", "crossing", "walkingarea", "internal"
+
+
+@cache
+def lane_shapes(name: str) -> tuple[LaneShape, ...]:
+    """Every lane of a net, classified for drawing."""
+    net = load_net(name)
+    out: list[LaneShape] = []
+    for edge in net.getEdges(withInternal=True):
+        func = edge.getFunction()
+        for lane in edge.getLanes():
+            if func in ("crossing", "walkingarea"):
+                role = func
+            elif lane.allows("pedestrian") and not lane.allows("passenger"):
+                role = "sidewalk"
+            elif func == "internal":
+                role = "internal"
+            else:
+                role = "road"
+            out.append(LaneShape(lane.getID(), np.asarray(lane.getShape(), dtype=np.float64),
+                                 float(lane.getWidth()), role))
+    return tuple(out)
+
+
+def _driving_lane(edge, next_edge, vclass: str):  # noqa: ANN001, ANN202 - sumolib objects
+    lanes = [ln for ln in edge.getLanes() if ln.allows(vclass)]
+    if not lanes:
+        raise SimError(f"edge {edge.getID()!r} has no lane for {vclass}")
+    if next_edge is None:
+        return lanes[-1], None
+    for lane in reversed(lanes):  # leftmost first: the ego drives in the road lane, not a bike lane
+        for conn in lane.getOutgoing():
+            if conn.getTo().getID() == next_edge.getID() and conn.getToLane().allows(vclass):
+                return lane, conn
+    raise SimError(f"edge {edge.getID()!r} does not lead to {next_edge.getID()!r} for {vclass}")
+
+
+@cache
+def route_reference_points(name: str, route: tuple[str, ...], vclass: str = "passenger") -> FloatArray:
+    """Centre line ``(P, 2)`` of a route: the driving lanes and the junction lanes between them."""
+    net = load_net(name)
+    try:
+        edges = [net.getEdge(e) for e in route]
+    except KeyError as err:
+        raise SimError(f"route {list(route)} has an edge not in net {name!r}: {err}") from err
+    points: list[tuple[float, float]] = []
+    for i, edge in enumerate(edges):
+        nxt = edges[i + 1] if i + 1 < len(edges) else None
+        lane, conn = _driving_lane(edge, nxt, vclass)
+        points.extend(lane.getShape())
+        if conn is not None:
+            via = conn.getViaLaneID()
+            while via:
+                vlane = net.getLane(via)
+                points.extend(vlane.getShape())
+                outs = vlane.getOutgoing()
+                via = outs[0].getViaLaneID() if outs else ""
+    return np.asarray(points, dtype=np.float64)
+
+
+def route_reference_line(name: str, route: tuple[str, ...], vclass: str = "passenger") -> ReferenceLine:
+    """:class:`ReferenceLine` along a route of a net."""
+    return ReferenceLine(route_reference_points(name, tuple(route), vclass))
+
+
+@dataclass(frozen=True)
+class LaneMatch:
+    """The lane nearest to a pose.
+
+    Attributes:
+        lane_id: SUMO lane id.
+        edge_id: its edge (internal edges start with ``:``).
+        offset_m: position along the lane [m].
+        distance_m: lateral distance from the lane centre line [m].
+        route_head: the shortest edge sequence that contains the lane's position as a route
+            prefix: ``(edge,)`` for a normal lane, ``(incoming, outgoing)`` for a junction lane.
+    """
+
+    lane_id: str
+    edge_id: str
+    offset_m: float
+    distance_m: float
+    route_head: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class _SegmentIndex:
+    a: FloatArray          # (M, 2) segment starts
+    b: FloatArray          # (M, 2) segment ends
+    lane: np.ndarray       # (M,) lane row
+    s0: FloatArray         # (M,) arc length at segment start
+    lane_ids: tuple[str, ...]
+
+
+@cache
+def _segment_index(name: str, vclass: str) -> _SegmentIndex:
+    net = load_net(name)
+    a, b, lane_row, s0, ids = [], [], [], [], []
+    for edge in net.getEdges(withInternal=True):
+        if edge.getFunction() in ("crossing", "walkingarea") and vclass != "pedestrian":
+            continue
+        for lane in edge.getLanes():
+            if not lane.allows(vclass):
+                continue
+            pts = np.asarray(lane.getShape(), dtype=np.float64)
+            if len(pts) < 2:
+                continue
+            row = len(ids)
+            ids.append(lane.getID())
+            seg_len = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+            a.append(pts[:-1])
+            b.append(pts[1:])
+            lane_row.append(np.full(len(pts) - 1, row))
+            s0.append(np.concatenate([[0.0], np.cumsum(seg_len)[:-1]]))
+    if not ids:
+        raise SimError(f"net {name!r} has no lane for {vclass}")
+    return _SegmentIndex(np.concatenate(a), np.concatenate(b), np.concatenate(lane_row),
+                         np.concatenate(s0), tuple(ids))
+
+
+def nearest_lane(name: str, x: float, y: float, vclass: str = "passenger",
+                 yaw: float | None = None, normal_only: bool = False) -> LaneMatch:
+    """The lane of ``vclass`` nearest to ``(x, y)``; with ``yaw``, only lanes running within 90 deg.
+
+    Raises:
+        SimError: no lane matches.
+    """
+    idx = _segment_index(name, vclass)
+    ab = idx.b - idx.a
+    L2 = np.maximum(np.sum(ab * ab, axis=1), 1e-12)
+    p = np.array([x, y], dtype=np.float64)
+    t = np.clip(np.sum((p - idx.a) * ab, axis=1) / L2, 0.0, 1.0)
+    dist = np.linalg.norm(p - (idx.a + t[:, None] * ab), axis=1)
+    if yaw is not None:
+        heading = np.array([np.cos(yaw), np.sin(yaw)])
+        dist = np.where(ab @ heading > 0.0, dist, np.inf)
+    if normal_only:
+        internal = np.array([lid.startswith(":") for lid in idx.lane_ids])
+        dist = np.where(internal[idx.lane], np.inf, dist)
+    i = int(np.argmin(dist))
+    if not np.isfinite(dist[i]):
+        raise SimError(f"no {vclass} lane near ({x:.1f}, {y:.1f}) in net {name!r}")
+    lane_id = idx.lane_ids[idx.lane[i]]
+    net = load_net(name)
+    lane = net.getLane(lane_id)
+    edge_id = lane.getEdge().getID()
+    head: tuple[str, ...] = (edge_id,)
+    if edge_id.startswith(":"):
+        head = _junction_lane_route(net, lane_id)
+    return LaneMatch(lane_id=lane_id, edge_id=edge_id, offset_m=float(idx.s0[i] + t[i] * np.sqrt(L2[i])),
+                     distance_m=float(dist[i]), route_head=head)
+
+
+def _junction_lane_route(net, lane_id: str) -> tuple[str, ...]:  # noqa: ANN001
+    """``(incoming, outgoing)`` normal edges of a junction-internal lane."""
+    for edge in net.getEdges(withInternal=False):
+        for lane in edge.getLanes():
+            for conn in lane.getOutgoing():
+                via = conn.getViaLaneID()
+                chain = []
+                while via:
+                    chain.append(via)
+                    outs = net.getLane(via).getOutgoing()
+                    via = outs[0].getViaLaneID() if outs else ""
+                if lane_id in chain:
+                    return (edge.getID(), conn.getTo().getID())
+    raise SimError(f"junction lane {lane_id!r} is not on any connection")
+
+
+@cache
+def shortest_path(name: str, from_edge: str, to_edge: str, vclass: str = "passenger") -> tuple[str, ...]:
+    """Shortest edge sequence from ``from_edge`` to ``to_edge`` (both included); ``()`` if none."""
+    net = load_net(name)
+    if from_edge == to_edge:
+        return (from_edge,)
+    try:
+        path, _ = net.getShortestPath(net.getEdge(from_edge), net.getEdge(to_edge), vClass=vclass)
+    except KeyError:
+        return ()
+    return tuple(e.getID() for e in path) if path else ()
+
+
+def extend_to_sink(name: str, route: tuple[str, ...], sinks: tuple[str, ...],
+                   vclass: str = "passenger") -> tuple[str, ...]:
+    """``route`` continued along the shortest path to the nearest reachable sink edge.
+
+    A route that already ends at a sink is returned as is; so is one from which no sink is
+    reachable (it ends where the net ends).
+    """
+    if not route or route[-1] in sinks:
+        return route
+    best: tuple[str, ...] = ()
+    for sink in sinks:
+        leg = shortest_path(name, route[-1], sink, vclass)
+        if leg and (not best or len(leg) < len(best)):
+            best = leg
+    return (*route, *best[1:]) if best else route
+
+
+def infer_route(name: str, x: FloatArray, y: FloatArray, yaw: FloatArray, vclass: str = "passenger",
+                every: int = 5) -> tuple[str, ...]:
+    """The edge sequence a logged track drives along (normal edges; gaps filled by shortest paths).
+
+    Args:
+        name: net.
+        x, y, yaw: ``(T,)`` valid poses of one object.
+        vclass: SUMO vehicle class of the object.
+        every: sample every n-th pose (plus the last).
+
+    Returns:
+        Connected edge ids in driving order; ``()`` when the track cannot be matched.
+    """
+    n = len(x)
+    if n == 0:
+        return ()
+    frames = sorted({*range(0, n, max(every, 1)), n - 1})
+    seq: list[str] = []
+    for k in frames:
+        try:
+            m = nearest_lane(name, float(x[k]), float(y[k]), vclass, yaw=float(yaw[k]), normal_only=True)
+        except SimError:
+            continue
+        if not seq or seq[-1] != m.edge_id:
+            seq.append(m.edge_id)
+    if not seq:
+        return ()
+    route: list[str] = [seq[0]]
+    for edge in seq[1:]:
+        if edge in route:
+            continue  # matched back onto an earlier edge (noise near a junction)
+        leg = shortest_path(name, route[-1], edge, vclass)
+        if not leg:
+            return ()
+        route.extend(leg[1:])
+    return tuple(route)
+
+
+@cache
+def _lane_points_cached(name: str, lane_id: str) -> FloatArray:
+    pts = np.asarray(load_net(name).getLane(lane_id).getShape(), dtype=np.float64)
+    pts.setflags(write=False)
+    return pts
+
+
+def lane_points(name: str, lane_id: str) -> FloatArray:
+    """Centre line ``(P, 2)`` of a lane [m] (read-only)."""
+    try:
+        return _lane_points_cached(name, lane_id)
+    except KeyError as err:
+        raise SimError(f"net {name!r} has no lane {lane_id!r}") from err

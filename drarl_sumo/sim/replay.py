@@ -1,0 +1,315 @@
+"""Log replay of a case in SUMO, and release of replayed objects to SUMO's own models.
+
+Replay (the paper's ``V^r``): before every step, each replayed object is placed exactly at its
+logged pose with ``moveToXY`` (``keepRoute=2``: exact position, any edge), so after the step SUMO
+reports it where the log has it. The ego of the case is replayed the same way (keeping its route).
+
+Release (the switch to ``V^m``): at a frame, the object is snapped onto the nearest lane running
+in its direction, given a route from there through the edge where the log last saw it on to a
+fringe edge of the net (so it never vanishes at an edge end), its speed and lane-change modes
+are restored, and from the next step on SUMO's car-following / lane-change / pedestrian models
+drive it. Static objects are never released (they stay where the log has them).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drarl_sumo.cases import Case
+from drarl_sumo.errors import SimError
+from drarl_sumo.sim.geometry import sumo_from_pose
+from drarl_sumo.sim.netbuild import get_layout
+from drarl_sumo.sim.netgeom import extend_to_sink, infer_route, lane_points, nearest_lane, shortest_path
+from drarl_sumo.sim.session import EGO_ID, Snapshot, SumoSim
+from drarl_sumo.sim.spawn import DriverParams, apply_driver_params
+
+_VCLASS = {"vehicle": "passenger", "cyclist": "bicycle", "static": "passenger", "pedestrian": "pedestrian"}
+_VTYPE = {"vehicle": "npc", "cyclist": "bike", "static": "parked"}
+
+#: SUMO speed mode / lane-change mode restored on release (all checks on; LC2013 default).
+SPEED_MODE_DEFAULT = 31
+LANE_CHANGE_MODE_DEFAULT = 1621
+
+
+@dataclass
+class ReplayErrors:
+    """Position error of replayed objects, per object: max over frames [m]."""
+
+    max_by_object: dict[str, float] = field(default_factory=dict)
+    ego_max_m: float = 0.0
+    frames: int = 0
+
+    def add(self, obj_id: str, err: float) -> None:
+        if err > self.max_by_object.get(obj_id, -1.0):
+            self.max_by_object[obj_id] = err
+
+    @property
+    def max_m(self) -> float:
+        """Largest error of any replayed object or the ego [m]."""
+        return max([self.ego_max_m, *self.max_by_object.values()])
+
+
+class LogReplay:
+    """Replays a case's objects (and optionally its ego) in a running simulation.
+
+    Call :meth:`apply` with frame ``k`` before ``sim.step()``; after the step the snapshot shows
+    frame ``k``. :meth:`release` hands an object to SUMO's models from frame ``k`` on.
+
+    Args:
+        sim: a running simulation on the case's net.
+        case: the case.
+        replay_ego: also drive the SUMO vehicle ``ego`` along the logged ego track.
+    """
+
+    def __init__(self, sim: SumoSim, case: Case, *, replay_ego: bool = True) -> None:
+        if sim.config.net != case.net:
+            raise SimError(f"case is on net {case.net!r} but the simulation runs {sim.config.net!r}")
+        self.sim = sim
+        self.case = case
+        self.replay_ego = replay_ego
+        self.objects = case.objects
+        self._row = {oid: i for i, oid in enumerate(self.objects.ids)}
+        self._present: set[str] = set()
+        self.released: dict[str, int] = {}
+        self._ego_present = False
+        self.errors = ReplayErrors()
+        self._routes: dict[str, tuple[str, ...]] = {}
+        self._keep_route: dict[str, int] = {}
+
+    # ------------------------------------------------------------------ control
+    def apply(self, k: int) -> None:
+        """Place every replayed object at its frame-``k`` pose (effective after the next step)."""
+        obj = self.objects
+        # SUMO lets a vehicle arrive when it reaches the end of its (one-edge) route, possibly a
+        # frame before the log loses it: forget it, and put it back below if the log still has it
+        self._present.difference_update(self.sim.arrived_ids())
+        for i, oid in enumerate(obj.ids):
+            if oid in self.released:
+                continue
+            if not obj.valid[i, k]:
+                if oid in self._present:
+                    self._remove(oid, obj.kinds[i])
+                continue
+            if oid not in self._present:
+                self._add(i)
+            self._move(i, k)
+        if self.replay_ego:
+            self._move_ego(k)
+
+    def release(self, obj_id: str, k: int, params: DriverParams | None = None) -> None:
+        """Hand ``obj_id`` over to SUMO's models at frame ``k`` (instead of replaying it).
+
+        Call it in place of :meth:`apply` for this object, i.e. before the step of frame ``k``;
+        the object must be present (valid at ``k - 1`` or ``k``).
+
+        Raises:
+            SimError: unknown id, object not in the simulation, or no route can be found.
+        """
+        if obj_id not in self._row:
+            raise SimError(f"object {obj_id!r} is not in case {self.case.case_id!r}")
+        i = self._row[obj_id]
+        kind = self.objects.kinds[i]
+        if kind == "static":
+            return
+        if obj_id not in self._present:
+            if not self.objects.valid[i, k]:
+                raise SimError(f"object {obj_id!r} is not present at frame {k}: cannot release it")
+            self._add(i)
+        self.released[obj_id] = k
+        frame = k if self.objects.valid[i, k] else self._last_valid(i, k)
+        if kind == "pedestrian":
+            self._release_person(i, frame)
+        else:
+            self._release_vehicle(i, frame, params)
+
+    # ---------------------------------------------------------------- measuring
+    def measure(self, k: int, snap: Snapshot) -> dict[str, float]:
+        """Centre-position error [m] of every object replayed at frame ``k`` (after its step)."""
+        obj = self.objects
+        idx = snap.index()
+        out: dict[str, float] = {}
+        for i, oid in enumerate(obj.ids):
+            if oid in self.released or not obj.valid[i, k]:
+                continue
+            j = idx.get(oid)
+            if j is None:
+                raise SimError(f"replayed object {oid!r} is missing from SUMO at frame {k}")
+            err = float(np.hypot(snap.x[j] - obj.x[i, k], snap.y[j] - obj.y[i, k]))
+            out[oid] = err
+            self.errors.add(oid, err)
+        if self.replay_ego:
+            pose = self.sim.ego_pose()
+            if pose is None:
+                raise SimError(f"replayed ego is missing from SUMO at frame {k}")
+            e = float(np.hypot(pose.x - self.case.ego.x[k], pose.y - self.case.ego.y[k]))
+            self.errors.ego_max_m = max(self.errors.ego_max_m, e)
+        self.errors.frames += 1
+        return out
+
+    # ----------------------------------------------------------------- internals
+    def _last_valid(self, i: int, k: int) -> int:
+        frames = np.flatnonzero(self.objects.valid[i, : k + 1])
+        if len(frames) == 0:
+            raise SimError(f"object {self.objects.ids[i]!r} has no logged pose before frame {k}")
+        return int(frames[-1])
+
+    def _add(self, i: int) -> None:
+        obj, oid, kind = self.objects, self.objects.ids[i], self.objects.kinds[i]
+        k0 = int(np.argmax(obj.valid[i]))
+        x, y = float(obj.x[i, k0]), float(obj.y[i, k0])
+        ts = self.sim.ts
+        try:
+            if kind == "pedestrian":
+                m = nearest_lane(self.case.net, x, y, "pedestrian", normal_only=True)
+                ts.person.add(oid, m.edge_id, max(0.0, m.offset_m), typeID="ped")
+                ts.person.appendWalkingStage(oid, [m.edge_id], -1.0)
+            else:
+                route = self._routes.get(oid) or self._log_route(i)
+                ts.vehicle.add(oid, self.sim.route_id(route), typeID=_VTYPE[kind], departSpeed="0")
+                ts.vehicle.setLength(oid, float(obj.length_m[i]))
+                ts.vehicle.setWidth(oid, float(obj.width_m[i]))
+                ts.vehicle.setSpeedMode(oid, 0)
+                ts.vehicle.setLaneChangeMode(oid, 0)
+                ts.vehicle.subscribe(oid, self.sim._veh_vars)  # noqa: SLF001 - same package
+        except SimError:
+            raise
+        except Exception as err:
+            raise SimError(f"cannot add replayed {kind} {oid!r}: {err}") from err
+        if kind == "pedestrian":
+            ts.person.subscribe(oid, self.sim._per_vars)  # noqa: SLF001
+        self.sim.register(oid, kind)
+        self._present.add(oid)
+
+    def _remove(self, oid: str, kind: str) -> None:
+        self.sim.remove(oid, person=kind == "pedestrian")
+        self._present.discard(oid)
+
+    def _move(self, i: int, k: int) -> None:
+        obj, oid = self.objects, self.objects.ids[i]
+        xf, yf, angle = sumo_from_pose(obj.x[i, k], obj.y[i, k], obj.yaw[i, k], obj.length_m[i])
+        if obj.kinds[i] == "pedestrian":
+            self.sim.ts.person.moveToXY(oid, "", float(xf), float(yf), angle=float(angle), keepRoute=2)
+        else:
+            self.sim.ts.vehicle.moveToXY(oid, "", -1, float(xf), float(yf), angle=float(angle),
+                                         keepRoute=self._keep_route.get(oid, 2))
+
+    def _move_ego(self, k: int) -> None:
+        ego, ts = self.case.ego, self.sim.ts
+        if not self._ego_present:
+            ts.vehicle.add(EGO_ID, self.sim.route_id(self.case.ego_route), typeID="ego", departSpeed="0")
+            ts.vehicle.setLength(EGO_ID, float(ego.length_m))
+            ts.vehicle.setWidth(EGO_ID, float(ego.width_m))
+            ts.vehicle.setSpeedMode(EGO_ID, 0)
+            ts.vehicle.setLaneChangeMode(EGO_ID, 0)
+            self._ego_present = True
+        xf, yf, angle = sumo_from_pose(ego.x[k], ego.y[k], ego.yaw[k], ego.length_m)
+        ts.vehicle.moveToXY(EGO_ID, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=3)
+
+    def _log_route(self, i: int) -> tuple[str, ...]:
+        """Route of a replayed vehicle: the edges its logged track drives along, on to a sink.
+
+        With it the vehicle is replayed with ``keepRoute=3`` (exact position, mapped onto its
+        own route's lanes, junction lanes included), so SUMO's idea of where it is agrees with
+        the log and a release can keep the route. A track that matches no connected route is
+        replayed with ``keepRoute=2`` (nearest edge) and gets its route at release.
+        """
+        obj, oid = self.objects, self.objects.ids[i]
+        vclass = _VCLASS[obj.kinds[i]]
+        v = obj.valid[i]
+        route = infer_route(self.case.net, obj.x[i, v], obj.y[i, v], obj.yaw[i, v], vclass)
+        if route:
+            route = extend_to_sink(self.case.net, route, get_layout(self.case.net).sinks, vclass)
+            self._keep_route[oid] = 3
+        else:
+            m = nearest_lane(self.case.net, float(obj.x[i, v][0]), float(obj.y[i, v][0]), vclass, normal_only=True)
+            route = (m.edge_id,)
+            self._keep_route[oid] = 2
+        self._routes[oid] = route
+        return route
+
+    def _release_vehicle(self, i: int, k: int, params: DriverParams | None) -> None:
+        obj, oid, kind = self.objects, self.objects.ids[i], self.objects.kinds[i]
+        vclass = _VCLASS[kind]
+        x, y, yaw = float(obj.x[i, k]), float(obj.y[i, k]), float(obj.yaw[i, k])
+        ts = self.sim.ts
+        if self._keep_route.get(oid) != 3:
+            # no route from the log: continue from the lane the vehicle is on now
+            m = nearest_lane(self.case.net, x, y, vclass, yaw=yaw)
+            route = extend_to_sink(self.case.net, m.route_head, get_layout(self.case.net).sinks, vclass)
+            current = ts.vehicle.getRoadID(oid)
+            if current and not current.startswith(":") and current != route[0]:
+                leg = shortest_path(self.case.net, current, route[0], vclass)
+                route = (*leg[:-1], *route) if leg else route
+            try:
+                ts.vehicle.setRoute(oid, list(route))
+            except Exception as err:
+                raise SimError(f"cannot release {oid!r} at frame {k}: route {list(route)} from edge "
+                               f"{current!r} rejected: {err}") from err
+        xf, yf, angle = sumo_from_pose(x, y, yaw, obj.length_m[i])
+        # keepRoute=1: snap onto the route's lane centre (a lateral offset would stay for good)
+        ts.vehicle.moveToXY(oid, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=1)
+        ts.vehicle.setSpeedMode(oid, SPEED_MODE_DEFAULT)
+        ts.vehicle.setLaneChangeMode(oid, LANE_CHANGE_MODE_DEFAULT)
+        ts.vehicle.setSpeed(oid, -1)
+        if params is not None:
+            apply_driver_params(self.sim, oid, params)
+
+    def _release_person(self, i: int, k: int) -> None:
+        obj, oid = self.objects, self.objects.ids[i]
+        edges, arrival_pos = self._person_walk(i, k)
+        ts = self.sim.ts
+        # a fresh walking stage from where the person is: a plain hand-back can leave a person
+        # frozen for good at a walking-area edge (VERIFIED-APIS.md 1b)
+        try:
+            ts.person.appendWalkingStage(oid, list(edges), float(arrival_pos))
+            ts.person.removeStage(oid, 0)
+        except Exception as err:
+            raise SimError(f"cannot release pedestrian {oid!r} at frame {k} onto {list(edges)}: {err}") from err
+        xf, yf, angle = sumo_from_pose(obj.x[i, k], obj.y[i, k], obj.yaw[i, k], obj.length_m[i])
+        ts.person.moveToXY(oid, edges[0], float(xf), float(yf), angle=float(angle), keepRoute=2)
+
+    def _person_walk(self, i: int, k: int) -> tuple[tuple[str, ...], float]:
+        """Where a released pedestrian walks: on in its current direction, through the edge where
+        the log last has it when that lies ahead, to the farthest sidewalk edge in that direction
+        (so it does not stop and vanish in the middle of the net)."""
+        obj, net = self.objects, self.case.net
+        x, y, yaw = float(obj.x[i, k]), float(obj.y[i, k]), float(obj.yaw[i, k])
+        here = nearest_lane(net, x, y, "pedestrian", normal_only=True)
+        shape = lane_points(net, here.lane_id)
+        lane_yaw = _polyline_yaw_at(shape, here.offset_m)
+        moving = obj.speed[i, k] > 0.05
+        forward = bool(np.cos(yaw - lane_yaw) >= 0.0) if moving else True
+        ahead_end = shape[-1] if forward else shape[0]
+        last = int(np.flatnonzero(obj.valid[i])[-1])
+        log_edge = nearest_lane(net, float(obj.x[i, last]), float(obj.y[i, last]), "pedestrian",
+                                normal_only=True).edge_id
+        best: tuple[str, ...] = ()
+        best_score = (-1, -1)
+        for dest in get_layout(net).pedestrian_edges:
+            if dest == here.edge_id:
+                continue
+            walk = self.sim.walking_route(here.edge_id, dest, depart_pos=here.offset_m)
+            if len(walk) < 2:
+                continue
+            nxt = lane_points(net, f"{walk[1]}_0")
+            start_gap = np.linalg.norm(nxt.mean(axis=0) - ahead_end)
+            behind_gap = np.linalg.norm(nxt.mean(axis=0) - (shape[0] if forward else shape[-1]))
+            if start_gap > behind_gap:
+                continue  # this walk turns back
+            score = (int(log_edge in walk), len(walk))
+            if score > best_score:
+                best, best_score = walk, score
+        if best:
+            return best, -1.0
+        length = float(np.sum(np.linalg.norm(np.diff(shape, axis=0), axis=1)))
+        return (here.edge_id,), (length - 0.1 if forward else 0.1)
+
+
+def _polyline_yaw_at(points: np.ndarray, offset_m: float) -> float:
+    """Direction [rad] of a polyline at an arc length."""
+    seg = np.diff(points, axis=0)
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(seg, axis=1))])
+    j = int(np.clip(np.searchsorted(cum, offset_m, side="right") - 1, 0, len(seg) - 1))
+    return float(np.arctan2(seg[j, 1], seg[j, 0]))
