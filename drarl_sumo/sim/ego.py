@@ -102,8 +102,9 @@ class EgoState:
     v_d: float
 
 
-def step_ego(state: EgoState, accel_lon_mps2: float, accel_lat_mps2: float,
-             limits: EgoLimits, dt: float) -> EgoState:
+def step_ego(
+    state: EgoState, accel_lon_mps2: float, accel_lat_mps2: float, limits: EgoLimits, dt: float
+) -> EgoState:
     """Advance the ego one step (semi-implicit Euler) under clipped accelerations.
 
     Args:
@@ -133,9 +134,18 @@ def ego_yaw(path_yaw: float, state: EgoState) -> float:
     return float(wrap_angle(path_yaw + math.atan2(state.v_d, max(state.v_s, 1.0))))
 
 
-def idm_accel(speed_mps: float, desired_speed_mps: float, gap_m: float | None, lead_speed_mps: float,
-              *, max_accel_mps2: float = 1.5, comfort_decel_mps2: float = 2.0, time_gap_s: float = 1.5,
-              jam_distance_m: float = 2.0, delta: float = 4.0) -> float:
+def idm_accel(
+    speed_mps: float,
+    desired_speed_mps: float,
+    gap_m: float | None,
+    lead_speed_mps: float,
+    *,
+    max_accel_mps2: float = 1.5,
+    comfort_decel_mps2: float = 2.0,
+    time_gap_s: float = 1.5,
+    jam_distance_m: float = 2.0,
+    delta: float = 4.0,
+) -> float:
     """Intelligent Driver Model acceleration [m/s^2] (Treiber et al., 2000).
 
     ``gap_m`` is the bumper-to-bumper gap to the leader, or None for a free road.
@@ -145,7 +155,9 @@ def idm_accel(speed_mps: float, desired_speed_mps: float, gap_m: float | None, l
     if gap_m is None:
         return max_accel_mps2 * free
     dv = v - lead_speed_mps
-    s_star = jam_distance_m + max(0.0, v * time_gap_s + v * dv / (2.0 * math.sqrt(max_accel_mps2 * comfort_decel_mps2)))
+    s_star = jam_distance_m + max(
+        0.0, v * time_gap_s + v * dv / (2.0 * math.sqrt(max_accel_mps2 * comfort_decel_mps2))
+    )
     return max_accel_mps2 * (free - (s_star / max(gap_m, 0.1)) ** 2)
 
 
@@ -161,9 +173,16 @@ class Ego:
         length_m, width_m: ego box size [m].
     """
 
-    def __init__(self, sim: SumoSim, route: tuple[str, ...], reference: ReferenceLine,
-                 limits: EgoLimits | None = None, start: EgoState | None = None,
-                 length_m: float = 4.5, width_m: float = 1.8) -> None:
+    def __init__(
+        self,
+        sim: SumoSim,
+        route: tuple[str, ...],
+        reference: ReferenceLine,
+        limits: EgoLimits | None = None,
+        start: EgoState | None = None,
+        length_m: float = 4.5,
+        width_m: float = 1.8,
+    ) -> None:
         self.sim = sim
         self.route = tuple(route)
         self.reference = reference

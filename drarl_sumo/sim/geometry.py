@@ -71,8 +71,9 @@ def box_corners(
     x: ArrayLike, y: ArrayLike, yaw: ArrayLike, length_m: ArrayLike, width_m: ArrayLike
 ) -> FloatArray:
     """Corners ``(..., 4, 2)`` [m] of oriented boxes: front-left, rear-left, rear-right, front-right (CCW)."""
-    x, y, yaw, length, width = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in
-                                                     (x, y, yaw, length_m, width_m)))
+    x, y, yaw, length, width = np.broadcast_arrays(
+        *(np.asarray(v, dtype=np.float64) for v in (x, y, yaw, length_m, width_m))
+    )
     c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
     lon = np.array([0.5, -0.5, -0.5, 0.5]) * length[..., None]
     lat = np.array([0.5, 0.5, -0.5, -0.5]) * width[..., None]
@@ -101,8 +102,8 @@ def boxes_overlap(box_a: tuple[ArrayLike, ...], box_b: tuple[ArrayLike, ...]) ->
     """
     ca, cb = box_corners(*box_a), box_corners(*box_b)
     ca, cb = np.broadcast_arrays(ca, cb)
-    axes = np.concatenate([_axes(ca), _axes(cb)], axis=-2)            # (..., 4, 2)
-    pa = np.einsum("...kd,...cd->...kc", axes, ca)                    # (..., 4 axes, 4 corners)
+    axes = np.concatenate([_axes(ca), _axes(cb)], axis=-2)  # (..., 4, 2)
+    pa = np.einsum("...kd,...cd->...kc", axes, ca)  # (..., 4 axes, 4 corners)
     pb = np.einsum("...kd,...cd->...kc", axes, cb)
     separated = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))
     return ~separated.any(-1)

@@ -85,7 +85,7 @@ def _sumo_homes() -> list[Path]:
     """Candidate SUMO installations: the pinned ``eclipse-sumo`` pip package, then $SUMO_HOME."""
     homes = []
     try:
-        import sumo  # noqa: PLC0415 - importing it sets os.environ["SUMO_HOME"]: only on demand
+        import sumo
     except ImportError:
         pass
     else:

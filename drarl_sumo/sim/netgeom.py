@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from functools import cache
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from drarl_sumo.errors import SimError
 from drarl_sumo.nets import get_net
@@ -14,7 +15,7 @@ from drarl_sumo.sim.geometry import FloatArray
 
 
 @cache
-def load_net(name: str):  # noqa: ANN201 - sumolib.net.Net
+def load_net(name: str):
     """The sumolib network of a shipped net, with internal lanes and pedestrian connections."""
     import sumolib  # sim/ is the only place that imports sumolib
 
@@ -47,12 +48,15 @@ def lane_shapes(name: str) -> tuple[LaneShape, ...]:
                 role = "internal"
             else:
                 role = "road"
-            out.append(LaneShape(lane.getID(), np.asarray(lane.getShape(), dtype=np.float64),
-                                 float(lane.getWidth()), role))
+            out.append(
+                LaneShape(
+                    lane.getID(), np.asarray(lane.getShape(), dtype=np.float64), float(lane.getWidth()), role
+                )
+            )
     return tuple(out)
 
 
-def _driving_lane(edge, next_edge, vclass: str):  # noqa: ANN001, ANN202 - sumolib objects
+def _driving_lane(edge, next_edge, vclass: str):
     lanes = [ln for ln in edge.getLanes() if ln.allows(vclass)]
     if not lanes:
         raise SimError(f"edge {edge.getID()!r} has no lane for {vclass}")
@@ -115,10 +119,10 @@ class LaneMatch:
 
 @dataclass(frozen=True)
 class _SegmentIndex:
-    a: FloatArray          # (M, 2) segment starts
-    b: FloatArray          # (M, 2) segment ends
-    lane: np.ndarray       # (M,) lane row
-    s0: FloatArray         # (M,) arc length at segment start
+    a: FloatArray  # (M, 2) segment starts
+    b: FloatArray  # (M, 2) segment ends
+    lane: np.ndarray  # (M,) lane row
+    s0: FloatArray  # (M,) arc length at segment start
     lane_ids: tuple[str, ...]
 
 
@@ -144,13 +148,20 @@ def _segment_index(name: str, vclass: str) -> _SegmentIndex:
             s0.append(np.concatenate([[0.0], np.cumsum(seg_len)[:-1]]))
     if not ids:
         raise SimError(f"net {name!r} has no lane for {vclass}")
-    return _SegmentIndex(np.concatenate(a), np.concatenate(b), np.concatenate(lane_row),
-                         np.concatenate(s0), tuple(ids))
+    return _SegmentIndex(
+        np.concatenate(a), np.concatenate(b), np.concatenate(lane_row), np.concatenate(s0), tuple(ids)
+    )
 
 
-def nearest_lane(name: str, x: float, y: float, vclass: str = "passenger",
-                 yaw: float | None = None, normal_only: bool = False) -> LaneMatch:
-    """The lane of ``vclass`` nearest to ``(x, y)``; with ``yaw``, only lanes running within 90 deg.
+def nearest_lane(
+    name: str,
+    x: float,
+    y: float,
+    vclass: str = "passenger",
+    yaw: float | None = None,
+    normal_only: bool = False,
+) -> LaneMatch:
+    """The lane of ``vclass`` nearest to ``(x, y)``; with ``yaw``, only lanes running within 60 deg.
 
     Raises:
         SimError: no lane matches.
@@ -163,7 +174,9 @@ def nearest_lane(name: str, x: float, y: float, vclass: str = "passenger",
     dist = np.linalg.norm(p - (idx.a + t[:, None] * ab), axis=1)
     if yaw is not None:
         heading = np.array([np.cos(yaw), np.sin(yaw)])
-        dist = np.where(ab @ heading > 0.0, dist, np.inf)
+        seg_len = np.sqrt(L2)
+        # lanes running within 60 deg of the heading
+        dist = np.where(ab @ heading > 0.5 * seg_len, dist, np.inf)
     if normal_only:
         internal = np.array([lid.startswith(":") for lid in idx.lane_ids])
         dist = np.where(internal[idx.lane], np.inf, dist)
@@ -175,13 +188,18 @@ def nearest_lane(name: str, x: float, y: float, vclass: str = "passenger",
     lane = net.getLane(lane_id)
     edge_id = lane.getEdge().getID()
     head: tuple[str, ...] = (edge_id,)
-    if edge_id.startswith(":"):
+    if edge_id.startswith(":") and vclass != "pedestrian":  # walking areas are on no connection
         head = _junction_lane_route(net, lane_id)
-    return LaneMatch(lane_id=lane_id, edge_id=edge_id, offset_m=float(idx.s0[i] + t[i] * np.sqrt(L2[i])),
-                     distance_m=float(dist[i]), route_head=head)
+    return LaneMatch(
+        lane_id=lane_id,
+        edge_id=edge_id,
+        offset_m=float(idx.s0[i] + t[i] * np.sqrt(L2[i])),
+        distance_m=float(dist[i]),
+        route_head=head,
+    )
 
 
-def _junction_lane_route(net, lane_id: str) -> tuple[str, ...]:  # noqa: ANN001
+def _junction_lane_route(net, lane_id: str) -> tuple[str, ...]:
     """``(incoming, outgoing)`` normal edges of a junction-internal lane."""
     for edge in net.getEdges(withInternal=False):
         for lane in edge.getLanes():
@@ -210,8 +228,9 @@ def shortest_path(name: str, from_edge: str, to_edge: str, vclass: str = "passen
     return tuple(e.getID() for e in path) if path else ()
 
 
-def extend_to_sink(name: str, route: tuple[str, ...], sinks: tuple[str, ...],
-                   vclass: str = "passenger") -> tuple[str, ...]:
+def extend_to_sink(
+    name: str, route: tuple[str, ...], sinks: tuple[str, ...], vclass: str = "passenger"
+) -> tuple[str, ...]:
     """``route`` continued along the shortest path to the nearest reachable sink edge.
 
     A route that already ends at a sink is returned as is; so is one from which no sink is
@@ -227,8 +246,9 @@ def extend_to_sink(name: str, route: tuple[str, ...], sinks: tuple[str, ...],
     return (*route, *best[1:]) if best else route
 
 
-def infer_route(name: str, x: FloatArray, y: FloatArray, yaw: FloatArray, vclass: str = "passenger",
-                every: int = 5) -> tuple[str, ...]:
+def infer_route(
+    name: str, x: FloatArray, y: FloatArray, yaw: FloatArray, vclass: str = "passenger", every: int = 5
+) -> tuple[str, ...]:
     """The edge sequence a logged track drives along (normal edges; gaps filled by shortest paths).
 
     Args:
@@ -259,9 +279,8 @@ def infer_route(name: str, x: FloatArray, y: FloatArray, yaw: FloatArray, vclass
         if edge in route:
             continue  # matched back onto an earlier edge (noise near a junction)
         leg = shortest_path(name, route[-1], edge, vclass)
-        if not leg:
-            return ()
-        route.extend(leg[1:])
+        if leg:  # an unreachable match is noise (a pose inside a junction): skip it
+            route.extend(leg[1:])
     return tuple(route)
 
 
@@ -278,3 +297,176 @@ def lane_points(name: str, lane_id: str) -> FloatArray:
         return _lane_points_cached(name, lane_id)
     except KeyError as err:
         raise SimError(f"net {name!r} has no lane {lane_id!r}") from err
+
+
+# ---------------------------------------------------------------------------- pedestrian walks
+@dataclass(frozen=True)
+class _PedGraph:
+    """Pedestrian lanes of a net (sidewalks, crossings, walking areas) as an undirected graph."""
+
+    lanes: tuple[str, ...]
+    role: dict[str, str]
+    points: dict[str, FloatArray]
+    width: dict[str, float]
+    adjacent: dict[str, tuple[str, ...]]
+
+
+@cache
+def _ped_graph(name: str) -> _PedGraph:
+    net = load_net(name)
+    lanes, role, points, width = [], {}, {}, {}
+    adj: dict[str, set[str]] = {}
+    for edge in net.getEdges(withInternal=True):
+        func = edge.getFunction()
+        for lane in edge.getLanes():
+            if not lane.allows("pedestrian"):
+                continue
+            lid = lane.getID()
+            if func not in ("crossing", "walkingarea") and lane.allows("passenger"):
+                continue  # a shared road lane, not a sidewalk
+            lanes.append(lid)
+            role[lid] = func if func in ("crossing", "walkingarea") else "sidewalk"
+            points[lid] = np.asarray(lane.getShape(), dtype=np.float64)
+            width[lid] = float(lane.getWidth())
+            adj.setdefault(lid, set())
+            for conn in lane.getOutgoing():
+                to = conn.getToLane().getID()
+                adj[lid].add(to)
+                adj.setdefault(to, set()).add(lid)
+    return _PedGraph(
+        tuple(lanes),
+        role,
+        points,
+        width,
+        {k: tuple(sorted(v & set(lanes))) for k, v in adj.items() if k in role},
+    )
+
+
+def _inside(poly: FloatArray, x: FloatArray, y: FloatArray) -> np.ndarray:
+    """Point-in-polygon (even-odd rule) for ``(M,)`` points -> ``(M,)`` bool."""
+    xs, ys = poly[:, 0][None, :], poly[:, 1][None, :]
+    x2, y2 = np.roll(xs, -1, axis=1), np.roll(ys, -1, axis=1)
+    px, py = x[:, None], y[:, None]
+    dy = np.where(y2 != ys, y2 - ys, 1e-12)
+    crosses = ((ys > py) != (y2 > py)) & (px < (x2 - xs) * (py - ys) / dy + xs)
+    return np.count_nonzero(crosses, axis=1) % 2 == 1
+
+
+def _seg_distance(points: FloatArray, x: FloatArray, y: FloatArray) -> FloatArray:
+    """Distance of ``(M,)`` points to a polyline -> ``(M,)``."""
+    a, b = points[:-1][None], points[1:][None]
+    ab = b - a
+    L2 = np.maximum(np.sum(ab * ab, axis=-1), 1e-12)
+    p = np.stack([x, y], axis=-1)[:, None, :]
+    t = np.clip(np.sum((p - a) * ab, axis=-1) / L2, 0.0, 1.0)
+    return np.min(np.linalg.norm(p - (a + t[..., None] * ab), axis=-1), axis=1)
+
+
+def pedestrian_lanes_at(name: str, x: ArrayLike, y: ArrayLike) -> list[str]:
+    """The pedestrian lane under each position: a walking area containing it, else the nearest
+    sidewalk or crossing (distance to its centre line minus half its width)."""
+    g = _ped_graph(name)
+    xs = np.atleast_1d(np.asarray(x, dtype=np.float64))
+    ys = np.atleast_1d(np.asarray(y, dtype=np.float64))
+    out = np.full(len(xs), "", dtype=object)
+    for lid in g.lanes:
+        if g.role[lid] == "walkingarea" and len(g.points[lid]) >= 3:
+            hit = _inside(g.points[lid], xs, ys) & (out == "")
+            out[hit] = lid
+    linear = [lid for lid in g.lanes if g.role[lid] != "walkingarea" and len(g.points[lid]) >= 2]
+    if not linear:
+        raise SimError(f"net {name!r} has no pedestrian lanes")
+    dist = np.stack([_seg_distance(g.points[lid], xs, ys) - 0.5 * g.width[lid] for lid in linear], axis=1)
+    nearest = np.asarray(linear, dtype=object)[np.argmin(dist, axis=1)]
+    out = np.where(out == "", nearest, out)
+    return [str(v) for v in out]
+
+
+def pedestrian_lane_at(name: str, x: float, y: float) -> str:
+    """:func:`pedestrian_lanes_at` for one position."""
+    return pedestrian_lanes_at(name, [x], [y])[0]
+
+
+def _edge_of(lane_id: str) -> str:
+    return lane_id.rsplit("_", 1)[0]
+
+
+def infer_walk(
+    name: str, x: FloatArray, y: FloatArray, every: int = 1
+) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The pedestrian lanes a logged walk passes, and the sidewalk edges a SUMO walk must list.
+
+    A walk that ends inside a walking area or on a crossing is continued to the sidewalk it is
+    heading for (through the crossing nearest to where it stands), so the walking-area path
+    SUMO derives from the walk's edges runs through the logged positions.
+
+    Args:
+        name: net.
+        x, y: ``(T,)`` valid positions of one pedestrian [m].
+        every: sample every n-th position (plus the last).
+
+    Returns:
+        ``(lanes, edges)``: lane ids in walking order (walking areas and crossings included) and
+        the edges of a SUMO walk along them (sidewalks and crossings; starts and ends on a sidewalk
+        unless the walk never leaves a crossing).
+    """
+    g = _ped_graph(name)
+    n = len(x)
+    seq: list[str] = []
+    frames = sorted({*range(0, n, max(every, 1)), n - 1})
+    for lid in pedestrian_lanes_at(name, np.asarray(x)[frames], np.asarray(y)[frames]):
+        if not seq or seq[-1] != lid:
+            seq.append(lid)
+    if not seq:
+        return (), ()
+    _continue_walk(g, seq, np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
+    # SUMO takes crossings in a walk's edge list, and then follows exactly those; walking areas
+    # are left out (SUMO adds them itself)
+    edges: list[str] = []
+    for lid in seq:
+        if g.role[lid] != "walkingarea":
+            e = _edge_of(lid)
+            if not edges or edges[-1] != e:
+                edges.append(e)
+    while len(edges) > 1 and edges[-1].startswith(":"):
+        edges.pop()  # never end a walk on a crossing
+    while len(edges) > 1 and edges[0].startswith(":"):
+        edges.pop(0)
+    return tuple(seq), tuple(edges)
+
+
+def _continue_walk(g: _PedGraph, seq: list[str], x: FloatArray, y: FloatArray) -> None:
+    """Extend ``seq`` (in place) from a walking area or crossing to the sidewalk it heads for."""
+    n = len(x)
+    px, py = float(x[-1]), float(y[-1])
+    motion = np.array([px - x[max(n - 6, 0)], py - y[max(n - 6, 0)]], dtype=np.float64)
+    speed = float(np.hypot(*motion))
+    heading = motion / speed if speed > 1e-3 else np.zeros(2)
+
+    def entry_score(lid: str, px: float, py: float) -> float:
+        # distance to the lane's nearer end, discounted for ends ahead of a moving person
+        pts = g.points[lid]
+        entry = min((pts[0], pts[-1]), key=lambda q: float(np.hypot(q[0] - px, q[1] - py)))
+        gap = np.array([entry[0] - px, entry[1] - py])
+        dist = float(np.hypot(*gap))
+        if speed > 1e-3 and dist > 1e-6:
+            return dist * (1.5 - float(gap @ heading) / dist)
+        return dist
+
+    for _ in range(4):
+        last = seq[-1]
+        if g.role[last] == "sidewalk":
+            return
+        came_from = seq[-2] if len(seq) > 1 else ""
+        options = [lid for lid in g.adjacent.get(last, ()) if lid != came_from]
+        if not options:
+            return
+        sidewalks = [lid for lid in options if g.role[lid] == "sidewalk"]
+        if g.role[last] == "walkingarea" and len(seq) > 1 and g.role[seq[-2]] == "crossing" and sidewalks:
+            nxt = sidewalks[0]  # across the road: leave the walking area onto a sidewalk
+        elif g.role[last] == "walkingarea":
+            nxt = min(options, key=lambda lid, px=px, py=py: entry_score(lid, px, py))
+        else:  # a crossing: on to the walking area at its far end
+            nxt = options[0]
+        seq.append(nxt)
+        px, py = (float(v) for v in g.points[nxt].mean(axis=0))

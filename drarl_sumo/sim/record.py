@@ -68,25 +68,53 @@ class TrackRecorder:
                 arr[:, i, k] = row
                 valid[i, k] = True
         return ObjectTracks(
-            ids=tuple(ids), kinds=tuple(self._kind[o] for o in ids),
-            x=arr[0], y=arr[1], yaw=arr[2], vx=arr[3], vy=arr[4],
+            ids=tuple(ids),
+            kinds=tuple(self._kind[o] for o in ids),
+            x=arr[0],
+            y=arr[1],
+            yaw=arr[2],
+            vx=arr[3],
+            vy=arr[4],
             length_m=np.array([self._size[o][0] for o in ids], dtype=np.float64),
             width_m=np.array([self._size[o][1] for o in ids], dtype=np.float64),
             valid=valid,
         )
 
-    def to_case(self, *, case_id: str, vehicle_id: str, net: str, dt: float, ego_route: tuple[str, ...],
-                disengagement_time: float, source: str, ego_size_m: tuple[float, float],
-                created_at: str | None = None) -> Case:
+    def to_case(
+        self,
+        *,
+        case_id: str,
+        vehicle_id: str,
+        net: str,
+        dt: float,
+        ego_route: tuple[str, ...],
+        disengagement_time: float,
+        source: str,
+        ego_size_m: tuple[float, float],
+        created_at: str | None = None,
+    ) -> Case:
         """Build (and validate) the case."""
         e = np.asarray(self.ego_rows, dtype=np.float64).reshape(-1, 5)
         case = Case(
-            case_id=case_id, vehicle_id=vehicle_id, net=net, net_sha256=get_net(net).sha256, dt=dt,
-            t=np.asarray(self.t, dtype=np.float64), ego_route=tuple(ego_route),
-            disengagement_time=float(disengagement_time), source=source,
+            case_id=case_id,
+            vehicle_id=vehicle_id,
+            net=net,
+            net_sha256=get_net(net).sha256,
+            dt=dt,
+            t=np.asarray(self.t, dtype=np.float64),
+            ego_route=tuple(ego_route),
+            disengagement_time=float(disengagement_time),
+            source=source,
             created_at=created_at or created_at_now(),
-            ego=EgoTrack(x=e[:, 0], y=e[:, 1], yaw=e[:, 2], vx=e[:, 3], vy=e[:, 4],
-                         length_m=ego_size_m[0], width_m=ego_size_m[1]),
+            ego=EgoTrack(
+                x=e[:, 0],
+                y=e[:, 1],
+                yaw=e[:, 2],
+                vx=e[:, 3],
+                vy=e[:, 4],
+                length_m=ego_size_m[0],
+                width_m=ego_size_m[1],
+            ),
             objects=self.objects(),
         )
         return case.validate()
@@ -140,7 +168,9 @@ def record_random_traffic(cfg: RecordConfig, progress: Callable[[int, int], None
             traffic.step()
             sim.step()
         reference = route_reference_line(cfg.net, route)
-        ego = Ego(sim, route, reference, start=EgoState(s=5.0, d=0.0, v_s=cfg.ego_desired_speed_mps * 0.5, v_d=0.0))
+        ego = Ego(
+            sim, route, reference, start=EgoState(s=5.0, d=0.0, v_s=cfg.ego_desired_speed_mps * 0.5, v_d=0.0)
+        )
         ego.spawn()
         n_frames = round(cfg.seconds / dt)
         for k in range(n_frames):
@@ -155,11 +185,23 @@ def record_random_traffic(cfg: RecordConfig, progress: Callable[[int, int], None
                 break
             lead = ego.leader(80.0)
             lead_speed = sim.ts.vehicle.getSpeed(lead[0]) if lead else 0.0
-            a_lon = idm_accel(ego.state.v_s, cfg.ego_desired_speed_mps, lead[1] if lead else None, lead_speed,
-                              max_accel_mps2=1.5, comfort_decel_mps2=2.5)
+            a_lon = idm_accel(
+                ego.state.v_s,
+                cfg.ego_desired_speed_mps,
+                lead[1] if lead else None,
+                lead_speed,
+                max_accel_mps2=1.5,
+                comfort_decel_mps2=2.5,
+            )
             a_lat = -1.0 * ego.state.d - 1.5 * ego.state.v_d
             ego.apply(a_lon, a_lat)
     return rec.to_case(
-        case_id=f"rec-{cfg.net}-{route_name}-s{cfg.seed}", vehicle_id="sim-recorder", net=cfg.net, dt=dt,
-        ego_route=route, disengagement_time=rec.t[-1], source="record", ego_size_m=(ego.length_m, ego.width_m),
+        case_id=f"rec-{cfg.net}-{route_name}-s{cfg.seed}",
+        vehicle_id="sim-recorder",
+        net=cfg.net,
+        dt=dt,
+        ego_route=route,
+        disengagement_time=rec.t[-1],
+        source="record",
+        ego_size_m=(ego.length_m, ego.width_m),
     )

@@ -13,6 +13,7 @@ drive it. Static objects are never released (they stay where the log has them).
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -21,8 +22,15 @@ from drarl_sumo.cases import Case
 from drarl_sumo.errors import SimError
 from drarl_sumo.sim.geometry import sumo_from_pose
 from drarl_sumo.sim.netbuild import get_layout
-from drarl_sumo.sim.netgeom import extend_to_sink, infer_route, lane_points, nearest_lane, shortest_path
-from drarl_sumo.sim.session import EGO_ID, Snapshot, SumoSim
+from drarl_sumo.sim.netgeom import (
+    extend_to_sink,
+    infer_route,
+    infer_walk,
+    lane_points,
+    nearest_lane,
+    shortest_path,
+)
+from drarl_sumo.sim.session import EGO_ID, Backend, SimConfig, Snapshot, SumoSim
 from drarl_sumo.sim.spawn import DriverParams, apply_driver_params
 
 _VCLASS = {"vehicle": "passenger", "cyclist": "bicycle", "static": "passenger", "pedestrian": "pedestrian"}
@@ -162,9 +170,11 @@ class LogReplay:
         ts = self.sim.ts
         try:
             if kind == "pedestrian":
-                m = nearest_lane(self.case.net, x, y, "pedestrian", normal_only=True)
-                ts.person.add(oid, m.edge_id, max(0.0, m.offset_m), typeID="ped")
-                ts.person.appendWalkingStage(oid, [m.edge_id], -1.0)
+                walk = self._log_walk(i)
+                if not walk:
+                    walk = (nearest_lane(self.case.net, x, y, "pedestrian", normal_only=True).edge_id,)
+                ts.person.add(oid, walk[0], 0.0, typeID="ped")
+                ts.person.appendWalkingStage(oid, list(walk), -1.0)
             else:
                 route = self._routes.get(oid) or self._log_route(i)
                 ts.vehicle.add(oid, self.sim.route_id(route), typeID=_VTYPE[kind], departSpeed="0")
@@ -172,13 +182,13 @@ class LogReplay:
                 ts.vehicle.setWidth(oid, float(obj.width_m[i]))
                 ts.vehicle.setSpeedMode(oid, 0)
                 ts.vehicle.setLaneChangeMode(oid, 0)
-                ts.vehicle.subscribe(oid, self.sim._veh_vars)  # noqa: SLF001 - same package
+                ts.vehicle.subscribe(oid, self.sim._veh_vars)
         except SimError:
             raise
         except Exception as err:
             raise SimError(f"cannot add replayed {kind} {oid!r}: {err}") from err
         if kind == "pedestrian":
-            ts.person.subscribe(oid, self.sim._per_vars)  # noqa: SLF001
+            ts.person.subscribe(oid, self.sim._per_vars)
         self.sim.register(oid, kind)
         self._present.add(oid)
 
@@ -192,8 +202,9 @@ class LogReplay:
         if obj.kinds[i] == "pedestrian":
             self.sim.ts.person.moveToXY(oid, "", float(xf), float(yf), angle=float(angle), keepRoute=2)
         else:
-            self.sim.ts.vehicle.moveToXY(oid, "", -1, float(xf), float(yf), angle=float(angle),
-                                         keepRoute=self._keep_route.get(oid, 2))
+            self.sim.ts.vehicle.moveToXY(
+                oid, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=self._keep_route.get(oid, 2)
+            )
 
     def _move_ego(self, k: int) -> None:
         ego, ts = self.case.ego, self.sim.ts
@@ -206,6 +217,19 @@ class LogReplay:
             self._ego_present = True
         xf, yf, angle = sumo_from_pose(ego.x[k], ego.y[k], ego.yaw[k], ego.length_m)
         ts.vehicle.moveToXY(EGO_ID, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=3)
+
+    def _log_walk(self, i: int) -> tuple[str, ...]:
+        """Walking stage of a replayed pedestrian: the sidewalk edges of its logged walk.
+
+        Inside a walking area SUMO places a remote-controlled person on the path between the
+        walk's previous and next edges, so those must be the ones the log walks (else the
+        person lags behind its log); and SUMO 1.28 can crash when ``person.moveToXY`` puts a
+        person onto a crossing its walk does not lead through.
+        """
+        obj = self.objects
+        v = obj.valid[i]
+        _, edges = infer_walk(self.case.net, obj.x[i, v], obj.y[i, v])
+        return edges
 
     def _log_route(self, i: int) -> tuple[str, ...]:
         """Route of a replayed vehicle: the edges its logged track drives along, on to a sink.
@@ -223,7 +247,9 @@ class LogReplay:
             route = extend_to_sink(self.case.net, route, get_layout(self.case.net).sinks, vclass)
             self._keep_route[oid] = 3
         else:
-            m = nearest_lane(self.case.net, float(obj.x[i, v][0]), float(obj.y[i, v][0]), vclass, normal_only=True)
+            m = nearest_lane(
+                self.case.net, float(obj.x[i, v][0]), float(obj.y[i, v][0]), vclass, normal_only=True
+            )
             route = (m.edge_id,)
             self._keep_route[oid] = 2
         self._routes[oid] = route
@@ -245,8 +271,10 @@ class LogReplay:
             try:
                 ts.vehicle.setRoute(oid, list(route))
             except Exception as err:
-                raise SimError(f"cannot release {oid!r} at frame {k}: route {list(route)} from edge "
-                               f"{current!r} rejected: {err}") from err
+                raise SimError(
+                    f"cannot release {oid!r} at frame {k}: route {list(route)} from edge "
+                    f"{current!r} rejected: {err}"
+                ) from err
         xf, yf, angle = sumo_from_pose(x, y, yaw, obj.length_m[i])
         # keepRoute=1: snap onto the route's lane centre (a lateral offset would stay for good)
         ts.vehicle.moveToXY(oid, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=1)
@@ -266,7 +294,9 @@ class LogReplay:
             ts.person.appendWalkingStage(oid, list(edges), float(arrival_pos))
             ts.person.removeStage(oid, 0)
         except Exception as err:
-            raise SimError(f"cannot release pedestrian {oid!r} at frame {k} onto {list(edges)}: {err}") from err
+            raise SimError(
+                f"cannot release pedestrian {oid!r} at frame {k} onto {list(edges)}: {err}"
+            ) from err
         xf, yf, angle = sumo_from_pose(obj.x[i, k], obj.y[i, k], obj.yaw[i, k], obj.length_m[i])
         ts.person.moveToXY(oid, edges[0], float(xf), float(yf), angle=float(angle), keepRoute=2)
 
@@ -283,8 +313,9 @@ class LogReplay:
         forward = bool(np.cos(yaw - lane_yaw) >= 0.0) if moving else True
         ahead_end = shape[-1] if forward else shape[0]
         last = int(np.flatnonzero(obj.valid[i])[-1])
-        log_edge = nearest_lane(net, float(obj.x[i, last]), float(obj.y[i, last]), "pedestrian",
-                                normal_only=True).edge_id
+        log_edge = nearest_lane(
+            net, float(obj.x[i, last]), float(obj.y[i, last]), "pedestrian", normal_only=True
+        ).edge_id
         best: tuple[str, ...] = ()
         best_score = (-1, -1)
         for dest in get_layout(net).pedestrian_edges:
@@ -313,3 +344,84 @@ def _polyline_yaw_at(points: np.ndarray, offset_m: float) -> float:
     cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(seg, axis=1))])
     j = int(np.clip(np.searchsorted(cum, offset_m, side="right") - 1, 0, len(seg) - 1))
     return float(np.arctan2(seg[j, 1], seg[j, 0]))
+
+
+@dataclass(frozen=True)
+class ReplayResult:
+    """Outcome of :func:`replay_case`.
+
+    Attributes:
+        case_id: the case.
+        frames: frames replayed.
+        objects: objects in the case.
+        max_position_error_m: largest centre error of any replayed object or the ego [m].
+        ego_max_position_error_m: largest centre error of the ego [m].
+        steps_per_s: replayed frames per wall-clock second (control + step + snapshot + measure).
+        collisions: ``(collider, victim)`` pairs SUMO reported over the replay.
+        teleports: objects SUMO teleported (should be empty).
+        released: object id -> release frame.
+    """
+
+    case_id: str
+    frames: int
+    objects: int
+    max_position_error_m: float
+    ego_max_position_error_m: float
+    steps_per_s: float
+    collisions: tuple[tuple[str, str], ...]
+    teleports: tuple[str, ...]
+    released: dict[str, int]
+
+    def to_json(self) -> dict[str, object]:
+        """JSON-able dict."""
+        return {
+            "case_id": self.case_id,
+            "frames": self.frames,
+            "objects": self.objects,
+            "max_position_error_m": self.max_position_error_m,
+            "ego_max_position_error_m": self.ego_max_position_error_m,
+            "steps_per_s": self.steps_per_s,
+            "collisions": [list(c) for c in self.collisions],
+            "teleports": list(self.teleports),
+            "released": self.released,
+        }
+
+
+def replay_case(
+    case: Case, *, seed: int = 0, backend: Backend = "libsumo", release_at: dict[str, int] | None = None
+) -> ReplayResult:
+    """Replay a whole case in a fresh simulation (``drarl sim replay``).
+
+    Args:
+        case: the case.
+        seed: SUMO seed.
+        backend: ``libsumo`` or ``traci``.
+        release_at: objects to hand over to SUMO's models, id -> frame.
+    """
+    release_at = dict(release_at or {})
+    collisions: set[tuple[str, str]] = set()
+    teleports: set[str] = set()
+    with SumoSim(SimConfig(net=case.net, seed=seed, backend=backend)) as sim:
+        replay = LogReplay(sim, case)
+        t0 = time.perf_counter()
+        for k in range(case.num_frames):
+            for oid, frame in release_at.items():
+                if frame == k:
+                    replay.release(oid, k)
+            replay.apply(k)
+            sim.step()
+            replay.measure(k, sim.snapshot())
+            collisions.update((c.collider, c.victim) for c in sim.collisions())
+            teleports.update(sim.teleported_ids())
+        elapsed = time.perf_counter() - t0
+    return ReplayResult(
+        case_id=case.case_id,
+        frames=case.num_frames,
+        objects=case.objects.num_objects,
+        max_position_error_m=replay.errors.max_m,
+        ego_max_position_error_m=replay.errors.ego_max_m,
+        steps_per_s=case.num_frames / max(elapsed, 1e-9),
+        collisions=tuple(sorted(collisions)),
+        teleports=tuple(sorted(teleports)),
+        released=dict(replay.released),
+    )

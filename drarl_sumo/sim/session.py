@@ -12,9 +12,11 @@ yaw CCW from +x; see :mod:`drarl_sumo.sim.geometry`).
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import os
 import shutil
+import sys
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
@@ -75,7 +77,9 @@ class SimConfig:
         if not 0.0 < self.step_length_s <= 1.0:
             raise ConfigError(f"step_length_s must be in (0, 1], got {self.step_length_s!r}")
         if self.collision_action not in ("none", "warn", "teleport", "remove"):
-            raise ConfigError(f"collision_action must be none|warn|teleport|remove, got {self.collision_action!r}")
+            raise ConfigError(
+                f"collision_action must be none|warn|teleport|remove, got {self.collision_action!r}"
+            )
 
     @property
     def net_info(self) -> NetInfo:
@@ -88,18 +92,30 @@ class SimConfig:
         additional = [str(VTYPES_FILE), *(str(p) for p in info.additional_files), *self.additional_files]
         return [
             sumo_binary(),
-            "--net-file", str(info.net_file),
-            "--additional-files", ",".join(additional),
-            "--step-length", repr(float(self.step_length_s)),
-            "--seed", str(int(self.seed)),
-            "--collision.action", self.collision_action,
-            "--collision.check-junctions", str(self.check_junction_collisions).lower(),
-            "--collision.mingap-factor", repr(float(self.collision_mingap_factor)),
-            "--time-to-teleport", repr(float(self.time_to_teleport_s)),
-            "--pedestrian.model", self.pedestrian_model,
-            "--no-step-log", "true",
-            "--no-warnings", "true",
-            "--duration-log.disable", "true",
+            "--net-file",
+            str(info.net_file),
+            "--additional-files",
+            ",".join(additional),
+            "--step-length",
+            repr(float(self.step_length_s)),
+            "--seed",
+            str(int(self.seed)),
+            "--collision.action",
+            self.collision_action,
+            "--collision.check-junctions",
+            str(self.check_junction_collisions).lower(),
+            "--collision.mingap-factor",
+            repr(float(self.collision_mingap_factor)),
+            "--time-to-teleport",
+            repr(float(self.time_to_teleport_s)),
+            "--pedestrian.model",
+            self.pedestrian_model,
+            "--no-step-log",
+            "true",
+            "--no-warnings",
+            "true",
+            "--duration-log.disable",
+            "true",
             *self.extra_args,
         ]
 
@@ -240,20 +256,35 @@ class SumoSim:
             module = importlib.import_module("traci")
         argv = self.config.argv()
         try:
-            module.start(argv)
+            # traci prints connection retries on stdout: keep stdout clean for --json output
+            with contextlib.redirect_stdout(sys.stderr):
+                module.start(argv)
         except Exception as err:  # SUMO's own exception types differ per backend
             raise SimError(f"SUMO failed to start with {' '.join(argv)}: {err}") from err
         if self.config.backend == "libsumo":
             _ACTIVE_LIBSUMO = self
         self._ts = module
         c = self._c = _constants(module)
-        self._veh_vars = [c.VAR_POSITION, c.VAR_ANGLE, c.VAR_SPEED, c.VAR_LENGTH, c.VAR_WIDTH,
-                          c.VAR_LANE_ID, c.VAR_VEHICLECLASS]
+        self._veh_vars = [
+            c.VAR_POSITION,
+            c.VAR_ANGLE,
+            c.VAR_SPEED,
+            c.VAR_LENGTH,
+            c.VAR_WIDTH,
+            c.VAR_LANE_ID,
+            c.VAR_VEHICLECLASS,
+        ]
         # person size subscriptions answer for the person's type: sizes are read once instead
         self._per_vars = [c.VAR_POSITION, c.VAR_ANGLE, c.VAR_SPEED, c.VAR_LANE_ID]
         self._person_size: dict[str, tuple[float, float]] = {}
-        module.simulation.subscribe([c.VAR_DEPARTED_VEHICLES_IDS, c.VAR_DEPARTED_PERSONS_IDS,
-                                     c.VAR_ARRIVED_VEHICLES_IDS, c.VAR_ARRIVED_PERSONS_IDS])
+        module.simulation.subscribe(
+            [
+                c.VAR_DEPARTED_VEHICLES_IDS,
+                c.VAR_DEPARTED_PERSONS_IDS,
+                c.VAR_ARRIVED_VEHICLES_IDS,
+                c.VAR_ARRIVED_PERSONS_IDS,
+            ]
+        )
         self._snapshot = None
         self._arrived: frozenset[str] = frozenset()
 
@@ -305,7 +336,8 @@ class SumoSim:
         for pid in res.get(c.VAR_DEPARTED_PERSONS_IDS, ()):
             ts.person.subscribe(pid, self._per_vars)
         self._arrived = frozenset(res.get(c.VAR_ARRIVED_VEHICLES_IDS, ())) | frozenset(
-            res.get(c.VAR_ARRIVED_PERSONS_IDS, ()))
+            res.get(c.VAR_ARRIVED_PERSONS_IDS, ())
+        )
 
     def arrived_ids(self) -> frozenset[str]:
         """Vehicles and persons that left the simulation (reached their route's end) in the last step."""
@@ -371,9 +403,18 @@ class SumoSim:
         xc, yc, yaw = pose_from_sumo(arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 4])
         speed = arr[:, 3]
         self._snapshot = Snapshot(
-            time_s=self.time_s, ids=tuple(ids), kinds=tuple(kinds), x=xc, y=yc, yaw=yaw,
-            vx=speed * np.cos(yaw), vy=speed * np.sin(yaw), speed=speed,
-            length=arr[:, 4].copy(), width=arr[:, 5].copy(), lane_ids=tuple(lanes),
+            time_s=self.time_s,
+            ids=tuple(ids),
+            kinds=tuple(kinds),
+            x=xc,
+            y=yc,
+            yaw=yaw,
+            vx=speed * np.cos(yaw),
+            vy=speed * np.sin(yaw),
+            speed=speed,
+            length=arr[:, 4].copy(),
+            width=arr[:, 5].copy(),
+            lane_ids=tuple(lanes),
         )
         return self._snapshot
 
@@ -385,14 +426,22 @@ class SumoSim:
         xf, yf = ts.vehicle.getPosition(EGO_ID)
         length = ts.vehicle.getLength(EGO_ID)
         x, y, yaw = pose_from_sumo(xf, yf, ts.vehicle.getAngle(EGO_ID), length)
-        return EgoPose(x=float(x), y=float(y), yaw=float(yaw), speed=ts.vehicle.getSpeed(EGO_ID),
-                       lane_id=ts.vehicle.getLaneID(EGO_ID), road_id=ts.vehicle.getRoadID(EGO_ID),
-                       lane_position=ts.vehicle.getLanePosition(EGO_ID))
+        return EgoPose(
+            x=float(x),
+            y=float(y),
+            yaw=float(yaw),
+            speed=ts.vehicle.getSpeed(EGO_ID),
+            lane_id=ts.vehicle.getLaneID(EGO_ID),
+            road_id=ts.vehicle.getRoadID(EGO_ID),
+            lane_position=ts.vehicle.getLanePosition(EGO_ID),
+        )
 
     def collisions(self) -> list[Collision]:
         """Collisions SUMO detected in the last step."""
-        return [Collision(collider=k.collider, victim=k.victim, type=k.type, lane=k.lane)
-                for k in self.ts.simulation.getCollisions()]
+        return [
+            Collision(collider=k.collider, victim=k.victim, type=k.type, lane=k.lane)
+            for k in self.ts.simulation.getCollisions()
+        ]
 
     def teleported_ids(self) -> tuple[str, ...]:
         """Vehicles SUMO started to teleport in the last step (should stay empty)."""
@@ -425,8 +474,9 @@ class SumoSim:
     def walking_route(self, from_edge: str, to_edge: str, depart_pos: float = 0.0) -> tuple[str, ...]:
         """Walking edges between two pedestrian-accessible edges; ``()`` when unreachable."""
         try:
-            stages = self.ts.simulation.findIntermodalRoute(from_edge, to_edge, modes="", pType="ped",
-                                                            departPos=float(depart_pos))
+            stages = self.ts.simulation.findIntermodalRoute(
+                from_edge, to_edge, modes="", pType="ped", departPos=float(depart_pos)
+            )
         except Exception:
             return ()
         edges: list[str] = []

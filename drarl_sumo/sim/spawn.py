@@ -131,8 +131,14 @@ def spawn_vehicle(
 ) -> None:
     """Add a vehicle (or cyclist with ``vtype="bike"``) on a route, driven by SUMO's models."""
     try:
-        sim.ts.vehicle.add(veh_id, sim.route_id(route), typeID=vtype, departLane=str(depart_lane),
-                           departPos=str(depart_pos), departSpeed=str(depart_speed))
+        sim.ts.vehicle.add(
+            veh_id,
+            sim.route_id(route),
+            typeID=vtype,
+            departLane=str(depart_lane),
+            departPos=str(depart_pos),
+            departSpeed=str(depart_speed),
+        )
     except SimError:
         raise
     except Exception as err:
@@ -142,15 +148,23 @@ def spawn_vehicle(
     sim.register(veh_id, kind)
 
 
-def spawn_cyclist(sim: SumoSim, bike_id: str, route: tuple[str, ...], speed_mps: float,
-                  **kwargs: object) -> None:
+def spawn_cyclist(
+    sim: SumoSim, bike_id: str, route: tuple[str, ...], speed_mps: float, **kwargs: object
+) -> None:
     """Add a cyclist (a SUMO bicycle on the road lanes) with a desired speed."""
     spawn_vehicle(sim, bike_id, route, None, vtype="bike", kind="cyclist", **kwargs)  # type: ignore[arg-type]
     sim.ts.vehicle.setMaxSpeed(bike_id, speed_mps)
 
 
-def spawn_pedestrian(sim: SumoSim, ped_id: str, edges: tuple[str, ...], speed_mps: float, *,
-                     depart_pos: float = 0.0, arrival_pos: float = -1.0) -> None:
+def spawn_pedestrian(
+    sim: SumoSim,
+    ped_id: str,
+    edges: tuple[str, ...],
+    speed_mps: float,
+    *,
+    depart_pos: float = 0.0,
+    arrival_pos: float = -1.0,
+) -> None:
     """Add a pedestrian walking along ``edges`` (a walking route from :meth:`SumoSim.walking_route`)."""
     if not edges:
         raise SimError(f"pedestrian {ped_id!r} needs a non-empty walking route")
@@ -180,8 +194,14 @@ def spawn_debris(sim: SumoSim, debris_id: str, edge: str, lane_index: int, pos_m
     """Put static debris (a small stopped obstacle that blocks the lane) at a lane position."""
     ts = sim.ts
     try:
-        ts.vehicle.add(debris_id, sim.route_id((edge,)), typeID="debris", departLane=str(lane_index),
-                       departPos=repr(float(pos_m)), departSpeed="0")
+        ts.vehicle.add(
+            debris_id,
+            sim.route_id((edge,)),
+            typeID="debris",
+            departLane=str(lane_index),
+            departPos=repr(float(pos_m)),
+            departSpeed="0",
+        )
         ts.vehicle.setStop(debris_id, edge, pos=float(pos_m) + 0.4, laneIndex=lane_index, duration=1e6)
     except Exception as err:
         raise SimError(f"cannot place debris {debris_id!r} on {edge}_{lane_index}@{pos_m}: {err}") from err

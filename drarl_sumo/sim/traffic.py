@@ -69,8 +69,15 @@ class RandomTraffic:
         avoid_source_edges: edges where no vehicle is inserted (e.g. the ego's start edge).
     """
 
-    def __init__(self, sim: SumoSim, config: TrafficConfig, rng: np.random.Generator, *,
-                 prefix: str = "bg", avoid_source_edges: tuple[str, ...] = ()) -> None:
+    def __init__(
+        self,
+        sim: SumoSim,
+        config: TrafficConfig,
+        rng: np.random.Generator,
+        *,
+        prefix: str = "bg",
+        avoid_source_edges: tuple[str, ...] = (),
+    ) -> None:
         self.sim = sim
         self.config = config
         self.rng = rng
@@ -110,11 +117,16 @@ class RandomTraffic:
 
     def _alive(self, population: str) -> int:
         ts = self.sim.ts
-        present = set(ts.vehicle.getIDList()) | set(ts.person.getIDList()) | set(
-            ts.simulation.getPendingVehicles())
+        present = (
+            set(ts.vehicle.getIDList()) | set(ts.person.getIDList()) | set(ts.simulation.getPendingVehicles())
+        )
         now = self.sim.time_s
         # objects added since the last step are in no list yet: keep them
-        gone = [o for o, (pop, added) in self._mine.items() if pop != "parked" and added < now and o not in present]
+        gone = [
+            o
+            for o, (pop, added) in self._mine.items()
+            if pop != "parked" and added < now and o not in present
+        ]
         for oid in gone:
             del self._mine[oid]
         return sum(1 for pop, _ in self._mine.values() if pop == population)
@@ -138,8 +150,12 @@ class RandomTraffic:
             routes = self._vehicle_routes("bicycle")
             if routes:
                 oid = self._new_id("bike")
-                spawn_cyclist(self.sim, oid, routes[rng.integers(len(routes))],
-                              cfg.vulnerable.cyclist_speed_mps.sample(rng))
+                spawn_cyclist(
+                    self.sim,
+                    oid,
+                    routes[rng.integers(len(routes))],
+                    cfg.vulnerable.cyclist_speed_mps.sample(rng),
+                )
                 self._mine[oid] = ("cyclist", self.sim.time_s)
         for _ in range(min(cfg.max_new_per_check, cfg.pedestrians - self._alive("pedestrian"))):
             walks = self._walking_routes()
@@ -147,8 +163,13 @@ class RandomTraffic:
                 walk = walks[rng.integers(len(walks))]
                 oid = self._new_id("ped")
                 length = self.sim.edge_length(walk[0])
-                spawn_pedestrian(self.sim, oid, walk, cfg.vulnerable.pedestrian_speed_mps.sample(rng),
-                                 depart_pos=float(rng.uniform(0.2, 0.8) * length))
+                spawn_pedestrian(
+                    self.sim,
+                    oid,
+                    walk,
+                    cfg.vulnerable.pedestrian_speed_mps.sample(rng),
+                    depart_pos=float(rng.uniform(0.2, 0.8) * length),
+                )
                 self._mine[oid] = ("pedestrian", self.sim.time_s)
 
     def _park(self) -> None:
@@ -160,4 +181,3 @@ class RandomTraffic:
             oid = self._new_id("parked")
             spawn_parked_car(self.sim, oid, areas[int(self.rng.integers(len(areas)))])
             self._mine[oid] = ("parked", self.sim.time_s)
-

@@ -1,0 +1,316 @@
+"""The ``drarl`` command.
+
+Every bad input ends the command with exit status 2 and ONE line on stderr naming the problem
+(never a traceback); ``DRARL_DEBUG=1`` shows the traceback of unexpected errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import traceback
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import NoReturn
+
+from drarl_sumo.errors import ConfigError, DrarlError
+
+EXIT_BAD_INPUT = 2
+EXIT_INTERNAL = 1
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a usage error as one line (argparse prints the usage block too)."""
+
+    def error(self, message: str) -> NoReturn:
+        raise ConfigError(f"{self.prog}: {message} (see `{self.prog} --help`)")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return value
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not 0.5 <= value <= 3600:
+        raise argparse.ArgumentTypeError(f"seconds must be in [0.5, 3600], got {text!r}")
+    return value
+
+
+def _existing_file(text: str) -> Path:
+    path = Path(text)
+    if not path.exists():
+        raise argparse.ArgumentTypeError(f"no such file: {text}")
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"not a file: {text}")
+    return path
+
+
+def _limits(args: argparse.Namespace):
+    from drarl_sumo.cases import CaseLimits
+
+    base = CaseLimits()
+    return CaseLimits(
+        max_objects=args.max_objects or base.max_objects,
+        max_frames=args.max_frames or base.max_frames,
+        max_bytes=args.max_bytes or base.max_bytes,
+    )
+
+
+def _add_limit_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--max-objects", type=_positive_int, default=None, help="reject cases with more objects")
+    p.add_argument("--max-frames", type=_positive_int, default=None, help="reject cases with more frames")
+    p.add_argument("--max-bytes", type=_positive_int, default=None, help="reject files larger than this")
+
+
+def _print_json(obj: object) -> None:
+    print(json.dumps(obj, indent=None, sort_keys=False))
+
+
+# ----------------------------------------------------------------------------- commands
+def cmd_record(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from drarl_sumo.mcap_io import write_case
+    from drarl_sumo.sim.record import RecordConfig, record_random_traffic
+
+    cfg = RecordConfig(net=args.net, seconds=args.seconds, seed=args.seed, ego_route=args.route)
+    with tqdm(
+        total=round(args.seconds / 0.1),
+        desc=f"record {args.net}",
+        unit="step",
+        leave=False,
+        disable=args.quiet or None,
+    ) as bar:
+
+        def progress(done: int, total: int) -> None:
+            bar.n = done
+            bar.refresh()
+
+        case = record_random_traffic(cfg, progress=progress)
+    out = write_case(case, args.out)
+    s = case.summary()
+    print(
+        f"recorded {out}: {s['frames']} frames, {s['objects']} objects "
+        f"({', '.join(f'{n} {k}' for k, n in s['objects_per_kind'].items() if n)}), "
+        f"disengagement at t={case.disengagement_time:.1f}s"
+    )
+    return 0
+
+
+def cmd_case_show(args: argparse.Namespace) -> int:
+    from drarl_sumo.mcap_io import read_case
+
+    case = read_case(args.file, limits=_limits(args))
+    s = case.summary()
+    if args.json:
+        _print_json(s)
+        return 0
+    width = max(len(k) for k in s)
+    for key, value in s.items():
+        if isinstance(value, float):
+            text = f"{value:.3f}"
+        elif isinstance(value, dict):
+            text = ", ".join(f"{k}={v}" for k, v in value.items())
+        elif isinstance(value, list | tuple):
+            text = " ".join(map(str, value))
+        else:
+            text = str(value)
+        print(f"{key:<{width}}  {text}")
+    return 0
+
+
+def cmd_case_validate(args: argparse.Namespace) -> int:
+    from drarl_sumo.mcap_io import read_case
+
+    case = read_case(args.file, limits=_limits(args))
+    print(
+        f"{args.file}: valid {case.summary()['schema_version']} case {case.case_id!r} on {case.net}, "
+        f"{case.num_frames} frames, {case.objects.num_objects} objects"
+    )
+    return 0
+
+
+def cmd_case_plot(args: argparse.Namespace) -> int:
+    from drarl_sumo.mcap_io import read_case
+    from drarl_sumo.viz import plot_case
+
+    case = read_case(args.file, limits=_limits(args))
+    out = plot_case(case, args.output)
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_sim_replay(args: argparse.Namespace) -> int:
+    from drarl_sumo.mcap_io import read_case
+    from drarl_sumo.sim.replay import replay_case
+
+    case = read_case(args.file, limits=_limits(args))
+    release: dict[str, int] = {}
+    for item in args.release or []:
+        oid, _, frame = item.rpartition("@")
+        if not oid or not frame.isdigit():
+            raise ConfigError(f"--release expects ID@FRAME, got {item!r}")
+        if oid not in case.objects.ids:
+            raise ConfigError(f"--release: object {oid!r} is not in case {case.case_id!r}")
+        if int(frame) >= case.num_frames:
+            raise ConfigError(f"--release: frame {frame} is past the last frame {case.num_frames - 1}")
+        release[oid] = int(frame)
+    result = replay_case(case, seed=args.seed, backend=args.backend, release_at=release)
+    if args.json:
+        _print_json(result.to_json())
+        return 0
+    print(
+        f"replayed {case.case_id}: {result.frames} frames, {result.objects} objects, "
+        f"max position error {result.max_position_error_m:.2e} m "
+        f"(ego {result.ego_max_position_error_m:.2e} m), "
+        f"{result.steps_per_s:.0f} steps/s, {len(result.collisions)} collisions, "
+        f"{len(result.teleports)} teleports"
+    )
+    return 0
+
+
+def cmd_nets_build(args: argparse.Namespace) -> int:
+    from drarl_sumo.nets import known_nets, net_sha256
+    from drarl_sumo.sim.netbuild import build_nets
+
+    names = args.names or None
+    for name in names or ():
+        if name not in known_nets():
+            raise ConfigError(f"unknown net {name!r}; known nets: {', '.join(known_nets())}")
+    out_dir = Path(args.out) if args.out else None
+    for path in build_nets(names, out_dir):
+        print(f"built {path}  sha256 {net_sha256(path)[:16]}")
+    return 0
+
+
+def cmd_nets_list(args: argparse.Namespace) -> int:
+    from drarl_sumo.nets import get_net, known_nets
+    from drarl_sumo.sim.netbuild import get_layout
+
+    for name in known_nets():
+        layout = get_layout(name)
+        routes = ", ".join(f"{k}={'>'.join(v)}" for k, v in layout.ego_routes.items())
+        print(f"{name}  sha256 {get_net(name).sha256[:16]}  ego routes: {routes}")
+    return 0
+
+
+# ----------------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    """The ``drarl`` argument parser."""
+    from drarl_sumo.nets import known_nets
+
+    nets = known_nets()
+    parser = _Parser(prog="drarl", description="DRARL on SUMO: disengagement cases, reasons, retraining.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("record", help="record a case of random SUMO traffic around a lane-following ego")
+    p.add_argument("--net", required=True, choices=nets)
+    p.add_argument("--seconds", type=_seconds, default=20.0, help="recording length [s] (default 20)")
+    p.add_argument("--seed", type=_nonneg_int, default=0)
+    p.add_argument("--route", default=None, help="named ego route of the net (default: the first)")
+    p.add_argument("--out", required=True, help="output .mcap file")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_record)
+
+    case = sub.add_parser("case", help="inspect case files").add_subparsers(
+        dest="case_command", required=True, parser_class=_Parser
+    )
+    p = case.add_parser("show", help="print a case's summary")
+    p.add_argument("file", type=_existing_file)
+    p.add_argument("--json", action="store_true")
+    _add_limit_args(p)
+    p.set_defaults(func=cmd_case_show)
+    p = case.add_parser("validate", help="exit 0 if a case file is valid, else exit 2 with the problem")
+    p.add_argument("file", type=_existing_file)
+    _add_limit_args(p)
+    p.set_defaults(func=cmd_case_validate)
+    p = case.add_parser("plot", help="bird's-eye PNG of a case")
+    p.add_argument("file", type=_existing_file)
+    p.add_argument("-o", "--output", required=True, help="output .png")
+    _add_limit_args(p)
+    p.set_defaults(func=cmd_case_plot)
+
+    sim = sub.add_parser("sim", help="run cases in SUMO").add_subparsers(
+        dest="sim_command", required=True, parser_class=_Parser
+    )
+    p = sim.add_parser("replay", help="replay a case in SUMO and measure the position error")
+    p.add_argument("file", type=_existing_file)
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--seed", type=_nonneg_int, default=0)
+    p.add_argument("--backend", choices=("libsumo", "traci"), default="libsumo")
+    p.add_argument(
+        "--release",
+        action="append",
+        metavar="ID@FRAME",
+        help="hand an object to SUMO's models from a frame on (repeatable)",
+    )
+    _add_limit_args(p)
+    p.set_defaults(func=cmd_sim_replay)
+
+    nets_p = sub.add_parser("nets", help="the shipped SUMO networks").add_subparsers(
+        dest="nets_command", required=True, parser_class=_Parser
+    )
+    p = nets_p.add_parser("build", help="rebuild the .net.xml files from their plain-XML sources")
+    p.add_argument("names", nargs="*", help="nets to build (default: all)")
+    p.add_argument("--out", default=None, help="write into this folder instead of in place")
+    p.set_defaults(func=cmd_nets_build)
+    p = nets_p.add_parser("list", help="list the shipped nets")
+    p.set_defaults(func=cmd_nets_list)
+    return parser
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``drarl``; returns the exit status."""
+    try:
+        args = build_parser().parse_args(argv)
+        func: Callable[[argparse.Namespace], int] = args.func
+        return func(args)
+    except DrarlError as err:
+        print(f"drarl: error: {_one_line(str(err))}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except OSError as err:
+        where = f": {err.filename}" if err.filename else ""
+        print(f"drarl: error: {_one_line(f'{err.strerror or err}{where}')}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("drarl: interrupted", file=sys.stderr)
+        return 130
+    except Exception as err:
+        if os.environ.get("DRARL_DEBUG"):
+            traceback.print_exc()
+        print(
+            f"drarl: internal error: {type(err).__name__}: {_one_line(str(err))} "
+            "(set DRARL_DEBUG=1 for the traceback)",
+            file=sys.stderr,
+        )
+        return EXIT_INTERNAL
+
+
+if __name__ == "__main__":
+    sys.exit(main())

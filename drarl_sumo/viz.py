@@ -1,0 +1,180 @@
+"""Bird's-eye plots of cases: lanes, the ego path, every object track, the disengagement.
+
+matplotlib runs headless (Agg); every function writes a PNG and returns its path.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib as mpl
+
+mpl.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Polygon
+
+from drarl_sumo.cases import Case
+from drarl_sumo.sim.geometry import box_corners
+from drarl_sumo.sim.netgeom import lane_shapes
+
+#: Track colour of each object kind.
+KIND_COLOURS = {
+    "vehicle": "tab:blue",
+    "pedestrian": "tab:green",
+    "cyclist": "tab:orange",
+    "static": "dimgray",
+}
+_LANE_FACE = {
+    "road": "#cfcfcf",
+    "internal": "#d8d8d8",
+    "sidewalk": "#ece4d4",
+    "crossing": "#f4f4f4",
+    "walkingarea": "#ece4d4",
+}
+_LANE_ORDER = {"sidewalk": 0, "walkingarea": 1, "road": 2, "internal": 3, "crossing": 4}
+
+
+def lane_polygon(points: np.ndarray, width_m: float) -> np.ndarray:
+    """Outline ``(2P, 2)`` of a lane: its centre line offset by +-width/2 (mitred at vertices)."""
+    pts = np.asarray(points, dtype=np.float64)
+    seg = np.diff(pts, axis=0)
+    n = np.stack([-seg[:, 1], seg[:, 0]], axis=1)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
+    vn = np.concatenate([n[:1], n[:-1] + n[1:], n[-1:]])
+    vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-9)
+    half = 0.5 * width_m
+    return np.concatenate([pts + half * vn, (pts - half * vn)[::-1]])
+
+
+def draw_net(ax: plt.Axes, net: str) -> None:
+    """Draw every lane of a net (roads grey, sidewalks beige, crossings striped white)."""
+    for shape in sorted(lane_shapes(net), key=lambda s: _LANE_ORDER.get(s.role, 9)):
+        if len(shape.points) < 2:
+            continue
+        if shape.role == "walkingarea":
+            poly = Polygon(
+                shape.points, closed=True, facecolor=_LANE_FACE["walkingarea"], edgecolor="none", zorder=0
+            )
+        else:
+            poly = Polygon(
+                lane_polygon(shape.points, shape.width_m),
+                closed=True,
+                facecolor=_LANE_FACE.get(shape.role, "#dddddd"),
+                edgecolor="#bbbbbb" if shape.role == "road" else "none",
+                linewidth=0.4,
+                hatch="||" if shape.role == "crossing" else None,
+                zorder=0,
+            )
+        ax.add_patch(poly)
+
+
+def plot_case(
+    case: Case, out: str | Path, *, highlight: dict[str, float] | None = None, ax: plt.Axes | None = None
+) -> Path | None:
+    """Bird's-eye view of a case.
+
+    Args:
+        case: the case.
+        out: PNG path (ignored when ``ax`` is given).
+        highlight: object id -> onset time [s] to emphasise (e.g. ground-truth reason objects).
+        ax: draw into these axes instead of a new figure.
+
+    Returns:
+        The PNG path, or None when drawing into ``ax``.
+    """
+    own = ax is None
+    if own:
+        fig, ax = plt.subplots(figsize=(9, 9))
+    assert ax is not None
+    draw_net(ax, case.net)
+    obj = case.objects
+    kd = case.disengagement_frame
+    highlight = highlight or {}
+    seen_kinds: set[str] = set()
+    for i, oid in enumerate(obj.ids):
+        v = obj.valid[i]
+        kind = obj.kinds[i]
+        colour = KIND_COLOURS.get(kind, "black")
+        hot = oid in highlight
+        label = kind if kind not in seen_kinds else None
+        seen_kinds.add(kind)
+        ax.plot(
+            obj.x[i, v],
+            obj.y[i, v],
+            color="crimson" if hot else colour,
+            linewidth=2.4 if hot else 1.0,
+            alpha=0.95 if hot else 0.7,
+            label=label,
+            zorder=3 if hot else 2,
+        )
+        frames = np.flatnonzero(v)
+        k = kd if v[kd] else int(frames[-1])
+        corners = box_corners(obj.x[i, k], obj.y[i, k], obj.yaw[i, k], obj.length_m[i], obj.width_m[i])
+        ax.add_patch(
+            Polygon(
+                corners,
+                closed=True,
+                facecolor=colour,
+                edgecolor="black",
+                linewidth=0.5,
+                alpha=0.9 if v[kd] else 0.3,
+                zorder=4,
+            )
+        )
+        if hot:
+            onset = case.frame_index(min(max(highlight[oid], case.t[0]), case.t[-1]))
+            if v[onset]:
+                ax.plot(
+                    obj.x[i, onset],
+                    obj.y[i, onset],
+                    marker="o",
+                    color="crimson",
+                    markersize=9,
+                    markerfacecolor="none",
+                    markeredgewidth=2,
+                    zorder=6,
+                )
+                ax.annotate(
+                    f"{oid} onset {highlight[oid]:.1f}s",
+                    (obj.x[i, onset], obj.y[i, onset]),
+                    textcoords="offset points",
+                    xytext=(8, 8),
+                    color="crimson",
+                    fontsize=8,
+                )
+    ego = case.ego
+    ax.plot(ego.x, ego.y, color="red", linewidth=2.2, label="ego path", zorder=5)
+    corners = box_corners(ego.x[kd], ego.y[kd], ego.yaw[kd], ego.length_m, ego.width_m)
+    ax.add_patch(Polygon(corners, closed=True, facecolor="red", edgecolor="black", linewidth=0.6, zorder=6))
+    ax.plot(
+        ego.x[kd],
+        ego.y[kd],
+        marker="X",
+        color="black",
+        markersize=12,
+        linestyle="none",
+        label=f"disengagement t={case.disengagement_time:.1f}s",
+        zorder=7,
+    )
+    # frame the scene: everything that moved, plus a margin
+    xs = np.concatenate([ego.x, obj.x[obj.valid]])
+    ys = np.concatenate([ego.y, obj.y[obj.valid]])
+    pad = 15.0
+    ax.set_xlim(xs.min() - pad, xs.max() + pad)
+    ax.set_ylim(ys.min() - pad, ys.max() + pad)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(
+        f"{case.case_id}  ({case.net}, {case.duration_s:.1f} s, {obj.num_objects} objects)", fontsize=10
+    )
+    ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
+    if not own:
+        return None
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
