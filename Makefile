@@ -1,0 +1,42 @@
+# drarl-sumo: the verbs. Every target that needs the virtualenv builds it first, so a fresh
+# clone needs nothing but `make run` or `make test`.
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+# torch first, pinned: an unpinned torch (asked for by torchrl) would pull a multi-GB CUDA build
+TORCH  := torch==2.13.0
+
+.PHONY: setup test run bench nets lint clean
+
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet $(TORCH)
+	$(BIN)/python -m pip install --quiet -e ".[test]"
+	@touch $(STAMP)
+
+setup: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+# the main job (for now): record a case, validate it, print its summary, plot it
+run: $(STAMP)
+	@mkdir -p runs/demo
+	$(BIN)/drarl record --net intersection --seconds 20 --seed 1 --out runs/demo/intersection.mcap
+	$(BIN)/drarl case validate runs/demo/intersection.mcap
+	$(BIN)/drarl case show runs/demo/intersection.mcap
+	$(BIN)/drarl case plot runs/demo/intersection.mcap -o runs/demo/intersection.png
+
+bench: $(STAMP)
+	@for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
+
+nets: $(STAMP)
+	$(BIN)/drarl nets build
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check drarl_sumo benchmarks
+
+clean:
+	rm -rf runs .pytest_cache .ruff_cache .hypothesis
