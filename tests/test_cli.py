@@ -17,20 +17,33 @@ from drarl_sumo.nets import get_net
 
 def _drarl(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
     """Run the real command in a fresh process (libsumo wants one simulation per process)."""
-    return subprocess.run([sys.executable, "-m", "drarl_sumo.cli", *args], capture_output=True, text=True,
-                          cwd=cwd, timeout=300, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "drarl_sumo.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=300,
+        check=False,
+    )
 
 
 def _limit_args(limits) -> list[str]:  # noqa: ANN001
     if limits is None:
         return []
-    return ["--max-objects", str(limits.max_objects), "--max-frames", str(limits.max_frames),
-            "--max-bytes", str(limits.max_bytes)]
+    return [
+        "--max-objects",
+        str(limits.max_objects),
+        "--max-frames",
+        str(limits.max_frames),
+        "--max-bytes",
+        str(limits.max_bytes),
+    ]
 
 
 @pytest.mark.parametrize("name", sorted(BAD_CASES))
-def test_validate_rejects_each_bad_case_with_one_line(name: str, tmp_path: Path,
-                                                      capsys: pytest.CaptureFixture[str]) -> None:
+def test_validate_rejects_each_bad_case_with_one_line(
+    name: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     bad = BAD_CASES[name]
     path = bad.build(tmp_path)
     code = main(["case", "validate", str(path), *_limit_args(bad.limits)])
@@ -77,8 +90,9 @@ def test_show_json_is_one_object(tmp_path: Path, capsys: pytest.CaptureFixture[s
         (["nets", "build", "nowhere"], "unknown net"),
     ],
 )
-def test_bad_arguments_exit_2_with_one_line(argv: list[str], expect: str,
-                                            capsys: pytest.CaptureFixture[str]) -> None:
+def test_bad_arguments_exit_2_with_one_line(
+    argv: list[str], expect: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     assert main(argv) == 2
     out, err = capsys.readouterr()
     lines = err.strip().splitlines()
