@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 from badcases import BAD_CASES, make_case
 
+from drarl_sumo.cases import CaseLimits
 from drarl_sumo.cli import main
 from drarl_sumo.mcap_io import write_case
 from drarl_sumo.nets import get_net
@@ -27,7 +28,7 @@ def _drarl(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[s
     )
 
 
-def _limit_args(limits) -> list[str]:  # noqa: ANN001
+def _limit_args(limits: CaseLimits | None) -> list[str]:
     if limits is None:
         return []
     return [
@@ -94,7 +95,7 @@ def test_bad_arguments_exit_2_with_one_line(
     argv: list[str], expect: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     assert main(argv) == 2
-    out, err = capsys.readouterr()
+    err = capsys.readouterr().err
     lines = err.strip().splitlines()
     assert len(lines) == 1, lines
     assert expect in lines[0].lower()

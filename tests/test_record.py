@@ -109,17 +109,24 @@ def test_ego_drives_forward_along_its_route(recordings: dict, net: str, seed: in
     assert np.allclose(step, 0.5 * (speed[:-1] + speed[1:]) * DT, atol=0.02)
 
 
+def _ego_overlaps(case: Case) -> list[tuple[str, int]]:
+    """``(object id, frame)`` wherever the ego's box overlaps an object's box."""
+    o, e = case.objects, case.ego
+    hits = []
+    for k in range(case.num_frames):
+        rows = np.flatnonzero(o.valid[:, k])
+        others = (o.x[rows, k], o.y[rows, k], o.yaw[rows, k], o.length_m[rows], o.width_m[rows])
+        hit = boxes_overlap((e.x[k], e.y[k], e.yaw[k], e.length_m, e.width_m), others)
+        hits.extend((o.ids[r], k) for r in rows[hit])
+    return hits
+
+
 @pytest.mark.sumo
 @pytest.mark.parametrize(("net", "seed"), _RUNS)
 def test_ego_never_collides(recordings: dict, net: str, seed: int) -> None:
     case: Case = recordings[net, seed]
-    o, e = case.objects, case.ego
-    for k in range(case.num_frames):
-        rows = np.flatnonzero(o.valid[:, k])
-        hit = boxes_overlap((e.x[k], e.y[k], e.yaw[k], e.length_m, e.width_m),
-                            (o.x[rows, k], o.y[rows, k], o.yaw[rows, k], o.length_m[rows], o.width_m[rows]))
-        hit_ids = [o.ids[r] for r in rows[hit]]
-        assert not hit_ids, f"{case.case_id}: the ego overlaps {hit_ids} at t = {case.t[k]} s"
+    hits = _ego_overlaps(case)
+    assert not hits, f"{case.case_id}: the ego overlaps (object, frame) {hits[:5]}"
 
 
 # --- the recorded objects -----------------------------------------------------------------------
@@ -174,3 +181,22 @@ def test_recorded_objects_never_jump(recordings: dict, net: str, seed: int) -> N
         worst = int(np.argmax(step - bound))
         assert step[worst] <= bound[worst], f"{oid} jumps {step[worst]:.2f} m at frame {frames[worst]}"
     assert not math.isnan(float(np.nanmax(o.speed)))
+
+
+def measure_ego_overlaps(net: str, seeds: list[int]) -> dict[int, list[tuple[str, int]]]:
+    """``seed -> [(object id, frame), ...]`` where the recorded ego's box overlaps an object's."""
+    out: dict[int, list[tuple[str, int]]] = {}
+    for seed in seeds:
+        out[seed] = _ego_overlaps(record_random_traffic(RecordConfig(net=net, seed=seed)))
+    return out
+
+
+@pytest.mark.sumo
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="record_random_traffic spawns the ego at s = 5 m on its first edge without "
+                   "checking that the spot is free: a background car inserted there overlaps it "
+                   "(seeds 11, 13)")
+def test_ego_is_spawned_clear_of_background_traffic() -> None:
+    overlaps = run_isolated(measure_ego_overlaps, "two_lane_road", list(range(20)))
+    bad = {seed: sorted({oid for oid, _ in hits}) for seed, hits in overlaps.items() if hits}
+    assert not bad, f"the ego overlaps background cars from its first frame on: {bad}"

@@ -174,3 +174,55 @@ def test_snapshot_reports_box_centres() -> None:
     for r in straight:
         assert r["y"] == pytest.approx(-1.6, abs=1e-6)
         assert r["x"] == pytest.approx(r["xf"] - 2.25, abs=1e-6)
+
+
+def measure_ego_in_sumo() -> dict:
+    """Drive the kinematic ego along every ego route (with a lateral swerve) and compare the pose
+    SUMO reports with the one the kinematics put it at."""
+    from drarl_sumo.sim.ego import Ego, EgoState
+    from drarl_sumo.sim.netbuild import get_layout
+    from drarl_sumo.sim.netgeom import route_reference_line
+    from drarl_sumo.sim.session import EGO_ID
+
+    out = {}
+    for net in ("intersection", "two_lane_road"):
+        for name, route in get_layout(net).ego_routes.items():
+            ref = route_reference_line(net, route)
+            errors, yaw_errors, lanes, in_snapshot, max_d = [], [], set(), False, 0.0
+            with SumoSim(SimConfig(net=net)) as sim:
+                ego = Ego(sim, route, ref, start=EgoState(s=5.0, d=0.0, v_s=8.0, v_d=0.0))
+                ego.spawn()
+                for k in range(250):
+                    sim.step()
+                    pose = sim.ego_pose()
+                    if pose is None:
+                        errors.append(None)
+                        break
+                    x, y, yaw = ego.pose()
+                    errors.append(math.hypot(pose.x - x, pose.y - y))
+                    yaw_errors.append(abs(math.remainder(pose.yaw - yaw, 2.0 * math.pi)))
+                    lanes.add(pose.lane_id)
+                    in_snapshot |= EGO_ID in sim.snapshot().ids
+                    max_d = max(max_d, abs(ego.state.d))
+                    swerve = 0.3 if 50 <= k < 80 else (-0.3 if 80 <= k < 110 else 0.0)
+                    ego.apply(0.0, swerve)
+            out[f"{net}:{name}"] = {"errors": errors, "yaw_errors": yaw_errors, "lanes": sorted(lanes),
+                                    "in_snapshot": in_snapshot, "max_d": max_d}
+    return out
+
+
+@pytest.mark.sumo
+def test_sumo_shows_the_ego_where_its_kinematics_put_it() -> None:
+    out = run_isolated(measure_ego_in_sumo)
+    assert set(out) == {"intersection:straight", "intersection:left", "intersection:right",
+                        "two_lane_road:eastbound", "two_lane_road:westbound"}
+    for name, r in out.items():
+        assert None not in r["errors"], f"{name}: the ego left the simulation"
+        assert len(r["errors"]) == 250
+        assert max(r["errors"]) < 0.01, name
+        assert max(r["yaw_errors"]) < 1e-3, name
+        assert r["max_d"] > 0.3, name  # the swerve really moved it off the centre line
+        assert not r["in_snapshot"], f"{name}: the ego must not be one of the snapshot's objects"
+    # the turning routes drive through their junction lanes (net README)
+    assert {":C_11_0", ":C_15_0", "C2N_1"} <= set(out["intersection:left"]["lanes"])
+    assert {":C_9_0", ":C_14_0", "C2S_1"} <= set(out["intersection:right"]["lanes"])

@@ -288,3 +288,35 @@ def test_random_traffic_same_seed_same_objects(traffic_runs: dict) -> None:
         assert full["samples"][time_s] == objects, f"differs at t = {time_s} s"
     other = traffic_runs["other_seed"]
     assert other["samples"] != repeat["samples"]
+
+
+def measure_debris(steps: int = 20) -> dict:
+    """Debris on W2C_1 at lane position 100 m: its centre and speed in every step."""
+    with SumoSim(SimConfig(net="intersection", seed=0)) as sim:
+        spawn_debris(sim, "debris", "W2C", 1, 100.0)
+        xs, speeds = [], []
+        for _ in range(steps):
+            sim.step()
+            snap = sim.snapshot()
+            j = snap.index()["debris"]
+            xs.append(float(snap.x[j]))
+            speeds.append(float(snap.speed[j]))
+        lane_pos = sim.ts.vehicle.getLanePosition("debris")
+    return {"x": xs, "speed": speeds, "lane_pos": lane_pos}
+
+
+@pytest.mark.sumo
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="spawn_debris inserts the debris with its front at pos_m but stops it at "
+                   "pos_m + 0.4: the 'static' object drives 0.4 m at up to 1 m/s in its first 0.7 s")
+def test_debris_is_still_from_its_first_step() -> None:
+    out = run_isolated(measure_debris)
+    assert max(out["speed"]) == 0.0
+    assert np.ptp(out["x"]) < 1e-6
+
+
+@pytest.mark.parametrize(("field", "value"), [("vehicles", -1), ("pedestrians", -2),
+                                              ("max_new_per_check", -1), ("check_interval_s", 0.0)])
+def test_traffic_config_rejects_bad_values(field: str, value: float) -> None:
+    with pytest.raises(ConfigError, match=field):
+        TrafficConfig(**{field: value})
