@@ -250,8 +250,6 @@ def test_polyline_arclength() -> None:
     np.testing.assert_allclose(s, [0.0, 5.0, 11.0])
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="sumo_angle_from_yaw: np.mod(-tiny, 360) rounds to 360.0, outside [0, 360)")
 def test_sumo_angle_just_past_north_is_below_360() -> None:
     just_past_north = np.nextafter(math.pi / 2, 4.0)  # the smallest yaw a hair left of north
     angle = float(sumo_angle_from_yaw(just_past_north))

@@ -192,10 +192,6 @@ def measure_ego_overlaps(net: str, seeds: list[int]) -> dict[int, list[tuple[str
 
 
 @pytest.mark.sumo
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="record_random_traffic spawns the ego at s = 5 m on its first edge without "
-                   "checking that the spot is free: a background car inserted there overlaps it "
-                   "(seeds 11, 13)")
 def test_ego_is_spawned_clear_of_background_traffic() -> None:
     overlaps = run_isolated(measure_ego_overlaps, "two_lane_road", list(range(20)))
     bad = {seed: sorted({oid for oid, _ in hits}) for seed, hits in overlaps.items() if hits}

@@ -338,9 +338,6 @@ def measure_release_on_first_appearance() -> dict:
     return {"car": car, "K": K, "log_speed": float(o.speed[i, K]), "speeds": speeds}
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="LogReplay._add inserts vehicles with departSpeed=0, so a vehicle released in the "
-                   "frame it first appears starts from rest instead of its logged speed")
 def test_car_released_as_it_appears_keeps_its_logged_speed() -> None:
     r = run_isolated(measure_release_on_first_appearance)
     assert r["car"] is not None, "no car enters the net during the log"
@@ -506,10 +503,6 @@ def measure_release_towards_a_dead_end(seeds: list[int]) -> list[dict]:
     return out
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="LogReplay._person_walk drops the turn-round walk at a dead end (its centroid test "
-                   "calls it 'turning back'), so the released pedestrian walks off the end of its sidewalk "
-                   "and leaves the simulation (intersection seed 2, bg_ped18)")
 def test_pedestrian_released_towards_a_dead_end_keeps_walking() -> None:
     runs = run_isolated(measure_release_towards_a_dead_end, [0, 1, 2])
     assert runs, "no pedestrian walks towards a dead end in the logs"

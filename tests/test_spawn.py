@@ -306,9 +306,6 @@ def measure_debris(steps: int = 20) -> dict:
 
 
 @pytest.mark.sumo
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="spawn_debris inserts the debris with its front at pos_m but stops it at "
-                   "pos_m + 0.4: the 'static' object drives 0.4 m at up to 1 m/s in its first 0.7 s")
 def test_debris_is_still_from_its_first_step() -> None:
     out = run_isolated(measure_debris)
     assert max(out["speed"]) == 0.0

@@ -29,7 +29,8 @@ def yaw_from_sumo_angle(angle_deg: ArrayLike) -> FloatArray:
 
 def sumo_angle_from_yaw(yaw_rad: ArrayLike) -> FloatArray:
     """Yaw (rad, CCW from +x) -> SUMO heading in degrees clockwise from north, in [0, 360)."""
-    return np.mod(90.0 - np.rad2deg(np.asarray(yaw_rad, dtype=np.float64)), 360.0)
+    a = np.mod(90.0 - np.rad2deg(np.asarray(yaw_rad, dtype=np.float64)), 360.0)
+    return np.where(a >= 360.0, 0.0, a)  # mod of a tiny negative number rounds up to 360
 
 
 def pose_from_sumo(

@@ -470,3 +470,16 @@ def _continue_walk(g: _PedGraph, seq: list[str], x: FloatArray, y: FloatArray) -
             nxt = options[0]
         seq.append(nxt)
         px, py = (float(v) for v in g.points[nxt].mean(axis=0))
+
+
+@cache
+def edge_nodes(name: str, edge_id: str) -> tuple[str, str]:
+    """``(from_node, to_node)`` of an edge; both are the junction for internal edges (``:C_c0``)."""
+    if edge_id.startswith(":"):
+        node = edge_id[1:].rsplit("_", 1)[0]
+        return node, node
+    try:
+        edge = load_net(name).getEdge(edge_id)
+    except KeyError as err:
+        raise SimError(f"net {name!r} has no edge {edge_id!r}") from err
+    return edge.getFromNode().getID(), edge.getToNode().getID()

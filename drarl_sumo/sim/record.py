@@ -16,7 +16,7 @@ from datetime import UTC, datetime
 import numpy as np
 
 from drarl_sumo.cases import Case, EgoTrack, ObjectTracks
-from drarl_sumo.errors import ConfigError
+from drarl_sumo.errors import ConfigError, SimError
 from drarl_sumo.nets import get_net
 from drarl_sumo.sim.ego import Ego, EgoState, idm_accel
 from drarl_sumo.sim.netbuild import get_layout
@@ -168,9 +168,11 @@ def record_random_traffic(cfg: RecordConfig, progress: Callable[[int, int], None
             traffic.step()
             sim.step()
         reference = route_reference_line(cfg.net, route)
-        ego = Ego(
-            sim, route, reference, start=EgoState(s=5.0, d=0.0, v_s=cfg.ego_desired_speed_mps * 0.5, v_d=0.0)
-        )
+        start = EgoState(s=5.0, d=0.0, v_s=cfg.ego_desired_speed_mps * 0.5, v_d=0.0)
+        ego = Ego(sim, route, reference, start=start)
+        # never spawn the ego on top of a background car: the start must be clear by a safe gap
+        if not traffic.clear_start(route[0], start.s + ego.length_m + 10.0):
+            raise SimError(f"the start of ego route {route_name!r} on {cfg.net} never became clear")
         ego.spawn()
         n_frames = round(cfg.seconds / dt)
         for k in range(n_frames):

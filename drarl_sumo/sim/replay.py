@@ -23,6 +23,7 @@ from drarl_sumo.errors import SimError
 from drarl_sumo.sim.geometry import sumo_from_pose
 from drarl_sumo.sim.netbuild import get_layout
 from drarl_sumo.sim.netgeom import (
+    edge_nodes,
     extend_to_sink,
     infer_route,
     infer_walk,
@@ -101,7 +102,7 @@ class LogReplay:
                     self._remove(oid, obj.kinds[i])
                 continue
             if oid not in self._present:
-                self._add(i)
+                self._add(i, k)
             self._move(i, k)
         if self.replay_ego:
             self._move_ego(k)
@@ -124,7 +125,7 @@ class LogReplay:
         if obj_id not in self._present:
             if not self.objects.valid[i, k]:
                 raise SimError(f"object {obj_id!r} is not present at frame {k}: cannot release it")
-            self._add(i)
+            self._add(i, k)
         self.released[obj_id] = k
         frame = k if self.objects.valid[i, k] else self._last_valid(i, k)
         if kind == "pedestrian":
@@ -163,7 +164,8 @@ class LogReplay:
             raise SimError(f"object {self.objects.ids[i]!r} has no logged pose before frame {k}")
         return int(frames[-1])
 
-    def _add(self, i: int) -> None:
+    def _add(self, i: int, k: int) -> None:
+        """Insert object row ``i`` at frame ``k`` (with its logged speed there)."""
         obj, oid, kind = self.objects, self.objects.ids[i], self.objects.kinds[i]
         k0 = int(np.argmax(obj.valid[i]))
         x, y = float(obj.x[i, k0]), float(obj.y[i, k0])
@@ -177,7 +179,10 @@ class LogReplay:
                 ts.person.appendWalkingStage(oid, list(walk), -1.0)
             else:
                 route = self._routes.get(oid) or self._log_route(i)
-                ts.vehicle.add(oid, self.sim.route_id(route), typeID=_VTYPE[kind], departSpeed="0")
+                vtype = _VTYPE[kind]
+                speed = float(np.nan_to_num(obj.speed[i, k])) if kind != "static" else 0.0
+                speed = min(speed, float(ts.vehicletype.getMaxSpeed(vtype)))
+                ts.vehicle.add(oid, self.sim.route_id(route), typeID=vtype, departSpeed=repr(speed))
                 ts.vehicle.setLength(oid, float(obj.length_m[i]))
                 ts.vehicle.setWidth(oid, float(obj.width_m[i]))
                 ts.vehicle.setSpeedMode(oid, 0)
@@ -301,41 +306,40 @@ class LogReplay:
         ts.person.moveToXY(oid, edges[0], float(xf), float(yf), angle=float(angle), keepRoute=2)
 
     def _person_walk(self, i: int, k: int) -> tuple[tuple[str, ...], float]:
-        """Where a released pedestrian walks: on in its current direction, through the edge where
-        the log last has it when that lies ahead, to the farthest sidewalk edge in that direction
-        (so it does not stop and vanish in the middle of the net)."""
+        """Where a released pedestrian walks: along its logged walk while the log has one, then
+        on through the node it is heading for, on the longest walk from there (so it does not
+        stop and vanish in the middle of the net).
+
+        Returns:
+            ``(edges, arrival_pos)`` of the new walking stage.
+        """
         obj, net = self.objects, self.case.net
-        x, y, yaw = float(obj.x[i, k]), float(obj.y[i, k]), float(obj.yaw[i, k])
+        ahead = np.flatnonzero(obj.valid[i, k:]) + k
+        logged: tuple[str, ...] = ()
+        if len(ahead) >= 2:
+            _, logged = infer_walk(net, obj.x[i, ahead], obj.y[i, ahead])
+        end = int(ahead[-1]) if len(ahead) else k
+        x, y, yaw = float(obj.x[i, end]), float(obj.y[i, end]), float(obj.yaw[i, end])
         here = nearest_lane(net, x, y, "pedestrian", normal_only=True)
+        walk = logged if logged and logged[-1] == here.edge_id else (*logged, here.edge_id)
+        # the node the walk leaves its last sidewalk through: ahead in the walking direction
         shape = lane_points(net, here.lane_id)
-        lane_yaw = _polyline_yaw_at(shape, here.offset_m)
-        moving = obj.speed[i, k] > 0.05
-        forward = bool(np.cos(yaw - lane_yaw) >= 0.0) if moving else True
-        ahead_end = shape[-1] if forward else shape[0]
-        last = int(np.flatnonzero(obj.valid[i])[-1])
-        log_edge = nearest_lane(
-            net, float(obj.x[i, last]), float(obj.y[i, last]), "pedestrian", normal_only=True
-        ).edge_id
+        moving = obj.speed[i, end] > 0.05
+        forward = bool(np.cos(yaw - _polyline_yaw_at(shape, here.offset_m)) >= 0.0) if moving else True
+        exit_node = edge_nodes(net, here.edge_id)[1 if forward else 0]
         best: tuple[str, ...] = ()
-        best_score = (-1, -1)
         for dest in get_layout(net).pedestrian_edges:
             if dest == here.edge_id:
                 continue
-            walk = self.sim.walking_route(here.edge_id, dest, depart_pos=here.offset_m)
-            if len(walk) < 2:
-                continue
-            nxt = lane_points(net, f"{walk[1]}_0")
-            start_gap = np.linalg.norm(nxt.mean(axis=0) - ahead_end)
-            behind_gap = np.linalg.norm(nxt.mean(axis=0) - (shape[0] if forward else shape[-1]))
-            if start_gap > behind_gap:
-                continue  # this walk turns back
-            score = (int(log_edge in walk), len(walk))
-            if score > best_score:
-                best, best_score = walk, score
+            tail = self.sim.walking_route(here.edge_id, dest, depart_pos=here.offset_m)
+            if len(tail) < 2 or exit_node not in edge_nodes(net, tail[1]):
+                continue  # unreachable, or it turns back through the other end
+            if len(tail) > len(best):
+                best = tail
         if best:
-            return best, -1.0
+            return (*walk, *best[1:]), -1.0
         length = float(np.sum(np.linalg.norm(np.diff(shape, axis=0), axis=1)))
-        return (here.edge_id,), (length - 0.1 if forward else 0.1)
+        return walk, (length - 0.1 if forward else 0.1)
 
 
 def _polyline_yaw_at(points: np.ndarray, offset_m: float) -> float:

@@ -202,7 +202,7 @@ def spawn_debris(sim: SumoSim, debris_id: str, edge: str, lane_index: int, pos_m
             departPos=repr(float(pos_m)),
             departSpeed="0",
         )
-        ts.vehicle.setStop(debris_id, edge, pos=float(pos_m) + 0.4, laneIndex=lane_index, duration=1e6)
+        ts.vehicle.setStop(debris_id, edge, pos=float(pos_m), laneIndex=lane_index, duration=1e6)
     except Exception as err:
         raise SimError(f"cannot place debris {debris_id!r} on {edge}_{lane_index}@{pos_m}: {err}") from err
     sim.register(debris_id, "static")

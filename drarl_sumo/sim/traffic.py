@@ -181,3 +181,36 @@ class RandomTraffic:
             oid = self._new_id("parked")
             spawn_parked_car(self.sim, oid, areas[int(self.rng.integers(len(areas)))])
             self._mine[oid] = ("parked", self.sim.time_s)
+
+    def clear_start(self, edge: str, clearance_m: float, max_wait_s: float = 60.0) -> bool:
+        """Make room for the ego at the start of ``edge``.
+
+        Stops inserting vehicles on ``edge``, drops the ones still waiting for insertion there,
+        and steps the simulation (topping the other populations up) until no vehicle is within
+        ``clearance_m`` of the edge's start. Insertion on ``edge`` resumes afterwards.
+
+        Returns:
+            Whether the start became clear within ``max_wait_s``.
+        """
+        ts = self.sim.ts
+        saved = self.avoid_source_edges
+        self.avoid_source_edges = saved | {edge}
+        self._routes.clear()
+        try:
+            for vid in ts.simulation.getPendingVehicles():
+                if ts.vehicle.getRoute(vid)[0] == edge:
+                    ts.vehicle.remove(vid)
+                    self._mine.pop(vid, None)
+            for _ in range(round(max_wait_s / self.sim.dt)):
+                blocked = any(
+                    ts.vehicle.getLanePosition(v) - ts.vehicle.getLength(v) < clearance_m
+                    for v in ts.edge.getLastStepVehicleIDs(edge)
+                )
+                if not blocked:
+                    return True
+                self.step()
+                self.sim.step()
+            return False
+        finally:
+            self.avoid_source_edges = saved
+            self._routes.clear()
