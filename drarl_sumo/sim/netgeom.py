@@ -419,7 +419,13 @@ def infer_walk(
             seq.append(lid)
     if not seq:
         return (), ()
-    _continue_walk(g, seq, np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
+    xa, ya = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    _continue_walk(g, seq, xa, ya)
+    # a walk that starts inside a walking area or on a crossing: extend it back to the sidewalk it
+    # came from the same way (a walk listing no edge on that side makes SUMO crash, see replay.py)
+    back = seq[::-1]
+    _continue_walk(g, back, xa[::-1], ya[::-1])
+    seq = back[::-1]
     # SUMO takes crossings in a walk's edge list, and then follows exactly those; walking areas
     # are left out (SUMO adds them itself)
     edges: list[str] = []

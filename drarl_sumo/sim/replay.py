@@ -14,7 +14,8 @@ drive it. Static objects are never released (they stay where the log has them).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+import zlib
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -32,10 +33,13 @@ from drarl_sumo.sim.netgeom import (
     shortest_path,
 )
 from drarl_sumo.sim.session import EGO_ID, Backend, SimConfig, Snapshot, SumoSim
-from drarl_sumo.sim.spawn import DriverParams, apply_driver_params
+from drarl_sumo.sim.spawn import DriverParamRanges, DriverParams, VulnerableParamRanges, apply_driver_params
 
 _VCLASS = {"vehicle": "passenger", "cyclist": "bicycle", "static": "passenger", "pedestrian": "pedestrian"}
 _VTYPE = {"vehicle": "npc", "cyclist": "bike", "static": "parked"}
+
+#: The replay promise: a replayed object's centre stays this close to its log [m].
+REPLAY_TOLERANCE_M = 0.05
 
 #: SUMO speed mode / lane-change mode restored on release (all checks on; LC2013 default).
 SPEED_MODE_DEFAULT = 31
@@ -44,15 +48,29 @@ LANE_CHANGE_MODE_DEFAULT = 1621
 
 @dataclass
 class ReplayErrors:
-    """Position error of replayed objects, per object: max over frames [m]."""
+    """Position errors of replayed objects [m]: max per object, counts per kind.
+
+    Attributes:
+        max_by_object: largest error of each object over the frames it was replayed.
+        ego_max_m: largest error of the ego.
+        frames: frames measured.
+        samples_by_kind: object-frames measured, per kind.
+        over_by_kind: object-frames whose error exceeded :data:`REPLAY_TOLERANCE_M`, per kind.
+    """
 
     max_by_object: dict[str, float] = field(default_factory=dict)
     ego_max_m: float = 0.0
     frames: int = 0
+    samples_by_kind: dict[str, int] = field(default_factory=dict)
+    over_by_kind: dict[str, int] = field(default_factory=dict)
 
-    def add(self, obj_id: str, err: float) -> None:
+    def add(self, obj_id: str, kind: str, err: float) -> None:
+        """Record one object's error in one frame."""
         if err > self.max_by_object.get(obj_id, -1.0):
             self.max_by_object[obj_id] = err
+        self.samples_by_kind[kind] = self.samples_by_kind.get(kind, 0) + 1
+        if err > REPLAY_TOLERANCE_M:
+            self.over_by_kind[kind] = self.over_by_kind.get(kind, 0) + 1
 
     @property
     def max_m(self) -> float:
@@ -72,7 +90,15 @@ class LogReplay:
         replay_ego: also drive the SUMO vehicle ``ego`` along the logged ego track.
     """
 
-    def __init__(self, sim: SumoSim, case: Case, *, replay_ego: bool = True) -> None:
+    def __init__(
+        self,
+        sim: SumoSim,
+        case: Case,
+        *,
+        replay_ego: bool = True,
+        driver_ranges: DriverParamRanges | None = None,
+        vulnerable_ranges: VulnerableParamRanges | None = None,
+    ) -> None:
         if sim.config.net != case.net:
             raise SimError(f"case is on net {case.net!r} but the simulation runs {sim.config.net!r}")
         self.sim = sim
@@ -86,6 +112,8 @@ class LogReplay:
         self.errors = ReplayErrors()
         self._routes: dict[str, tuple[str, ...]] = {}
         self._keep_route: dict[str, int] = {}
+        self.driver_ranges = driver_ranges or DriverParamRanges()
+        self.vulnerable_ranges = vulnerable_ranges or VulnerableParamRanges()
 
     # ------------------------------------------------------------------ control
     def apply(self, k: int) -> None:
@@ -107,11 +135,16 @@ class LogReplay:
         if self.replay_ego:
             self._move_ego(k)
 
-    def release(self, obj_id: str, k: int, params: DriverParams | None = None) -> None:
+    def release(
+        self, obj_id: str, k: int, params: DriverParams | None = None, rng: np.random.Generator | None = None
+    ) -> None:
         """Hand ``obj_id`` over to SUMO's models at frame ``k`` (instead of replaying it).
 
         Call it in place of :meth:`apply` for this object, i.e. before the step of frame ``k``;
-        the object must be present (valid at ``k - 1`` or ``k``).
+        the object must be present (valid at ``k - 1`` or ``k``). Without ``params`` the
+        object's behaviour is drawn from the replay's parameter ranges (the interactive models
+        of random traffic), with a desired speed no lower than its logged speed; the draw comes
+        from ``rng``, by default one seeded by the simulation seed and the object id.
 
         Raises:
             SimError: unknown id, object not in the simulation, or no route can be found.
@@ -128,10 +161,22 @@ class LogReplay:
             self._add(i, k)
         self.released[obj_id] = k
         frame = k if self.objects.valid[i, k] else self._last_valid(i, k)
+        rng = rng or np.random.default_rng([self.sim.config.seed, zlib.crc32(obj_id.encode())])
+        logged_speed = float(np.nan_to_num(self.objects.speed[i, frame]))
         if kind == "pedestrian":
             self._release_person(i, frame)
-        else:
-            self._release_vehicle(i, frame, params)
+            speed = max(self.vulnerable_ranges.pedestrian_speed_mps.sample(rng), logged_speed)
+            self.sim.ts.person.setSpeed(obj_id, speed)
+            return
+        self._release_vehicle(i, frame)
+        if kind == "cyclist":
+            speed = max(self.vulnerable_ranges.cyclist_speed_mps.sample(rng), logged_speed)
+            self.sim.ts.vehicle.setMaxSpeed(obj_id, speed)
+            return
+        if params is None:
+            drawn = self.driver_ranges.sample(rng)
+            params = replace(drawn, desired_speed_mps=max(drawn.desired_speed_mps, logged_speed))
+        apply_driver_params(self.sim, obj_id, params)
 
     # ---------------------------------------------------------------- measuring
     def measure(self, k: int, snap: Snapshot) -> dict[str, float]:
@@ -147,7 +192,7 @@ class LogReplay:
                 raise SimError(f"replayed object {oid!r} is missing from SUMO at frame {k}")
             err = float(np.hypot(snap.x[j] - obj.x[i, k], snap.y[j] - obj.y[i, k]))
             out[oid] = err
-            self.errors.add(oid, err)
+            self.errors.add(oid, obj.kinds[i], err)
         if self.replay_ego:
             pose = self.sim.ego_pose()
             if pose is None:
@@ -260,7 +305,7 @@ class LogReplay:
         self._routes[oid] = route
         return route
 
-    def _release_vehicle(self, i: int, k: int, params: DriverParams | None) -> None:
+    def _release_vehicle(self, i: int, k: int) -> None:
         obj, oid, kind = self.objects, self.objects.ids[i], self.objects.kinds[i]
         vclass = _VCLASS[kind]
         x, y, yaw = float(obj.x[i, k]), float(obj.y[i, k]), float(obj.yaw[i, k])
@@ -286,8 +331,6 @@ class LogReplay:
         ts.vehicle.setSpeedMode(oid, SPEED_MODE_DEFAULT)
         ts.vehicle.setLaneChangeMode(oid, LANE_CHANGE_MODE_DEFAULT)
         ts.vehicle.setSpeed(oid, -1)
-        if params is not None:
-            apply_driver_params(self.sim, oid, params)
 
     def _release_person(self, i: int, k: int) -> None:
         obj, oid = self.objects, self.objects.ids[i]
@@ -364,6 +407,9 @@ class ReplayResult:
         collisions: ``(collider, victim)`` pairs SUMO reported over the replay.
         teleports: objects SUMO teleported (should be empty).
         released: object id -> release frame.
+        max_error_by_kind_m: largest error per object kind [m].
+        frames_over_tolerance_by_kind: object-frames beyond :data:`REPLAY_TOLERANCE_M`, per kind.
+        frames_measured_by_kind: object-frames measured, per kind.
     """
 
     case_id: str
@@ -375,6 +421,9 @@ class ReplayResult:
     collisions: tuple[tuple[str, str], ...]
     teleports: tuple[str, ...]
     released: dict[str, int]
+    max_error_by_kind_m: dict[str, float] = field(default_factory=dict)
+    frames_over_tolerance_by_kind: dict[str, int] = field(default_factory=dict)
+    frames_measured_by_kind: dict[str, int] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, object]:
         """JSON-able dict."""
@@ -388,6 +437,9 @@ class ReplayResult:
             "collisions": [list(c) for c in self.collisions],
             "teleports": list(self.teleports),
             "released": self.released,
+            "max_error_by_kind_m": self.max_error_by_kind_m,
+            "frames_over_tolerance_by_kind": self.frames_over_tolerance_by_kind,
+            "frames_measured_by_kind": self.frames_measured_by_kind,
         }
 
 
@@ -418,6 +470,10 @@ def replay_case(
             collisions.update((c.collider, c.victim) for c in sim.collisions())
             teleports.update(sim.teleported_ids())
         elapsed = time.perf_counter() - t0
+    by_kind: dict[str, float] = {}
+    for oid, err in replay.errors.max_by_object.items():
+        kind = case.objects.kinds[case.objects.index_of(oid)]
+        by_kind[kind] = max(by_kind.get(kind, 0.0), err)
     return ReplayResult(
         case_id=case.case_id,
         frames=case.num_frames,
@@ -428,4 +484,7 @@ def replay_case(
         collisions=tuple(sorted(collisions)),
         teleports=tuple(sorted(teleports)),
         released=dict(replay.released),
+        max_error_by_kind_m=by_kind,
+        frames_over_tolerance_by_kind=dict(replay.errors.over_by_kind),
+        frames_measured_by_kind=dict(replay.errors.samples_by_kind),
     )
