@@ -171,6 +171,10 @@ def build_net(name: str, out_dir: Path | None = None) -> Path:
             )
         if proc.stderr.strip():
             log.debug("netconvert %s: %s", name, proc.stderr.strip())
+        if target.is_file() and nets_equal(tmp, target):
+            # same net: keep the file as it is (only netconvert's date line would change)
+            log.info("net %s unchanged: %s", name, target)
+            return target
         with tmp.open("rb") as fh:
             os.fsync(fh.fileno())
         tmp.replace(target)
