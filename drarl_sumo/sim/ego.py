@@ -9,6 +9,7 @@ the ego route) before each step, so SUMO's vehicles follow it and its pedestrian
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, replace
 
@@ -37,6 +38,10 @@ class ReferenceLine:
         self.s: FloatArray = polyline_arclength(pts)
         seg = np.diff(pts, axis=0)
         self._seg_yaw = np.arctan2(seg[:, 1], seg[:, 0])
+        # plain-Python copies: pose_at runs several times per simulation step
+        self._s_list = self.s.tolist()
+        self._pts_list = pts.tolist()
+        self._yaw_list = self._seg_yaw.tolist()
 
     @property
     def length_m(self) -> float:
@@ -48,12 +53,12 @@ class ReferenceLine:
 
         ``s`` beyond the ends extrapolates along the first/last segment.
         """
-        i = int(np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.s) - 2))
-        yaw = float(self._seg_yaw[i])
-        ds = s - self.s[i]
-        x = self.points[i, 0] + ds * math.cos(yaw) - d * math.sin(yaw)
-        y = self.points[i, 1] + ds * math.sin(yaw) + d * math.cos(yaw)
-        return float(x), float(y), yaw
+        i = min(max(bisect.bisect_right(self._s_list, s) - 1, 0), len(self._s_list) - 2)
+        yaw = self._yaw_list[i]
+        ds = s - self._s_list[i]
+        c, sn = math.cos(yaw), math.sin(yaw)
+        px, py = self._pts_list[i]
+        return px + ds * c - d * sn, py + ds * sn + d * c, yaw
 
     def project(self, x: float, y: float) -> tuple[float, float]:
         """Frenet ``(s, d)`` of a point (nearest segment)."""
@@ -102,6 +107,10 @@ class EgoState:
     v_d: float
 
 
+def _clamp(value: float, lo: float, hi: float) -> float:
+    return float(min(max(value, lo), hi))
+
+
 def step_ego(
     state: EgoState, accel_lon_mps2: float, accel_lat_mps2: float, limits: EgoLimits, dt: float
 ) -> EgoState:
@@ -117,21 +126,22 @@ def step_ego(
         The next state: speeds clipped to ``[0, max_speed]`` and ``|v_d| <= max_lat_speed``,
         ``d`` clipped to its bounds (lateral speed zeroed when a bound is hit).
     """
-    a_lon = float(np.clip(accel_lon_mps2, -limits.max_decel_mps2, limits.max_accel_mps2))
-    a_lat = float(np.clip(accel_lat_mps2, -limits.max_lat_accel_mps2, limits.max_lat_accel_mps2))
-    v_s = float(np.clip(state.v_s + a_lon * dt, 0.0, limits.max_speed_mps))
-    v_d = float(np.clip(state.v_d + a_lat * dt, -limits.max_lat_speed_mps, limits.max_lat_speed_mps))
+    a_lon = _clamp(accel_lon_mps2, -limits.max_decel_mps2, limits.max_accel_mps2)
+    a_lat = _clamp(accel_lat_mps2, -limits.max_lat_accel_mps2, limits.max_lat_accel_mps2)
+    v_s = _clamp(state.v_s + a_lon * dt, 0.0, limits.max_speed_mps)
+    v_d = _clamp(state.v_d + a_lat * dt, -limits.max_lat_speed_mps, limits.max_lat_speed_mps)
     s = state.s + 0.5 * (state.v_s + v_s) * dt
     d = state.d + v_d * dt
     if d <= limits.d_min_m or d >= limits.d_max_m:
-        d = float(np.clip(d, limits.d_min_m, limits.d_max_m))
+        d = _clamp(d, limits.d_min_m, limits.d_max_m)
         v_d = 0.0
     return EgoState(s=s, d=d, v_s=v_s, v_d=v_d)
 
 
 def ego_yaw(path_yaw: float, state: EgoState) -> float:
-    """Heading of the ego: path direction plus the slip of its lateral motion [rad]."""
-    return float(wrap_angle(path_yaw + math.atan2(state.v_d, max(state.v_s, 1.0))))
+    """Heading of the ego: path direction plus the slip of its lateral motion [rad], in (-pi, pi]."""
+    a = path_yaw + math.atan2(state.v_d, max(state.v_s, 1.0))
+    return a if -math.pi < a <= math.pi else float(wrap_angle(a))
 
 
 def idm_accel(
@@ -191,6 +201,8 @@ class Ego:
         self.length_m = length_m
         self.width_m = width_m
         self._spawned = False
+        self._cache_state: EgoState | None = None
+        self._cache = (0.0, 0.0, 0.0, 0.0, 0.0)
 
     def spawn(self) -> None:
         """Add the ego to SUMO at its start state (takes effect with the next step)."""
@@ -206,16 +218,25 @@ class Ego:
         self._spawned = True
         self.push()
 
+    def _kinematics(self) -> tuple[float, float, float, float, float]:
+        """``(x, y, yaw, vx, vy)`` of the current state (cached per state)."""
+        if self._cache_state is not self.state:
+            st = self.state
+            x, y, path_yaw = self.reference.pose_at(st.s, st.d)
+            c, s = math.cos(path_yaw), math.sin(path_yaw)
+            self._cache = (x, y, ego_yaw(path_yaw, st), st.v_s * c - st.v_d * s, st.v_s * s + st.v_d * c)
+            self._cache_state = st
+        return self._cache
+
     def pose(self) -> tuple[float, float, float]:
         """Box centre ``(x, y)`` [m] and yaw [rad] of the current state."""
-        x, y, path_yaw = self.reference.pose_at(self.state.s, self.state.d)
-        return x, y, ego_yaw(path_yaw, self.state)
+        x, y, yaw, _, _ = self._kinematics()
+        return x, y, yaw
 
     def velocity(self) -> tuple[float, float]:
-        """World-frame velocity ``(vx, vy)`` [m/s] of the current state."""
-        _, _, path_yaw = self.reference.pose_at(self.state.s, self.state.d)
-        c, s = math.cos(path_yaw), math.sin(path_yaw)
-        return self.state.v_s * c - self.state.v_d * s, self.state.v_s * s + self.state.v_d * c
+        """World-frame velocity ``(vx, vy)`` [m/s] of the current state (along the reference line)."""
+        _, _, _, vx, vy = self._kinematics()
+        return vx, vy
 
     def push(self) -> None:
         """Write the current pose into SUMO (effective in the next step)."""

@@ -70,30 +70,59 @@ def _driving_lane(edge, next_edge, vclass: str):
 
 
 @cache
-def route_reference_points(name: str, route: tuple[str, ...], vclass: str = "passenger") -> FloatArray:
-    """Centre line ``(P, 2)`` of a route: the driving lanes and the junction lanes between them."""
+def _route_parts(
+    name: str, route: tuple[str, ...], vclass: str
+) -> list[tuple[bool, list[tuple[float, float]]]]:
+    """The lane shapes along a route in order, each flagged whether it lies inside a junction."""
     net = load_net(name)
     try:
         edges = [net.getEdge(e) for e in route]
     except KeyError as err:
         raise SimError(f"route {list(route)} has an edge not in net {name!r}: {err}") from err
-    points: list[tuple[float, float]] = []
+    parts: list[tuple[bool, list[tuple[float, float]]]] = []
     for i, edge in enumerate(edges):
         nxt = edges[i + 1] if i + 1 < len(edges) else None
         lane, conn = _driving_lane(edge, nxt, vclass)
-        points.extend(lane.getShape())
+        parts.append((False, list(lane.getShape())))
         if conn is not None:
             via = conn.getViaLaneID()
             while via:
                 vlane = net.getLane(via)
-                points.extend(vlane.getShape())
+                parts.append((True, list(vlane.getShape())))
                 outs = vlane.getOutgoing()
                 via = outs[0].getViaLaneID() if outs else ""
+    return parts
+
+
+@cache
+def route_reference_points(name: str, route: tuple[str, ...], vclass: str = "passenger") -> FloatArray:
+    """Centre line ``(P, 2)`` of a route: the driving lanes and the junction lanes between them."""
+    points = [p for _, shape in _route_parts(name, route, vclass) for p in shape]
     return np.asarray(points, dtype=np.float64)
 
 
+@cache
+def route_junction_spans(
+    name: str, route: tuple[str, ...], vclass: str = "passenger"
+) -> tuple[tuple[float, float], ...]:
+    """Arc-length intervals ``(s_enter, s_leave)`` [m] of the route's reference line inside junctions."""
+    line = route_reference_line(name, route, vclass)
+    spans: list[tuple[float, float]] = []
+    for internal, shape in _route_parts(name, route, vclass):
+        if not internal:
+            continue
+        s0, _ = line.project(*shape[0])
+        s1, _ = line.project(*shape[-1])
+        if spans and abs(spans[-1][1] - s0) < 0.5:
+            spans[-1] = (spans[-1][0], s1)  # consecutive junction lanes: one span
+        else:
+            spans.append((s0, s1))
+    return tuple(spans)
+
+
+@cache
 def route_reference_line(name: str, route: tuple[str, ...], vclass: str = "passenger") -> ReferenceLine:
-    """:class:`ReferenceLine` along a route of a net."""
+    """:class:`ReferenceLine` along a route of a net (cached: reference lines are immutable)."""
     return ReferenceLine(route_reference_points(name, tuple(route), vclass))
 
 

@@ -17,7 +17,7 @@ import importlib
 import os
 import shutil
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cache
 from pathlib import Path
 from types import ModuleType
@@ -276,8 +276,15 @@ class SumoSim:
         ]
         # person size subscriptions answer for the person's type: sizes are read once instead
         self._per_vars = [c.VAR_POSITION, c.VAR_ANGLE, c.VAR_SPEED, c.VAR_LANE_ID]
+        self._fresh_state()
+
+    def _fresh_state(self) -> None:
+        """Forget everything about the previous run (after start or reload)."""
+        c = self._c
         self._person_size: dict[str, tuple[float, float]] = {}
-        module.simulation.subscribe(
+        self._registry = _Registry()
+        self._route_ids = {}
+        self._ts.simulation.subscribe(
             [
                 c.VAR_DEPARTED_VEHICLES_IDS,
                 c.VAR_DEPARTED_PERSONS_IDS,
@@ -287,6 +294,21 @@ class SumoSim:
         )
         self._snapshot = None
         self._arrived: frozenset[str] = frozenset()
+
+    def reload(self, seed: int | None = None) -> None:
+        """Restart the simulation from time 0 in the same process (cheap: no new SUMO).
+
+        Args:
+            seed: new SUMO seed (default: the configured one).
+        """
+        if seed is not None:
+            self.config = replace(self.config, seed=int(seed))
+        argv = self.config.argv()
+        try:
+            self.ts.load(argv[1:])
+        except Exception as err:
+            raise SimError(f"SUMO failed to reload with {' '.join(argv)}: {err}") from err
+        self._fresh_state()
 
     def close(self) -> None:
         """Close SUMO (idempotent)."""

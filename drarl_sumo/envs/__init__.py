@@ -1,0 +1,1 @@
+"""Gymnasium environments: random traffic (pretraining) and, later, the imagination envs."""
