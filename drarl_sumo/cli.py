@@ -216,7 +216,69 @@ def cmd_nets_list(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_pretrain(args: argparse.Namespace) -> int:
+    from drarl_sumo.nets import known_nets
+    from drarl_sumo.rl.sac import SACConfig
+    from drarl_sumo.rl.sac import main as sac_main
+
+    nets = known_nets() if args.net == "all" else (args.net,)
+    for net in nets:
+        out = Path(args.out) / net if args.net == "all" else Path(args.out)
+        cfg = SACConfig(net=net, frames=args.frames, seed=args.seed, out=str(out), num_envs=args.envs)
+        sac_main(cfg, resume=args.resume, progress=not args.quiet)
+        print(f"pretrained {net}: {out / 'policy.pt'} (metrics {out / 'metrics.jsonl'})")
+    return 0
+
+
+def cmd_evaluate_policy(args: argparse.Namespace) -> int:
+    from drarl_sumo.rl.evaluate import evaluate_policy
+    from drarl_sumo.rl.policy import load_policy
+
+    policy = load_policy(args.policy, args.net)
+    result = evaluate_policy(
+        policy, args.net, args.episodes, args.seed, env_overrides=policy.env_overrides, progress=not args.json
+    )
+    if args.json:
+        _print_json(result)
+        return 0
+    print(
+        f"{args.policy} on {args.net}: {result['episodes']} episodes (seed {args.seed}), "
+        f"mean reward {result['mean_reward']:.3f}, pass {result['pass_rate']:.1%}, "
+        f"collision {result['collision_rate']:.1%}, stuck {result['stuck_rate']:.1%}, "
+        f"timeout {result['timeout_rate']:.1%}"
+    )
+    for route, r in result["per_route"].items():
+        print(
+            f"  route {route}: {r['episodes']} episodes, pass {r['pass_rate']:.1%}, "
+            f"collision {r['collision_rate']:.1%}, stuck {r['stuck_rate']:.1%}"
+        )
+    return 0
+
+
 # ----------------------------------------------------------------------------- parser
+def _add_policy_parsers(sub: argparse._SubParsersAction, nets: tuple[str, ...]) -> None:
+    """``pretrain`` and ``evaluate-policy``."""
+    p = sub.add_parser("pretrain", help="pretrain the SAC driving policy in random traffic (TorchRL)")
+    p.add_argument("--net", required=True, choices=(*nets, "all"))
+    p.add_argument("--frames", type=_positive_int, default=100_000, help="env frames (decisions) per net")
+    p.add_argument("--seed", type=_nonneg_int, default=0)
+    p.add_argument("--out", required=True, help="output folder (one sub-folder per net with --net all)")
+    p.add_argument("--envs", type=_positive_int, default=1, help="SUMO worker processes")
+    p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_pretrain)
+
+    p = sub.add_parser("evaluate-policy", help="closed-loop pass / collision / stuck rates of a policy")
+    p.add_argument(
+        "--policy", required=True, help="'original' (the shipped policy) or a policy.pt / run folder"
+    )
+    p.add_argument("--net", required=True, choices=nets)
+    p.add_argument("--episodes", type=_positive_int, default=100)
+    p.add_argument("--seed", type=_nonneg_int, default=777)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_evaluate_policy)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``drarl`` argument parser."""
     from drarl_sumo.nets import known_nets
@@ -268,6 +330,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_limit_args(p)
     p.set_defaults(func=cmd_sim_replay)
+
+    _add_policy_parsers(sub, nets)
 
     nets_p = sub.add_parser("nets", help="the shipped SUMO networks").add_subparsers(
         dest="nets_command", required=True, parser_class=_Parser

@@ -69,7 +69,7 @@ class TrafficEnvConfig:
         ego_start_speed_mps: range of the ego's initial speed [m/s].
         traffic: background traffic (None: :data:`DEFAULT_TRAFFIC` of the net).
         observation, action, reward, stuck: see :mod:`drarl_sumo.envs.common`.
-        ego_limits: physical limits of the ego.
+        ego_limits: physical limits of the ego (lateral offset kept inside the 3.2 m lane).
         collision_check_radius_m: only objects this close are box-tested [m].
     """
 
@@ -85,7 +85,9 @@ class TrafficEnvConfig:
     action: ActionConfig = field(default_factory=ActionConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     stuck: StuckRule = field(default_factory=StuckRule)
-    ego_limits: EgoLimits = field(default_factory=lambda: EgoLimits(max_speed_mps=13.89))
+    ego_limits: EgoLimits = field(
+        default_factory=lambda: EgoLimits(max_speed_mps=13.89, d_min_m=-0.7, d_max_m=0.7)
+    )
     collision_check_radius_m: float = 12.0
 
     def __post_init__(self) -> None:
@@ -94,6 +96,22 @@ class TrafficEnvConfig:
         lo, hi = self.ego_start_speed_mps
         if not 0.0 <= lo <= hi:
             raise ConfigError(f"ego_start_speed_mps must be (lo, hi) with 0 <= lo <= hi, got {(lo, hi)!r}")
+
+    @classmethod
+    def from_overrides(cls, net: str, overrides: dict[str, Any] | None = None) -> TrafficEnvConfig:
+        """Config of ``net`` with JSON-style overrides (lists become tuples).
+
+        Raises:
+            ConfigError: an unknown field.
+        """
+        out = dict(overrides or {})
+        unknown = set(out) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ConfigError(f"unknown TrafficEnvConfig fields: {sorted(unknown)}")
+        for key in ("ego_routes", "ego_start_speed_mps"):
+            if out.get(key) is not None:
+                out[key] = tuple(out[key])
+        return cls(net=net, **out)
 
     def resolved_traffic(self) -> TrafficConfig:
         """The traffic of this env (the net's default unless set)."""
@@ -245,6 +263,9 @@ class TrafficEnv(gym.Env):
         if self._sim is not None:
             self._sim.close()
             self._sim = None
+        closer = getattr(self.on_episode_end, "close", None)
+        if callable(closer):
+            closer()  # e.g. flush the history
         super().close()
 
     # ---------------------------------------------------------------- internals

@@ -1,0 +1,1 @@
+"""TorchRL SAC: agent factory, training loop, checkpoints, policies, evaluation."""

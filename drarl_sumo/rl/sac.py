@@ -1,0 +1,553 @@
+"""Soft Actor-Critic with TorchRL: the recipe that pretrains the original driving policy.
+
+``main(cfg)`` reads as the algorithm: make the environments (SUMO in worker processes), the actor
+and twin critics, the SAC loss with target critics, the replay buffer and the collector; then
+collect a batch, store it, update ``utd * frames_per_batch`` times, log, checkpoint, repeat.
+
+A checkpoint (``ckpt.pt`` + the replay buffer in ``buffer/``) holds everything needed to resume:
+network and target weights, ``log_alpha``, the optimisers, the frame and episode counters and the
+RNG states; ``config.json`` beside it is the resolved configuration. Checkpoints load with
+``torch.load(..., weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import os
+import random
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+
+from drarl_sumo.envs.common import OUTCOMES, outcome_rates
+from drarl_sumo.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+#: Info keys copied from the gymnasium env into the TorchRL tensordicts.
+INFO_KEYS = ("r_e", "r_p", "r_c", *OUTCOMES)
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """Pretraining configuration (all budgets in env frames = decisions).
+
+    Attributes:
+        net: shipped network to train on.
+        frames: total env frames to collect.
+        seed: seed of torch, numpy and the env seeds.
+        out: output folder (checkpoints, metrics, plots, history).
+        num_envs: SUMO worker processes (TorchRL ParallelEnv).
+        frames_per_batch: frames collected between update phases.
+        init_random_frames: frames of uniformly random actions before the policy acts.
+        utd: gradient updates per collected frame.
+        batch_size: replay sample size.
+        buffer_size: replay capacity [frames].
+        hidden: MLP widths of actor and critics.
+        lr: Adam learning rate (actor, critics, alpha).
+        gamma: discount per decision.
+        tau: target-critic soft update rate.
+        alpha_init: initial entropy temperature.
+        metrics_every: frames between metrics lines.
+        checkpoint_every: frames between checkpoints.
+        history: record every episode's trajectories (the paper's data D) under ``out/history``.
+        torch_threads: intra-op threads of the learner.
+        env_overrides: TrafficEnvConfig fields to override (JSON-able).
+    """
+
+    net: str
+    frames: int = 100_000
+    seed: int = 0
+    out: str = "runs/pretrain"
+    num_envs: int = 1
+    frames_per_batch: int = 200
+    init_random_frames: int = 2_000
+    utd: float = 1.0
+    batch_size: int = 256
+    buffer_size: int = 300_000
+    hidden: tuple[int, ...] = (256, 256)
+    lr: float = 3e-4
+    gamma: float = 0.98
+    tau: float = 0.005
+    alpha_init: float = 0.2
+    metrics_every: int = 2_000
+    checkpoint_every: int = 10_000
+    history: bool = True
+    torch_threads: int = 1
+    env_overrides: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in ("frames", "num_envs", "frames_per_batch", "batch_size", "buffer_size"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"SACConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if self.frames_per_batch % self.num_envs:
+            raise ConfigError(f"frames_per_batch ({self.frames_per_batch}) must be a multiple of num_envs")
+        if self.utd <= 0:
+            raise ConfigError(f"SACConfig.utd must be > 0, got {self.utd!r}")
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> SACConfig:
+        known = set(cls.__dataclass_fields__)
+        unknown = set(data) - known
+        if unknown:
+            raise ConfigError(f"unknown SACConfig fields: {sorted(unknown)}")
+        data = dict(data)
+        if "hidden" in data:
+            data["hidden"] = tuple(data["hidden"])
+        return cls(**data)
+
+
+# ------------------------------------------------------------------------- environment
+def make_gym_env(net: str, env_overrides: dict[str, Any], history_dir: str | None, worker: int):
+    """The gymnasium traffic env of one worker (history written by that worker)."""
+    from drarl_sumo.envs.traffic import TrafficEnv, TrafficEnvConfig
+
+    sink = None
+    if history_dir is not None:
+        from drarl_sumo.envs.history_sink import HistorySink
+
+        sink = HistorySink(Path(history_dir), worker=worker)
+    return TrafficEnv(TrafficEnvConfig.from_overrides(net, env_overrides), on_episode_end=sink)
+
+
+def make_torchrl_env(
+    net: str, env_overrides: dict[str, Any], history_dir: str | None, worker: int, seed: int | None = None
+):
+    """One TorchRL env (GymWrapper + InitTracker + RewardSum), seeded; importable for spawn workers."""
+    from torchrl.envs import Compose, GymWrapper, InitTracker, RewardSum, TransformedEnv
+    from torchrl.envs.gym_like import default_info_dict_reader
+
+    env = GymWrapper(make_gym_env(net, env_overrides, history_dir, worker))
+    reader = default_info_dict_reader(list(INFO_KEYS))
+    env.set_info_dict_reader(reader)
+    env = TransformedEnv(env, Compose(InitTracker(), RewardSum()))
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+def make_environment(cfg: SACConfig, *, history: bool | None = None, seed_offset: int = 0):
+    """``cfg.num_envs`` SUMO worker processes behind a TorchRL ParallelEnv."""
+    from torchrl.envs import ParallelEnv
+
+    history_dir = str(Path(cfg.out) / "history") if (cfg.history if history is None else history) else None
+    factories = [
+        functools.partial(
+            make_torchrl_env,
+            cfg.net,
+            dict(cfg.env_overrides),
+            history_dir,
+            w,
+            cfg.seed * 1000 + seed_offset + w,
+        )
+        for w in range(cfg.num_envs)
+    ]
+    return ParallelEnv(cfg.num_envs, factories, mp_start_method="spawn")
+
+
+# ---------------------------------------------------------------------------- networks
+def make_sac_agent(obs_dim: int, action_spec: Any, hidden: tuple[int, ...]) -> tuple[nn.Module, nn.Module]:
+    """Actor ``pi(a|s)`` (tanh-Gaussian) and critic ``Q(s, a)`` as TorchRL modules."""
+    from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+
+    actor_net = nn.Sequential(
+        MLP(
+            in_features=obs_dim,
+            out_features=2 * action_spec.shape[-1],
+            num_cells=list(hidden),
+            activation_class=nn.ReLU,
+        ),
+        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
+    )
+    actor = ProbabilisticActor(
+        TensorDictModule(actor_net, in_keys=["observation"], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"],
+        spec=action_spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+        return_log_prob=False,
+    )
+    qvalue = ValueOperator(
+        MLP(
+            in_features=obs_dim + action_spec.shape[-1],
+            out_features=1,
+            num_cells=list(hidden),
+            activation_class=nn.ReLU,
+        ),
+        in_keys=["observation", "action"],
+    )
+    return actor, qvalue
+
+
+def make_loss_module(cfg: SACConfig, actor: nn.Module, qvalue: nn.Module):
+    """SAC loss (twin critics, delayed targets) and its soft target updater."""
+    from torchrl.objectives import SACLoss, SoftUpdate
+
+    loss = SACLoss(
+        actor_network=actor,
+        qvalue_network=qvalue,
+        num_qvalue_nets=2,
+        loss_function="l2",
+        delay_actor=False,
+        delay_qvalue=True,
+        alpha_init=cfg.alpha_init,
+    )
+    loss.make_value_estimator(gamma=cfg.gamma)
+    return loss, SoftUpdate(loss, tau=cfg.tau)
+
+
+def make_optimizers(cfg: SACConfig, loss: nn.Module) -> dict[str, torch.optim.Optimizer]:
+    """One Adam each for actor, critics and temperature."""
+    return {
+        "actor": torch.optim.Adam(list(loss.actor_network_params.flatten_keys().values()), lr=cfg.lr),
+        "critic": torch.optim.Adam(list(loss.qvalue_network_params.flatten_keys().values()), lr=cfg.lr),
+        "alpha": torch.optim.Adam([loss.log_alpha], lr=cfg.lr),
+    }
+
+
+def make_replay_buffer(cfg: SACConfig):
+    """Uniform replay over the most recent ``buffer_size`` frames."""
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size), batch_size=cfg.batch_size)
+
+
+def make_collector(cfg: SACConfig, env: Any, actor: nn.Module, frames_done: int):
+    """TorchRL 0.15 ``Collector`` over the remaining frame budget."""
+    from torchrl.collectors import Collector
+
+    remaining = cfg.frames - frames_done
+    return Collector(
+        env,
+        actor,
+        frames_per_batch=cfg.frames_per_batch,
+        total_frames=remaining,
+        init_random_frames=max(0, cfg.init_random_frames - frames_done),
+    )
+
+
+# ------------------------------------------------------------------------ checkpoints
+def _rng_state() -> dict[str, Any]:
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": json.dumps(_np_state_to_json(np.random.get_state())),  # noqa: NPY002 - the global RNG is what we save
+        "python": json.dumps(_py_state_to_json(random.getstate())),
+    }
+
+
+def _np_state_to_json(state: tuple) -> list:
+    return [state[0], state[1].tolist(), int(state[2]), int(state[3]), float(state[4])]
+
+
+def _py_state_to_json(state: tuple) -> list:
+    return [state[0], list(state[1]), state[2]]
+
+
+def _set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    n = json.loads(state["numpy"])
+    np.random.set_state((n[0], np.asarray(n[1], dtype=np.uint32), n[2], n[3], n[4]))  # noqa: NPY002
+    p = json.loads(state["python"])
+    random.setstate((p[0], tuple(p[1]), p[2]))
+
+
+@dataclass
+class TrainState:
+    """Counters that a checkpoint carries."""
+
+    frames: int = 0
+    episodes: int = 0
+    updates: int = 0
+    wall_s: float = 0.0
+
+
+def save_checkpoint(
+    out: Path, loss: nn.Module, optims: dict[str, torch.optim.Optimizer], rb: Any, state: TrainState
+) -> Path:
+    """Write ``out/ckpt.pt`` and ``out/buffer/`` (atomically: temp names, then rename)."""
+    out.mkdir(parents=True, exist_ok=True)
+    tmp_buf = out / "buffer.tmp"
+    if tmp_buf.exists():
+        _rmtree(tmp_buf)
+    rb.dumps(tmp_buf)
+    payload = {
+        "loss": loss.state_dict(),
+        "optimizers": {k: o.state_dict() for k, o in optims.items()},
+        "counters": asdict(state),
+        "rng": _rng_state(),
+    }
+    tmp = out / "ckpt.pt.tmp"
+    torch.save(payload, tmp)
+    with tmp.open("rb") as fh:
+        os.fsync(fh.fileno())
+    final_buf = out / "buffer"
+    if final_buf.exists():
+        _rmtree(final_buf)
+    tmp_buf.rename(final_buf)
+    tmp.replace(out / "ckpt.pt")
+    return out / "ckpt.pt"
+
+
+def _rmtree(path: Path) -> None:
+    import shutil
+
+    shutil.rmtree(path)
+
+
+def load_checkpoint(
+    out: Path, loss: nn.Module, optims: dict[str, torch.optim.Optimizer], rb: Any
+) -> TrainState:
+    """Restore everything :func:`save_checkpoint` wrote."""
+    payload = torch.load(out / "ckpt.pt", weights_only=True)
+    loss.load_state_dict(payload["loss"])
+    for k, o in optims.items():
+        o.load_state_dict(payload["optimizers"][k])
+    rb.loads(out / "buffer")
+    _set_rng_state(payload["rng"])
+    return TrainState(**payload["counters"])
+
+
+# ----------------------------------------------------------------------------- policy
+def actor_state(actor: nn.Module) -> dict[str, torch.Tensor]:
+    """The actor's weights (for shipping)."""
+    return {k: v.detach().clone() for k, v in actor.state_dict().items()}
+
+
+def save_policy(
+    path: Path, cfg: SACConfig, actor: nn.Module, obs_dim: int, extra: dict[str, Any] | None = None
+) -> Path:
+    """A small deployable policy file: actor weights + what is needed to rebuild it."""
+    meta = {
+        "net": cfg.net,
+        "hidden": list(cfg.hidden),
+        "obs_dim": obs_dim,
+        "env_overrides": dict(cfg.env_overrides),
+        **(extra or {}),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save({"actor": actor_state(actor), "meta": json.dumps(meta)}, tmp)
+    tmp.replace(path)
+    return path
+
+
+# ------------------------------------------------------------------------------ metrics
+def plot_learning_curve(metrics_file: Path, out_png: Path) -> None:
+    """Episode reward and outcome rates over frames, from ``metrics.jsonl``."""
+    import matplotlib as mpl
+
+    mpl.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in metrics_file.read_text().splitlines() if line.strip()]
+    if not rows:
+        return
+    f = [r["frames"] for r in rows]
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 7), sharex=True)
+    a1.plot(f, [r["episode_reward"] for r in rows], color="tab:blue")
+    a1.set_ylabel("mean episode reward")
+    a1.grid(alpha=0.3)
+    for key, colour in (
+        ("pass_rate", "tab:green"),
+        ("collision_rate", "tab:red"),
+        ("stuck_rate", "tab:orange"),
+        ("timeout_rate", "tab:gray"),
+    ):
+        a2.plot(f, [r[key] for r in rows], label=key, color=colour)
+    a2.set_ylabel("rate (recent episodes)")
+    a2.set_xlabel("env frames")
+    a2.set_ylim(-0.02, 1.02)
+    a2.legend(fontsize=8)
+    a2.grid(alpha=0.3)
+    fig.suptitle(f"SAC pretraining: {rows[-1].get('net', '')}")
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=100)
+    plt.close(fig)
+
+
+def _episode_stats(batch: TensorDict) -> tuple[list[float], list[str]]:
+    """Rewards and outcomes of the episodes that ended in a collected batch."""
+    nxt = batch["next"]
+    done = nxt["done"].reshape(-1)
+    if not bool(done.any()):
+        return [], []
+    rewards = nxt["episode_reward"].reshape(-1)[done].tolist()
+    flags = {k: nxt[k].reshape(-1)[done] for k in OUTCOMES}
+    return rewards, [next((k for k in OUTCOMES if bool(flags[k][j])), "timeout") for j in range(len(rewards))]
+
+
+class MetricsLog:
+    """Recent-episode statistics, one ``metrics.jsonl`` row per call, and the learning curve."""
+
+    def __init__(self, out: Path, net: str, state: TrainState, window: int = 50) -> None:
+        self.file = out / "metrics.jsonl"
+        self.png = out / "learning_curve.png"
+        self.net = net
+        self.rewards: deque[float] = deque(maxlen=window)
+        self.outcomes: deque[str] = deque(maxlen=window)
+        self.losses: dict[str, list[float]] = {"loss_actor": [], "loss_qvalue": [], "loss_alpha": []}
+        self._t, self._frames = time.perf_counter(), state.frames
+
+    def add_batch(self, batch: TensorDict) -> int:
+        """Count the episodes that ended in ``batch``; returns how many."""
+        rewards, outcomes = _episode_stats(batch)
+        self.rewards.extend(rewards)
+        self.outcomes.extend(outcomes)
+        return len(outcomes)
+
+    def add_losses(self, ld: TensorDict) -> None:
+        for key, values in self.losses.items():
+            values.append(float(ld[key].detach()))
+
+    def write(self, state: TrainState, alpha: float, elapsed_s: float) -> dict[str, Any]:
+        """Append one row, redraw the curve, reset the loss accumulators."""
+        now = time.perf_counter()
+        row = {
+            "frames": state.frames,
+            "episodes": state.episodes,
+            "updates": state.updates,
+            "net": self.net,
+            "episode_reward": float(np.mean(self.rewards)) if self.rewards else float("nan"),
+            **outcome_rates(list(self.outcomes)),
+            **{k: float(np.mean(v)) if v else float("nan") for k, v in self.losses.items()},
+            "alpha": alpha,
+            "frames_per_s": (state.frames - self._frames) / max(now - self._t, 1e-9),
+            "elapsed_s": elapsed_s,
+        }
+        with self.file.open("a") as fh:
+            fh.write(json.dumps(row) + "\n")
+        plot_learning_curve(self.file, self.png)
+        for values in self.losses.values():
+            values.clear()
+        self._t, self._frames = now, state.frames
+        return row
+
+
+def sac_update(
+    loss: Any, target: Any, optims: dict[str, torch.optim.Optimizer], batch: TensorDict
+) -> TensorDict:
+    """One SAC gradient step on actor, critics and temperature, then the target-critic update."""
+    ld = loss(batch)
+    for opt in optims.values():
+        opt.zero_grad()
+    (ld["loss_actor"] + ld["loss_qvalue"] + ld["loss_alpha"]).backward()
+    for opt in optims.values():
+        opt.step()
+    target.step()
+    return ld
+
+
+def _prepare_output(cfg: SACConfig, resume: bool) -> Path:
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_file = out / "config.json"
+    if resume:
+        if not (out / "ckpt.pt").is_file():
+            raise ConfigError(f"--resume: no checkpoint in {out}")
+        saved = SACConfig.from_json(json.loads(cfg_file.read_text()))
+        if {**saved.to_json(), "frames": 0} != {**cfg.to_json(), "frames": 0}:
+            raise ConfigError(f"--resume: the configuration differs from the one saved in {cfg_file}")
+    elif (out / "ckpt.pt").exists():
+        raise ConfigError(f"{out} already holds a training run: use --resume or another --out")
+    cfg_file.write_text(json.dumps(cfg.to_json(), indent=2))
+    return out
+
+
+def build_learner(cfg: SACConfig) -> tuple[Any, Any, Any, Any, dict[str, torch.optim.Optimizer], int]:
+    """``(actor, loss, target_updater, replay_buffer, optimisers, obs_dim)`` for ``cfg``."""
+    probe = make_torchrl_env(cfg.net, dict(cfg.env_overrides), None, 0)
+    obs_dim = int(probe.observation_spec["observation"].shape[-1])
+    action_spec = probe.action_spec
+    probe.close()
+    actor, qvalue = make_sac_agent(obs_dim, action_spec, cfg.hidden)
+    with torch.no_grad():  # materialise lazy parameters
+        td = TensorDict({"observation": torch.zeros(1, obs_dim), "action": torch.zeros(1, 2)}, [1])
+        actor(td.clone())
+        qvalue(td.clone())
+    loss, target = make_loss_module(cfg, actor, qvalue)
+    return actor, loss, target, make_replay_buffer(cfg), make_optimizers(cfg, loss), obs_dim
+
+
+# --------------------------------------------------------------------------------- main
+def main(
+    cfg: SACConfig,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    on_metrics: Callable[[dict[str, Any]], None] | None = None,
+) -> Path:
+    """Pretrain SAC on ``cfg.net``; returns the output folder.
+
+    Args:
+        cfg: configuration.
+        resume: continue from ``cfg.out/ckpt.pt`` (the saved config must match, frames aside).
+        progress: show a tqdm bar.
+        on_metrics: called with every metrics row.
+    """
+    from tqdm import tqdm
+
+    out = _prepare_output(cfg, resume)
+    torch.set_num_threads(cfg.torch_threads)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)  # noqa: NPY002 - seeds third-party code that uses the global RNG
+    random.seed(cfg.seed)
+    actor, loss, target, rb, optims, obs_dim = build_learner(cfg)
+    state = load_checkpoint(out, loss, optims, rb) if resume else TrainState()
+    if state.frames >= cfg.frames:
+        return out
+    collector = make_collector(cfg, make_environment(cfg, seed_offset=state.episodes), actor, state.frames)
+    metrics = MetricsLog(out, cfg.net, state)
+    next_metrics = (state.frames // cfg.metrics_every + 1) * cfg.metrics_every
+    next_ckpt = (state.frames // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+    t0 = time.perf_counter() - state.wall_s
+    bar = tqdm(
+        total=cfg.frames, initial=state.frames, unit="frame", desc=f"SAC {cfg.net}", disable=not progress
+    )
+    try:
+        for batch in collector:
+            n = batch.numel()
+            rb.extend(batch.reshape(-1))
+            state.frames += n
+            state.episodes += metrics.add_batch(batch)
+            bar.update(n)
+            if state.frames >= cfg.init_random_frames and len(rb) >= cfg.batch_size:
+                for _ in range(max(1, round(n * cfg.utd))):
+                    metrics.add_losses(sac_update(loss, target, optims, rb.sample()))
+                    state.updates += 1
+                collector.update_policy_weights_()
+            last = state.frames >= cfg.frames
+            if state.frames >= next_metrics or last:
+                row = metrics.write(state, float(loss.log_alpha.exp()), time.perf_counter() - t0)
+                if on_metrics is not None:
+                    on_metrics(row)
+                bar.set_postfix(
+                    reward=f"{row['episode_reward']:.2f}",
+                    passed=f"{row['pass_rate']:.2f}",
+                    collided=f"{row['collision_rate']:.2f}",
+                )
+                next_metrics += cfg.metrics_every
+            if state.frames >= next_ckpt or last:
+                state.wall_s = time.perf_counter() - t0
+                save_checkpoint(out, loss, optims, rb, state)
+                save_policy(out / "policy.pt", cfg, actor, obs_dim, {"frames": state.frames})
+                next_ckpt += cfg.checkpoint_every
+    finally:
+        bar.close()
+        collector.shutdown()
+    return out
