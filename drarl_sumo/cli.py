@@ -255,6 +255,33 @@ def cmd_evaluate_policy(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_history(args: argparse.Namespace) -> int:
+    from drarl_sumo.history import HistoryReader
+    from drarl_sumo.rl.evaluate import evaluate_policy
+    from drarl_sumo.rl.policy import load_policy
+
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()):
+        raise ConfigError(f"--out {out} is not empty: the history is regenerated into a fresh folder")
+    policy = load_policy(args.policy, args.net)
+    result = evaluate_policy(
+        policy,
+        args.net,
+        args.episodes,
+        args.seed,
+        env_overrides=policy.env_overrides,
+        progress=not args.quiet,
+        history_dir=out,
+    )
+    summary = HistoryReader(out).summary()
+    print(
+        f"history of {args.policy} on {args.net}: {summary['episodes']} episodes, {summary['frames']} frames, "
+        f"{summary['objects']} object tracks, {summary['bytes'] / 2**20:.1f} MiB in {out} "
+        f"(pass {result['pass_rate']:.1%}, collision {result['collision_rate']:.1%})"
+    )
+    return 0
+
+
 # ----------------------------------------------------------------------------- parser
 def _add_policy_parsers(sub: argparse._SubParsersAction, nets: tuple[str, ...]) -> None:
     """``pretrain`` and ``evaluate-policy``."""
@@ -277,6 +304,17 @@ def _add_policy_parsers(sub: argparse._SubParsersAction, nets: tuple[str, ...]) 
     p.add_argument("--seed", type=_nonneg_int, default=777)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_evaluate_policy)
+
+    p = sub.add_parser(
+        "history", help="regenerate the policy's history (data D) by rolling it out in random traffic"
+    )
+    p.add_argument("--policy", required=True, help="'original' or a policy.pt / run folder")
+    p.add_argument("--net", required=True, choices=nets)
+    p.add_argument("--episodes", type=_positive_int, default=200)
+    p.add_argument("--seed", type=_nonneg_int, default=0)
+    p.add_argument("--out", required=True, help="empty output folder")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_history)
 
 
 def build_parser() -> argparse.ArgumentParser:

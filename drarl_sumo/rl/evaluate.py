@@ -8,6 +8,7 @@ traffic the policy has not trained on.
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -25,6 +26,7 @@ def evaluate_policy(
     env_overrides: dict[str, Any] | None = None,
     progress: bool = False,
     on_episode: Callable[[dict[str, Any]], None] | None = None,
+    history_dir: str | Path | None = None,
 ) -> dict[str, Any]:
     """Run ``episodes`` episodes and summarise them.
 
@@ -36,6 +38,8 @@ def evaluate_policy(
         env_overrides: TrafficEnvConfig fields (usually the ones the policy was trained with).
         progress: show a tqdm bar.
         on_episode: called with each episode's record.
+        history_dir: also write every episode's trajectories there (the history format of
+            :mod:`drarl_sumo.history`): the same policy and seed give the same history.
 
     Returns:
         ``{pass_rate, collision_rate, stuck_rate, timeout_rate, mean_reward, episodes, net, seed,
@@ -44,7 +48,12 @@ def evaluate_policy(
     from tqdm import tqdm
 
     cfg = TrafficEnvConfig.from_overrides(net, env_overrides)
-    env = TrafficEnv(cfg)
+    sink = None
+    if history_dir is not None:
+        from drarl_sumo.envs.history_sink import HistorySink
+
+        sink = HistorySink(Path(history_dir))
+    env = TrafficEnv(cfg, on_episode_end=sink)
     outcomes: list[str] = []
     rewards: list[float] = []
     progress_done: list[float] = []

@@ -61,6 +61,8 @@ class SACConfig:
         alpha_init: initial entropy temperature.
         metrics_every: frames between metrics lines.
         checkpoint_every: frames between checkpoints.
+        warmup_policy: what acts during the first ``init_random_frames`` frames: ``"idm"`` (the
+            behaviour prior of :mod:`drarl_sumo.rl.prior`, with noise) or ``"random"``.
         history: record every episode's trajectories (the paper's data D) under ``out/history``.
         torch_threads: intra-op threads of the learner.
         env_overrides: TrafficEnvConfig fields to override (JSON-able).
@@ -83,6 +85,7 @@ class SACConfig:
     alpha_init: float = 0.2
     metrics_every: int = 2_000
     checkpoint_every: int = 10_000
+    warmup_policy: str = "idm"
     history: bool = True
     torch_threads: int = 1
     env_overrides: dict[str, Any] = field(default_factory=dict)
@@ -95,6 +98,10 @@ class SACConfig:
             raise ConfigError(f"frames_per_batch ({self.frames_per_batch}) must be a multiple of num_envs")
         if self.utd <= 0:
             raise ConfigError(f"SACConfig.utd must be > 0, got {self.utd!r}")
+        if self.warmup_policy not in ("idm", "random"):
+            raise ConfigError(
+                f"SACConfig.warmup_policy must be 'idm' or 'random', got {self.warmup_policy!r}"
+            )
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -228,17 +235,29 @@ def make_replay_buffer(cfg: SACConfig):
     return TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size), batch_size=cfg.batch_size)
 
 
-def make_collector(cfg: SACConfig, env: Any, actor: nn.Module, frames_done: int):
-    """TorchRL 0.15 ``Collector`` over the remaining frame budget."""
+def make_collector(
+    env: Any, policy: nn.Module, frames_per_batch: int, frames: int, init_random_frames: int = 0
+):
+    """TorchRL 0.15 ``Collector`` of ``frames`` frames from ``env`` with ``policy``."""
     from torchrl.collectors import Collector
 
-    remaining = cfg.frames - frames_done
     return Collector(
         env,
-        actor,
-        frames_per_batch=cfg.frames_per_batch,
-        total_frames=remaining,
-        init_random_frames=max(0, cfg.init_random_frames - frames_done),
+        policy,
+        frames_per_batch=frames_per_batch,
+        total_frames=frames,
+        init_random_frames=init_random_frames,
+    )
+
+
+def make_warmup_policy(cfg: SACConfig) -> nn.Module:
+    """The policy that fills the buffer before SAC acts: the IDM prior (or random actions)."""
+    from drarl_sumo.envs.traffic import TrafficEnvConfig
+    from drarl_sumo.rl.prior import IDMPrior
+
+    env_cfg = TrafficEnvConfig.from_overrides(cfg.net, cfg.env_overrides)
+    return TensorDictModule(
+        IDMPrior(env_cfg.observation, env_cfg.action), in_keys=["observation"], out_keys=["action"]
     )
 
 
@@ -484,6 +503,23 @@ def build_learner(cfg: SACConfig) -> tuple[Any, Any, Any, Any, dict[str, torch.o
     return actor, loss, target, make_replay_buffer(cfg), make_optimizers(cfg, loss), obs_dim
 
 
+def _warm_up(cfg: SACConfig, rb: Any, state: TrainState, metrics: MetricsLog) -> None:
+    """Fill the replay buffer with the behaviour prior up to ``init_random_frames``."""
+    warm = make_collector(
+        make_environment(cfg, seed_offset=state.episodes),
+        make_warmup_policy(cfg),
+        cfg.frames_per_batch,
+        cfg.init_random_frames - state.frames,
+    )
+    try:
+        for batch in warm:
+            rb.extend(batch.reshape(-1))
+            state.frames += batch.numel()
+            state.episodes += metrics.add_batch(batch)
+    finally:
+        warm.shutdown()
+
+
 # --------------------------------------------------------------------------------- main
 def main(
     cfg: SACConfig,
@@ -511,8 +547,17 @@ def main(
     state = load_checkpoint(out, loss, optims, rb) if resume else TrainState()
     if state.frames >= cfg.frames:
         return out
-    collector = make_collector(cfg, make_environment(cfg, seed_offset=state.episodes), actor, state.frames)
     metrics = MetricsLog(out, cfg.net, state)
+    if cfg.warmup_policy == "idm" and state.frames < cfg.init_random_frames:
+        _warm_up(cfg, rb, state, metrics)
+    random_frames = max(0, cfg.init_random_frames - state.frames) if cfg.warmup_policy == "random" else 0
+    collector = make_collector(
+        make_environment(cfg, seed_offset=state.episodes),
+        actor,
+        cfg.frames_per_batch,
+        cfg.frames - state.frames,
+        random_frames,
+    )
     next_metrics = (state.frames // cfg.metrics_every + 1) * cfg.metrics_every
     next_ckpt = (state.frames // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     t0 = time.perf_counter() - state.wall_s

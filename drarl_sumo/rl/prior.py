@@ -1,0 +1,69 @@
+"""A hand-written behaviour prior used only to fill the replay buffer before SAC starts acting.
+
+Off-policy SAC learns from whatever is in its buffer. Random actions make the first thousands
+of frames almost all collisions and stand-stills, and the critic learns "moving is dangerous"
+long before it sees a good drive. The prior instead drives like a plain IDM driver that reads the
+policy's own observation (no privileged state): it follows the nearest object in its lane
+corridor, slows before a turning junction, keeps to the lane centre, plus Gaussian noise.
+It ignores junction priorities, so it still collides and waits at times: the data covers both.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from drarl_sumo.envs.common import EGO_FEATURES, OBJECT_FEATURES, ActionConfig, ObservationConfig
+
+
+class IDMPrior(nn.Module):
+    """``observation -> action`` in [-1, 1]^2, batched.
+
+    Args:
+        obs_cfg: the observation layout of the env.
+        action_cfg: the action scaling of the env.
+        desired_speed_mps: IDM desired speed [m/s].
+        noise_std: standard deviation of the Gaussian noise added to both actions.
+    """
+
+    def __init__(
+        self,
+        obs_cfg: ObservationConfig | None = None,
+        action_cfg: ActionConfig | None = None,
+        desired_speed_mps: float = 11.0,
+        noise_std: float = 0.25,
+    ) -> None:
+        super().__init__()
+        self.obs_cfg = obs_cfg or ObservationConfig()
+        self.action_cfg = action_cfg or ActionConfig()
+        self.desired = desired_speed_mps
+        self.noise_std = noise_std
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        obs = observation.reshape(-1, observation.shape[-1])
+        oc, ac = self.obs_cfg, self.action_cfg
+        v = obs[:, 0] * oc.speed_ref_mps
+        objs = obs[:, EGO_FEATURES:].reshape(obs.shape[0], oc.k_nearest, OBJECT_FEATURES)
+        rx, ry = objs[..., 0] * oc.position_scale_m, objs[..., 1] * oc.position_scale_m
+        rvx = objs[..., 2] * oc.speed_scale_mps
+        present = objs[..., 8] > 0.5
+        # objects in the lane corridor ahead, or close and about to enter it
+        ahead = present & (rx > 0.0) & (ry.abs() < 2.0)
+        gap = torch.where(ahead, rx - 4.5, torch.full_like(rx, 200.0)).clamp(min=0.1)
+        g, idx = gap.min(dim=1)
+        lead_v = (v + rvx.gather(1, idx[:, None]).squeeze(1)).clamp(min=0.0)
+        junction_m = obs[:, 5] * 50.0
+        turning = obs[:, 6].abs() > 0.5
+        v0 = torch.where(
+            turning & (junction_m < 25.0), torch.full_like(v, 6.0), torch.full_like(v, self.desired)
+        )
+        a_max, b = 2.0, 3.0
+        s_star = 3.0 + (v * 1.5 + v * (v - lead_v) / (2.0 * (a_max * b) ** 0.5)).clamp(min=0.0)
+        acc = a_max * (1.0 - (v / v0) ** 4 - (s_star / g) ** 2)
+        lon = torch.where(acc >= 0, acc / ac.max_accel_mps2, acc / ac.max_decel_mps2)
+        d, v_d = obs[:, 2] * 1.5, obs[:, 1] * 2.0
+        lat = (-1.0 * d - 1.5 * v_d) / ac.max_lat_accel_mps2
+        action = torch.stack([lon, lat], dim=-1)
+        if self.noise_std > 0:
+            action = action + self.noise_std * torch.randn_like(action)
+        return action.clamp(-1.0, 1.0).reshape(*observation.shape[:-1], 2)
