@@ -275,7 +275,8 @@ def cmd_history(args: argparse.Namespace) -> int:
     )
     summary = HistoryReader(out).summary()
     print(
-        f"history of {args.policy} on {args.net}: {summary['episodes']} episodes, {summary['frames']} frames, "
+        f"history of {args.policy} on {args.net}: {summary['episodes']} episodes, "
+        f"{summary['frames']} frames, "
         f"{summary['objects']} object tracks, {summary['bytes'] / 2**20:.1f} MiB in {out} "
         f"(pass {result['pass_rate']:.1%}, collision {result['collision_rate']:.1%})"
     )
