@@ -47,13 +47,32 @@ class IDMPrior(nn.Module):
         rx, ry = objs[..., 0] * oc.position_scale_m, objs[..., 1] * oc.position_scale_m
         rvx = objs[..., 2] * oc.speed_scale_mps
         present = objs[..., 8] > 0.5
-        # objects in the lane corridor ahead, or close and about to enter it
-        ahead = present & (rx > 0.0) & (ry.abs() < 2.0)
+        rvy = objs[..., 3] * oc.speed_scale_mps
+        # objects in the lane corridor ahead, or crossing it: ones that reach the corridor
+        # before (or about when) the ego reaches them
+        in_lane = present & (rx > 0.0) & (ry.abs() < 1.5)  # the 3.2 m lane, not its kerbs
+        toward = (-ry.sign() * rvy).clamp(min=0.0)  # lateral speed towards the path
+        t_obj = (ry.abs() - 1.5).clamp(min=0.0) / toward.clamp(min=0.05)
+        t_ego = rx / v[:, None].clamp(min=1.0)
+        crossing = (
+            present & (rx > 0.0) & (rx < 30.0) & (ry.abs() < 15.0) & (t_obj < t_ego + 2.0) & (toward > 0.3)
+        )
+        ahead = in_lane | crossing
         gap = torch.where(ahead, rx - 4.5, torch.full_like(rx, 200.0)).clamp(min=0.1)
         g, idx = gap.min(dim=1)
         lead_v = (v + rvx.gather(1, idx[:, None]).squeeze(1)).clamp(min=0.0)
         junction_m = obs[:, 5] * 50.0
         turning = obs[:, 6].abs() > 0.5
+        # a left turn gives way to oncoming traffic: stop at the junction while a vehicle in the
+        # opposite lane would reach it within 5 s
+        left = obs[:, 6] < -0.5
+        oncoming = present & (objs[..., 4] > 0.5) & (rx > 0.0) & (ry > 1.5) & (ry < 6.0) & (rvx < -2.0)
+        arrival_s = rx / (-rvx).clamp(min=0.1)
+        conflict = (oncoming & (arrival_s < 5.0)).any(dim=1) & left & (junction_m > 0.5) & (junction_m < 30.0)
+        stop_gap = (junction_m - 1.0).clamp(min=0.1)
+        use_stop = conflict & (stop_gap < g)
+        g = torch.where(use_stop, stop_gap, g)
+        lead_v = torch.where(use_stop, torch.zeros_like(lead_v), lead_v)
         v0 = torch.where(
             turning & (junction_m < 25.0), torch.full_like(v, 6.0), torch.full_like(v, self.desired)
         )

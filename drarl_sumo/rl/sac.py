@@ -63,6 +63,11 @@ class SACConfig:
         checkpoint_every: frames between checkpoints.
         warmup_policy: what acts during the first ``init_random_frames`` frames: ``"idm"`` (the
             behaviour prior of :mod:`drarl_sumo.rl.prior`, with noise) or ``"random"``.
+        bc_updates: gradient steps that clone the warm-up behaviour into the actor (and fit the
+            critics to it) before SAC acts; 0 disables.
+        bc_weight: weight of the behaviour-cloning term added to the actor loss when SAC starts,
+            decaying linearly to 0 over ``bc_decay_frames`` frames.
+        bc_decay_frames: see ``bc_weight``.
         history: record every episode's trajectories (the paper's data D) under ``out/history``.
         torch_threads: intra-op threads of the learner.
         env_overrides: TrafficEnvConfig fields to override (JSON-able).
@@ -86,6 +91,9 @@ class SACConfig:
     metrics_every: int = 2_000
     checkpoint_every: int = 10_000
     warmup_policy: str = "idm"
+    bc_updates: int = 3_000
+    bc_weight: float = 1.0
+    bc_decay_frames: int = 50_000
     history: bool = True
     torch_threads: int = 1
     env_overrides: dict[str, Any] = field(default_factory=dict)
@@ -458,18 +466,64 @@ class MetricsLog:
         return row
 
 
+def bc_loss(actor: Any, batch: TensorDict) -> torch.Tensor:
+    """Behaviour cloning: ``-log pi(a_data | s)`` of the batch's actions (kept inside (-1, 1))."""
+    dist = actor.get_dist(batch.select("observation"))
+    return -dist.log_prob(batch["action"].clamp(-0.999, 0.999)).mean()
+
+
 def sac_update(
-    loss: Any, target: Any, optims: dict[str, torch.optim.Optimizer], batch: TensorDict
+    loss: Any,
+    target: Any,
+    optims: dict[str, torch.optim.Optimizer],
+    batch: TensorDict,
+    bc_weight: float = 0.0,
 ) -> TensorDict:
-    """One SAC gradient step on actor, critics and temperature, then the target-critic update."""
+    """One SAC gradient step on actor, critics and temperature, then the target-critic update.
+
+    ``bc_weight > 0`` adds ``bc_weight * bc_loss`` to the actor loss (keeps the actor near the
+    behaviour it was cloned from while the critic is still young).
+    """
     ld = loss(batch)
+    total = ld["loss_actor"] + ld["loss_qvalue"] + ld["loss_alpha"]
+    if bc_weight > 0:
+        total = total + bc_weight * bc_loss(loss.actor_network, batch)
     for opt in optims.values():
         opt.zero_grad()
-    (ld["loss_actor"] + ld["loss_qvalue"] + ld["loss_alpha"]).backward()
+    total.backward()
     for opt in optims.values():
         opt.step()
     target.step()
     return ld
+
+
+def _bc_weight(cfg: SACConfig, frames: int) -> float:
+    """Weight of the behaviour-cloning term at ``frames`` (0 without the IDM warm-up)."""
+    if cfg.warmup_policy != "idm" or cfg.bc_updates == 0:
+        return 0.0
+    since = frames - cfg.init_random_frames
+    return cfg.bc_weight * max(0.0, 1.0 - since / max(cfg.bc_decay_frames, 1))
+
+
+def pretrain_from_buffer(
+    cfg: SACConfig, loss: Any, target: Any, optims: dict[str, torch.optim.Optimizer], rb: Any
+) -> None:
+    """Clone the warm-up behaviour into the actor and fit the critics to it before SAC acts.
+
+    ``bc_updates`` steps: the actor minimises :func:`bc_loss`; the critics minimise the SAC
+    critic loss (targets from the cloned actor); the temperature is left alone.
+    """
+    actor = loss.actor_network
+    for _ in range(cfg.bc_updates):
+        batch = rb.sample()
+        optims["actor"].zero_grad()
+        bc_loss(actor, batch).backward()
+        optims["actor"].step()
+        ld = loss(batch)
+        optims["critic"].zero_grad()
+        ld["loss_qvalue"].backward()
+        optims["critic"].step()
+        target.step()
 
 
 def _prepare_output(cfg: SACConfig, resume: bool) -> Path:
@@ -550,6 +604,8 @@ def main(
     metrics = MetricsLog(out, cfg.net, state)
     if cfg.warmup_policy == "idm" and state.frames < cfg.init_random_frames:
         _warm_up(cfg, rb, state, metrics)
+        if cfg.bc_updates > 0:
+            pretrain_from_buffer(cfg, loss, target, optims, rb)
     random_frames = max(0, cfg.init_random_frames - state.frames) if cfg.warmup_policy == "random" else 0
     collector = make_collector(
         make_environment(cfg, seed_offset=state.episodes),
@@ -572,8 +628,9 @@ def main(
             state.episodes += metrics.add_batch(batch)
             bar.update(n)
             if state.frames >= cfg.init_random_frames and len(rb) >= cfg.batch_size:
+                bc_weight = _bc_weight(cfg, state.frames)
                 for _ in range(max(1, round(n * cfg.utd))):
-                    metrics.add_losses(sac_update(loss, target, optims, rb.sample()))
+                    metrics.add_losses(sac_update(loss, target, optims, rb.sample(), bc_weight))
                     state.updates += 1
                 collector.update_policy_weights_()
             last = state.frames >= cfg.frames
