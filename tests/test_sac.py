@@ -60,6 +60,7 @@ def _config(out: Path | str, **changes: Any) -> SACConfig:
         hidden=(32, 32),
         metrics_every=200,
         checkpoint_every=200,
+        critic_prefit_updates=20,
         env_overrides={"time_limit_s": TIME_LIMIT_S},
     )
     return replace(cfg, **changes)
@@ -280,7 +281,7 @@ def test_loaded_policy_acts_deterministically_in_range(run: dict[str, Any]) -> N
     actions = policy(batch)
     assert actions.shape == (16, 2)
     assert np.all(np.abs(actions) <= 1.0)
-    np.testing.assert_allclose(actions[0], a, atol=1e-6)  # a batch row acts like a single call
+    np.testing.assert_allclose(actions[0], a, atol=1e-5)  # a batch row acts like a single call (float32)
     np.testing.assert_array_equal(load_policy(run["out"] / "policy.pt")(batch), actions)
     assert len({tuple(np.round(x, 5)) for x in actions}) > 1  # it reads its input
 

@@ -67,7 +67,7 @@ def load_policy(spec: str | Path, net: str | None = None) -> Policy:
     """
     from torchrl.data import Bounded
 
-    from drarl_sumo.rl.sac import make_sac_agent
+    from drarl_sumo.rl.sac import make_prior, make_sac_agent
 
     if str(spec) == ORIGINAL:
         if net is None:
@@ -86,7 +86,10 @@ def load_policy(spec: str | Path, net: str | None = None) -> Policy:
         raise ConfigError(f"cannot read policy {path}: {err}") from err
     if net is not None and meta.get("net") != net:
         raise ConfigError(f"policy {path} was trained on net {meta.get('net')!r}, not {net!r}")
-    actor, _ = make_sac_agent(int(meta["obs_dim"]), Bounded(-1.0, 1.0, (2,)), tuple(meta["hidden"]))
+    prior = None
+    if meta.get("actor", "mlp") == "residual":
+        prior = make_prior(meta["net"], dict(meta.get("env_overrides", {})))
+    actor, _ = make_sac_agent(int(meta["obs_dim"]), Bounded(-1.0, 1.0, (2,)), tuple(meta["hidden"]), prior)
     with torch.no_grad():
         actor(TensorDict({"observation": torch.zeros(1, int(meta["obs_dim"]))}, [1]))
     actor.load_state_dict(payload["actor"])

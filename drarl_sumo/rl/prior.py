@@ -86,3 +86,42 @@ class IDMPrior(nn.Module):
         if self.noise_std > 0:
             action = action + self.noise_std * torch.randn_like(action)
         return action.clamp(-1.0, 1.0).reshape(*observation.shape[:-1], 2)
+
+
+class PriorResidualNet(nn.Module):
+    """Parameters ``(loc, scale)`` of the tanh-Gaussian SAC policy, built around the prior.
+
+    ``loc(s) = atanh(prior(s)) + delta(s)``: the MLP ``delta`` corrects the prior in the
+    pre-tanh space, so the policy is still an ordinary tanh-Gaussian actor (SAC's log-probs stay
+    exact) whose deterministic action ``tanh(loc)`` starts out as the prior's (the last layer of
+    ``delta`` is initialised to zero) and moves away from it only where the critic says so.
+
+    Args:
+        obs_dim: observation size.
+        act_dim: action size (2).
+        hidden: MLP widths.
+        prior: a noise-free :class:`IDMPrior`.
+        init_scale: initial standard deviation (pre-tanh) of the exploration noise.
+    """
+
+    def __init__(
+        self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], prior: IDMPrior, init_scale: float = 0.3
+    ) -> None:
+        super().__init__()
+        from torchrl.modules import MLP
+
+        self.body = MLP(
+            in_features=obs_dim, out_features=2 * act_dim, num_cells=list(hidden), activation_class=nn.ReLU
+        )
+        last = [m for m in self.body.modules() if isinstance(m, nn.Linear)][-1]
+        nn.init.zeros_(last.weight)
+        nn.init.zeros_(last.bias)
+        self.prior = prior
+        self.scale_bias = float(torch.log(torch.expm1(torch.tensor(init_scale))))
+
+    def forward(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        delta, raw = self.body(observation).chunk(2, dim=-1)
+        with torch.no_grad():
+            base = torch.atanh(self.prior(observation).clamp(-0.97, 0.97))
+        scale = nn.functional.softplus(raw + self.scale_bias) + 1e-4
+        return base + delta, scale

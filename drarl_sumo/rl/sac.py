@@ -61,6 +61,10 @@ class SACConfig:
         alpha_init: initial entropy temperature.
         metrics_every: frames between metrics lines.
         checkpoint_every: frames between checkpoints.
+        actor: ``"residual"`` (the mean action is the IDM prior's plus a learned correction:
+            :class:`~drarl_sumo.rl.prior.PriorResidualNet`) or ``"mlp"`` (a plain MLP).
+        critic_prefit_updates: critic-only gradient steps on the warm-up data before the actor
+            learns (so the first actor updates follow a critic that has seen good drives).
         warmup_policy: what acts during the first ``init_random_frames`` frames: ``"idm"`` (the
             behaviour prior of :mod:`drarl_sumo.rl.prior`, with noise) or ``"random"``.
         bc_updates: gradient steps that clone the warm-up behaviour into the actor (and fit the
@@ -79,21 +83,23 @@ class SACConfig:
     out: str = "runs/pretrain"
     num_envs: int = 1
     frames_per_batch: int = 200
-    init_random_frames: int = 2_000
-    utd: float = 1.0
+    init_random_frames: int = 10_000
+    utd: float = 0.5
     batch_size: int = 256
     buffer_size: int = 300_000
-    hidden: tuple[int, ...] = (256, 256)
+    hidden: tuple[int, ...] = (128, 128)
     lr: float = 3e-4
     gamma: float = 0.98
     tau: float = 0.005
-    alpha_init: float = 0.2
-    metrics_every: int = 2_000
-    checkpoint_every: int = 10_000
+    alpha_init: float = 0.02
+    metrics_every: int = 3_000
+    checkpoint_every: int = 15_000
+    actor: str = "residual"
     warmup_policy: str = "idm"
-    bc_updates: int = 3_000
-    bc_weight: float = 1.0
-    bc_decay_frames: int = 50_000
+    critic_prefit_updates: int = 3_000
+    bc_updates: int = 0
+    bc_weight: float = 0.0
+    bc_decay_frames: int = 60_000
     history: bool = True
     torch_threads: int = 1
     env_overrides: dict[str, Any] = field(default_factory=dict)
@@ -106,6 +112,8 @@ class SACConfig:
             raise ConfigError(f"frames_per_batch ({self.frames_per_batch}) must be a multiple of num_envs")
         if self.utd <= 0:
             raise ConfigError(f"SACConfig.utd must be > 0, got {self.utd!r}")
+        if self.actor not in ("residual", "mlp"):
+            raise ConfigError(f"SACConfig.actor must be 'residual' or 'mlp', got {self.actor!r}")
         if self.warmup_policy not in ("idm", "random"):
             raise ConfigError(
                 f"SACConfig.warmup_policy must be 'idm' or 'random', got {self.warmup_policy!r}"
@@ -149,7 +157,10 @@ def make_torchrl_env(
     from torchrl.envs.gym_like import default_info_dict_reader
 
     env = GymWrapper(make_gym_env(net, env_overrides, history_dir, worker))
-    reader = default_info_dict_reader(list(INFO_KEYS))
+    from torchrl.data import Unbounded
+
+    spec = {k: Unbounded((), dtype=torch.bool if k in OUTCOMES else torch.float32) for k in INFO_KEYS}
+    reader = default_info_dict_reader(list(INFO_KEYS), spec=spec)
     env.set_info_dict_reader(reader)
     env = TransformedEnv(env, Compose(InitTracker(), RewardSum()))
     if seed is not None:
@@ -177,19 +188,30 @@ def make_environment(cfg: SACConfig, *, history: bool | None = None, seed_offset
 
 
 # ---------------------------------------------------------------------------- networks
-def make_sac_agent(obs_dim: int, action_spec: Any, hidden: tuple[int, ...]) -> tuple[nn.Module, nn.Module]:
-    """Actor ``pi(a|s)`` (tanh-Gaussian) and critic ``Q(s, a)`` as TorchRL modules."""
+def make_sac_agent(
+    obs_dim: int, action_spec: Any, hidden: tuple[int, ...], prior: nn.Module | None = None
+) -> tuple[nn.Module, nn.Module]:
+    """Actor ``pi(a|s)`` (tanh-Gaussian) and critic ``Q(s, a)`` as TorchRL modules.
+
+    With ``prior`` the actor's mean is the prior's action plus a learned correction
+    (:class:`~drarl_sumo.rl.prior.PriorResidualNet`); without, a plain MLP.
+    """
     from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 
-    actor_net = nn.Sequential(
-        MLP(
-            in_features=obs_dim,
-            out_features=2 * action_spec.shape[-1],
-            num_cells=list(hidden),
-            activation_class=nn.ReLU,
-        ),
-        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
-    )
+    from drarl_sumo.rl.prior import PriorResidualNet
+
+    if prior is not None:
+        actor_net: nn.Module = PriorResidualNet(obs_dim, action_spec.shape[-1], hidden, prior)
+    else:
+        actor_net = nn.Sequential(
+            MLP(
+                in_features=obs_dim,
+                out_features=2 * action_spec.shape[-1],
+                num_cells=list(hidden),
+                activation_class=nn.ReLU,
+            ),
+            NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
+        )
     actor = ProbabilisticActor(
         TensorDictModule(actor_net, in_keys=["observation"], out_keys=["loc", "scale"]),
         in_keys=["loc", "scale"],
@@ -256,6 +278,15 @@ def make_collector(
         total_frames=frames,
         init_random_frames=init_random_frames,
     )
+
+
+def make_prior(net: str, env_overrides: dict[str, Any], noise_std: float = 0.0) -> nn.Module:
+    """The IDM behaviour prior for an env configuration."""
+    from drarl_sumo.envs.traffic import TrafficEnvConfig
+    from drarl_sumo.rl.prior import IDMPrior
+
+    env_cfg = TrafficEnvConfig.from_overrides(net, env_overrides)
+    return IDMPrior(env_cfg.observation, env_cfg.action, noise_std=noise_std)
 
 
 def make_warmup_policy(cfg: SACConfig) -> nn.Module:
@@ -365,6 +396,7 @@ def save_policy(
         "hidden": list(cfg.hidden),
         "obs_dim": obs_dim,
         "env_overrides": dict(cfg.env_overrides),
+        "actor": cfg.actor,
         **(extra or {}),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -508,22 +540,24 @@ def _bc_weight(cfg: SACConfig, frames: int) -> float:
 def pretrain_from_buffer(
     cfg: SACConfig, loss: Any, target: Any, optims: dict[str, torch.optim.Optimizer], rb: Any
 ) -> None:
-    """Clone the warm-up behaviour into the actor and fit the critics to it before SAC acts.
+    """Fit the critics (and, with ``bc_updates``, clone the actor) to the warm-up data.
 
-    ``bc_updates`` steps: the actor minimises :func:`bc_loss`; the critics minimise the SAC
-    critic loss (targets from the cloned actor); the temperature is left alone.
+    The critics minimise the SAC critic loss with targets from the current actor; the actor,
+    for ``bc_updates`` steps, minimises :func:`bc_loss`; the temperature is left alone.
     """
     actor = loss.actor_network
-    for _ in range(cfg.bc_updates):
+    for i in range(max(cfg.critic_prefit_updates, cfg.bc_updates)):
         batch = rb.sample()
-        optims["actor"].zero_grad()
-        bc_loss(actor, batch).backward()
-        optims["actor"].step()
-        ld = loss(batch)
-        optims["critic"].zero_grad()
-        ld["loss_qvalue"].backward()
-        optims["critic"].step()
-        target.step()
+        if i < cfg.bc_updates:
+            optims["actor"].zero_grad()
+            bc_loss(actor, batch).backward()
+            optims["actor"].step()
+        if i < cfg.critic_prefit_updates:
+            ld = loss(batch)
+            optims["critic"].zero_grad()
+            ld["loss_qvalue"].backward()
+            optims["critic"].step()
+            target.step()
 
 
 def _prepare_output(cfg: SACConfig, resume: bool) -> Path:
@@ -548,7 +582,8 @@ def build_learner(cfg: SACConfig) -> tuple[Any, Any, Any, Any, dict[str, torch.o
     obs_dim = int(probe.observation_spec["observation"].shape[-1])
     action_spec = probe.action_spec
     probe.close()
-    actor, qvalue = make_sac_agent(obs_dim, action_spec, cfg.hidden)
+    prior = make_prior(cfg.net, cfg.env_overrides) if cfg.actor == "residual" else None
+    actor, qvalue = make_sac_agent(obs_dim, action_spec, cfg.hidden, prior)
     with torch.no_grad():  # materialise lazy parameters
         td = TensorDict({"observation": torch.zeros(1, obs_dim), "action": torch.zeros(1, 2)}, [1])
         actor(td.clone())
@@ -557,7 +592,31 @@ def build_learner(cfg: SACConfig) -> tuple[Any, Any, Any, Any, dict[str, torch.o
     return actor, loss, target, make_replay_buffer(cfg), make_optimizers(cfg, loss), obs_dim
 
 
-def _warm_up(cfg: SACConfig, rb: Any, state: TrainState, metrics: MetricsLog) -> None:
+def _seed_everything(cfg: SACConfig) -> None:
+    torch.set_num_threads(cfg.torch_threads)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)  # noqa: NPY002 - seeds third-party code that uses the global RNG
+    random.seed(cfg.seed)
+
+
+def _update_phase(
+    cfg: SACConfig,
+    loss: Any,
+    target: Any,
+    optims: dict[str, torch.optim.Optimizer],
+    rb: Any,
+    state: TrainState,
+    metrics: MetricsLog,
+    new_frames: int,
+) -> None:
+    """``utd * new_frames`` SAC updates on replay samples."""
+    bc_weight = _bc_weight(cfg, state.frames)
+    for _ in range(max(1, round(new_frames * cfg.utd))):
+        metrics.add_losses(sac_update(loss, target, optims, rb.sample(), bc_weight))
+        state.updates += 1
+
+
+def _warm_up(cfg: SACConfig, rb: Any, state: TrainState, on_batch: Callable[[TensorDict], None]) -> None:
     """Fill the replay buffer with the behaviour prior up to ``init_random_frames``."""
     warm = make_collector(
         make_environment(cfg, seed_offset=state.episodes),
@@ -569,7 +628,7 @@ def _warm_up(cfg: SACConfig, rb: Any, state: TrainState, metrics: MetricsLog) ->
         for batch in warm:
             rb.extend(batch.reshape(-1))
             state.frames += batch.numel()
-            state.episodes += metrics.add_batch(batch)
+            on_batch(batch)
     finally:
         warm.shutdown()
 
@@ -593,19 +652,25 @@ def main(
     from tqdm import tqdm
 
     out = _prepare_output(cfg, resume)
-    torch.set_num_threads(cfg.torch_threads)
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed)  # noqa: NPY002 - seeds third-party code that uses the global RNG
-    random.seed(cfg.seed)
+    _seed_everything(cfg)
     actor, loss, target, rb, optims, obs_dim = build_learner(cfg)
     state = load_checkpoint(out, loss, optims, rb) if resume else TrainState()
     if state.frames >= cfg.frames:
         return out
     metrics = MetricsLog(out, cfg.net, state)
+    next_metrics = (state.frames // cfg.metrics_every + 1) * cfg.metrics_every
+    t0 = time.perf_counter() - state.wall_s
+
+    def count_warmup(batch: TensorDict) -> None:
+        nonlocal next_metrics
+        state.episodes += metrics.add_batch(batch)
+        if state.frames >= next_metrics:
+            metrics.write(state, float(loss.log_alpha.detach().exp()), time.perf_counter() - t0)
+            next_metrics += cfg.metrics_every
+
     if cfg.warmup_policy == "idm" and state.frames < cfg.init_random_frames:
-        _warm_up(cfg, rb, state, metrics)
-        if cfg.bc_updates > 0:
-            pretrain_from_buffer(cfg, loss, target, optims, rb)
+        _warm_up(cfg, rb, state, count_warmup)
+        pretrain_from_buffer(cfg, loss, target, optims, rb)
     random_frames = max(0, cfg.init_random_frames - state.frames) if cfg.warmup_policy == "random" else 0
     collector = make_collector(
         make_environment(cfg, seed_offset=state.episodes),
@@ -614,9 +679,7 @@ def main(
         cfg.frames - state.frames,
         random_frames,
     )
-    next_metrics = (state.frames // cfg.metrics_every + 1) * cfg.metrics_every
     next_ckpt = (state.frames // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-    t0 = time.perf_counter() - state.wall_s
     bar = tqdm(
         total=cfg.frames, initial=state.frames, unit="frame", desc=f"SAC {cfg.net}", disable=not progress
     )
@@ -628,14 +691,11 @@ def main(
             state.episodes += metrics.add_batch(batch)
             bar.update(n)
             if state.frames >= cfg.init_random_frames and len(rb) >= cfg.batch_size:
-                bc_weight = _bc_weight(cfg, state.frames)
-                for _ in range(max(1, round(n * cfg.utd))):
-                    metrics.add_losses(sac_update(loss, target, optims, rb.sample(), bc_weight))
-                    state.updates += 1
+                _update_phase(cfg, loss, target, optims, rb, state, metrics, n)
                 collector.update_policy_weights_()
             last = state.frames >= cfg.frames
             if state.frames >= next_metrics or last:
-                row = metrics.write(state, float(loss.log_alpha.exp()), time.perf_counter() - t0)
+                row = metrics.write(state, float(loss.log_alpha.detach().exp()), time.perf_counter() - t0)
                 if on_metrics is not None:
                     on_metrics(row)
                 bar.set_postfix(
