@@ -119,6 +119,10 @@ class PriorResidualNet(nn.Module):
         self.prior = prior
         self.scale_bias = float(torch.log(torch.expm1(torch.tensor(init_scale))))
 
+    def delta(self, observation: torch.Tensor) -> torch.Tensor:
+        """The learned correction of the prior's (pre-tanh) mean action."""
+        return self.body(observation).chunk(2, dim=-1)[0]
+
     def forward(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         delta, raw = self.body(observation).chunk(2, dim=-1)
         with torch.no_grad():
