@@ -55,7 +55,7 @@ class SACConfig:
         batch_size: replay sample size.
         buffer_size: replay capacity [frames].
         hidden: MLP widths of actor and critics.
-        lr: Adam learning rate (actor, critics, alpha).
+        lr: Adam learning rate of the critics and the temperature.
         gamma: discount per decision.
         tau: target-critic soft update rate.
         alpha_init: initial entropy temperature.
@@ -63,6 +63,9 @@ class SACConfig:
         checkpoint_every: frames between checkpoints.
         actor: ``"residual"`` (the mean action is the IDM prior's plus a learned correction:
             :class:`~drarl_sumo.rl.prior.PriorResidualNet`) or ``"mlp"`` (a plain MLP).
+        residual_l2: weight of the penalty on a residual actor's correction (see :func:`sac_update`).
+        actor_lr: Adam learning rate of the actor (slower than the critics: the critic must learn
+            the consequences of new actions before the actor follows it).
         critic_prefit_updates: critic-only gradient steps on the warm-up data before the actor
             learns (so the first actor updates follow a critic that has seen good drives).
         warmup_policy: what acts during the first ``init_random_frames`` frames: ``"idm"`` (the
@@ -97,6 +100,8 @@ class SACConfig:
     actor: str = "residual"
     warmup_policy: str = "idm"
     critic_prefit_updates: int = 3_000
+    residual_l2: float = 1.0
+    actor_lr: float = 1e-4
     bc_updates: int = 0
     bc_weight: float = 0.0
     bc_decay_frames: int = 60_000
@@ -252,7 +257,7 @@ def make_loss_module(cfg: SACConfig, actor: nn.Module, qvalue: nn.Module):
 def make_optimizers(cfg: SACConfig, loss: nn.Module) -> dict[str, torch.optim.Optimizer]:
     """One Adam each for actor, critics and temperature."""
     return {
-        "actor": torch.optim.Adam(list(loss.actor_network_params.flatten_keys().values()), lr=cfg.lr),
+        "actor": torch.optim.Adam(list(loss.actor_network_params.flatten_keys().values()), lr=cfg.actor_lr),
         "critic": torch.optim.Adam(list(loss.qvalue_network_params.flatten_keys().values()), lr=cfg.lr),
         "alpha": torch.optim.Adam([loss.log_alpha], lr=cfg.lr),
     }
@@ -504,22 +509,37 @@ def bc_loss(actor: Any, batch: TensorDict) -> torch.Tensor:
     return -dist.log_prob(batch["action"].clamp(-0.999, 0.999)).mean()
 
 
+def residual_penalty(actor: Any, batch: TensorDict) -> torch.Tensor:
+    """Mean squared correction ``delta(s)`` of a residual actor (0 for a plain MLP actor)."""
+    from drarl_sumo.rl.prior import PriorResidualNet
+
+    for module in actor.modules():
+        if isinstance(module, PriorResidualNet):
+            return module.delta(batch["observation"]).pow(2).mean()
+    return torch.zeros(())
+
+
 def sac_update(
     loss: Any,
     target: Any,
     optims: dict[str, torch.optim.Optimizer],
     batch: TensorDict,
     bc_weight: float = 0.0,
+    residual_l2: float = 0.0,
 ) -> TensorDict:
     """One SAC gradient step on actor, critics and temperature, then the target-critic update.
 
     ``bc_weight > 0`` adds ``bc_weight * bc_loss`` to the actor loss (keeps the actor near the
-    behaviour it was cloned from while the critic is still young).
+    behaviour it was cloned from while the critic is still young); ``residual_l2 > 0`` adds
+    ``residual_l2 * mean(delta^2)`` (keeps a residual actor near its prior unless the critic
+    finds a clearly better action).
     """
     ld = loss(batch)
     total = ld["loss_actor"] + ld["loss_qvalue"] + ld["loss_alpha"]
     if bc_weight > 0:
         total = total + bc_weight * bc_loss(loss.actor_network, batch)
+    if residual_l2 > 0:
+        total = total + residual_l2 * residual_penalty(loss.actor_network, batch)
     for opt in optims.values():
         opt.zero_grad()
     total.backward()
@@ -612,7 +632,7 @@ def _update_phase(
     """``utd * new_frames`` SAC updates on replay samples."""
     bc_weight = _bc_weight(cfg, state.frames)
     for _ in range(max(1, round(new_frames * cfg.utd))):
-        metrics.add_losses(sac_update(loss, target, optims, rb.sample(), bc_weight))
+        metrics.add_losses(sac_update(loss, target, optims, rb.sample(), bc_weight, cfg.residual_l2))
         state.updates += 1
 
 
