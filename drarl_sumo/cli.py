@@ -224,7 +224,15 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
     nets = known_nets() if args.net == "all" else (args.net,)
     for net in nets:
         out = Path(args.out) / net if args.net == "all" else Path(args.out)
-        cfg = SACConfig(net=net, frames=args.frames, seed=args.seed, out=str(out), num_envs=args.envs)
+        overrides = {"ego_routes": args.routes.split(",")} if args.routes else {}
+        cfg = SACConfig(
+            net=net,
+            frames=args.frames,
+            seed=args.seed,
+            out=str(out),
+            num_envs=args.envs,
+            env_overrides=overrides,
+        )
         sac_main(cfg, resume=args.resume, progress=not args.quiet)
         print(f"pretrained {net}: {out / 'policy.pt'} (metrics {out / 'metrics.jsonl'})")
     return 0
@@ -292,6 +300,9 @@ def _add_policy_parsers(sub: argparse._SubParsersAction, nets: tuple[str, ...]) 
     p.add_argument("--seed", type=_nonneg_int, default=0)
     p.add_argument("--out", required=True, help="output folder (one sub-folder per net with --net all)")
     p.add_argument("--envs", type=_positive_int, default=1, help="SUMO worker processes")
+    p.add_argument(
+        "--routes", default=None, help="comma-separated ego routes to train on (default: all of the net)"
+    )
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_pretrain)
