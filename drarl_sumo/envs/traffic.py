@@ -70,7 +70,6 @@ class TrafficEnvConfig:
         traffic: background traffic (None: :data:`DEFAULT_TRAFFIC` of the net).
         observation, action, reward, stuck: see :mod:`drarl_sumo.envs.common`.
         ego_limits: physical limits of the ego (lateral offset kept inside the 3.2 m lane).
-        collision_check_radius_m: only objects this close are box-tested [m].
     """
 
     net: str
@@ -88,7 +87,6 @@ class TrafficEnvConfig:
     ego_limits: EgoLimits = field(
         default_factory=lambda: EgoLimits(max_speed_mps=13.89, d_min_m=-0.7, d_max_m=0.7)
     )
-    collision_check_radius_m: float = 12.0
 
     def __post_init__(self) -> None:
         if self.decision_steps < 1:
@@ -307,7 +305,9 @@ class TrafficEnv(gym.Env):
         if len(snap) == 0:
             return False
         x, y, yaw = ego.pose()
-        near = np.hypot(snap.x - x, snap.y - y) < self.config.collision_check_radius_m
+        # only boxes whose bounding circles touch the ego's can overlap it
+        reach = 0.5 * math.hypot(ego.length_m, ego.width_m) + 0.5 * np.hypot(snap.length, snap.width)
+        near = np.hypot(snap.x - x, snap.y - y) <= reach
         if not near.any():
             return False
         hit = boxes_overlap(
