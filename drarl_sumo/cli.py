@@ -232,6 +232,7 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
             out=str(out),
             num_envs=args.envs,
             env_overrides=overrides,
+            residual_l2=args.residual_l2,
         )
         sac_main(cfg, resume=args.resume, progress=not args.quiet)
         print(f"pretrained {net}: {out / 'policy.pt'} (metrics {out / 'metrics.jsonl'})")
@@ -302,6 +303,12 @@ def _add_policy_parsers(sub: argparse._SubParsersAction, nets: tuple[str, ...]) 
     p.add_argument("--envs", type=_positive_int, default=1, help="SUMO worker processes")
     p.add_argument(
         "--routes", default=None, help="comma-separated ego routes to train on (default: all of the net)"
+    )
+    p.add_argument(
+        "--residual-l2",
+        type=float,
+        default=10.0,
+        help="penalty on the actor's correction of its IDM prior (default 10)",
     )
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

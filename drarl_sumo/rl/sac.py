@@ -100,7 +100,7 @@ class SACConfig:
     actor: str = "residual"
     warmup_policy: str = "idm"
     critic_prefit_updates: int = 3_000
-    residual_l2: float = 1.0
+    residual_l2: float = 10.0
     actor_lr: float = 1e-4
     bc_updates: int = 0
     bc_weight: float = 0.0
@@ -728,6 +728,13 @@ def main(
                 state.wall_s = time.perf_counter() - t0
                 save_checkpoint(out, loss, optims, rb, state)
                 save_policy(out / "policy.pt", cfg, actor, obs_dim, {"frames": state.frames})
+                save_policy(
+                    out / "policies" / f"policy-{state.frames:07d}.pt",
+                    cfg,
+                    actor,
+                    obs_dim,
+                    {"frames": state.frames},
+                )
                 next_ckpt += cfg.checkpoint_every
     finally:
         bar.close()
