@@ -209,10 +209,18 @@ class TrafficEnv(gym.Env):
         s_before = ego.state.s
         collided = False
         snap = sim.snapshot()
-        for _ in range(cfg.decision_steps):
+        near = self._near_objects(snap)
+        for sub in range(cfg.decision_steps):
             ego.apply(a_lon, a_lat)
             self._traffic.step()
             sim.step()
+            if self._recorder is None and sub < cfg.decision_steps - 1:
+                # between decisions only the objects that can reach the ego matter
+                if self._collides_near(near):
+                    collided = True
+                    snap = sim.snapshot()
+                    break
+                continue
             snap = sim.snapshot()
             self._record(snap)
             if self._collides(snap):
@@ -313,6 +321,43 @@ class TrafficEnv(gym.Env):
         hit = boxes_overlap(
             (x, y, yaw, ego.length_m, ego.width_m),
             (snap.x[near], snap.y[near], snap.yaw[near], snap.length[near], snap.width[near]),
+        )
+        return bool(np.any(hit))
+
+    def _near_objects(self, snap: Snapshot) -> list[tuple[str, str, float, float]]:
+        """``(id, kind, length, width)`` of the objects that could touch the ego within one decision.
+
+        Bound: both move at most 20 m/s for a decision, plus both bounding circles.
+        """
+        ego = self._ego
+        assert ego is not None
+        if len(snap) == 0:
+            return []
+        x, y, _ = ego.pose()
+        horizon = 2 * 20.0 * self.config.decision_steps * 0.1 + 0.5 * math.hypot(ego.length_m, ego.width_m)
+        reach = horizon + 0.5 * np.hypot(snap.length, snap.width)
+        rows = np.flatnonzero(np.hypot(snap.x - x, snap.y - y) <= reach)
+        return [(snap.ids[j], snap.kinds[j], float(snap.length[j]), float(snap.width[j])) for j in rows]
+
+    def _collides_near(self, near: list[tuple[str, str, float, float]]) -> bool:
+        """:meth:`_collides` for a few known objects, read one by one (no full snapshot)."""
+        if not near or self._sim is None or self._ego is None:
+            return False
+        poses = self._sim.poses_of([(oid, kind == "pedestrian") for oid, kind, _, _ in near])
+        if poses is None:
+            return self._collides(self._sim.snapshot())  # an object left: fall back to a full read
+        ego = self._ego
+        x, y, yaw = ego.pose()
+        ox, oy, oyaw = poses
+        length = np.array([n[2] for n in near])
+        width = np.array([n[3] for n in near])
+        reach = 0.5 * math.hypot(ego.length_m, ego.width_m) + 0.5 * np.hypot(length, width)
+        close = np.hypot(ox - x, oy - y) <= reach
+        if not close.any():
+            return False
+        hit = boxes_overlap(
+            (x, y, yaw, ego.length_m, ego.width_m),
+            (ox[close], oy[close], oyaw[close], length[close], width[close]),
         )
         return bool(np.any(hit))
 

@@ -440,6 +440,29 @@ class SumoSim:
         )
         return self._snapshot
 
+    def poses_of(self, objects: list[tuple[str, bool]]) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+        """Box centres and yaws of a few objects, read one by one: ``(x, y, yaw)`` arrays.
+
+        Args:
+            objects: ``(id, is_person)`` pairs.
+
+        Returns:
+            The arrays, or None when one of the objects is no longer in the simulation.
+        """
+        ts = self.ts
+        rows = []
+        try:
+            for oid, person in objects:
+                dom = ts.person if person else ts.vehicle
+                xf, yf = dom.getPosition(oid)
+                rows.append((xf, yf, dom.getAngle(oid), dom.getLength(oid)))
+        except Exception:
+            return None
+        arr = np.asarray(rows, dtype=np.float64).reshape(-1, 4)
+        if (arr[:, 0] < -1e9).any():
+            return None
+        return pose_from_sumo(arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3])
+
     def ego_pose(self) -> EgoPose | None:
         """The ego vehicle as SUMO has it, or None when it is not in the simulation."""
         ts = self.ts
