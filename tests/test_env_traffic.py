@@ -229,14 +229,6 @@ def test_reward_is_the_sum_of_the_info_terms(gym_run: dict[str, Any]) -> None:
 
 
 @pytest.mark.sumo
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="make_torchrl_env (rl/sac.py) builds default_info_dict_reader(INFO_KEYS) without a spec, so "
-    "every info key is declared Unbounded float32 while the outcome flags are np.bool_: "
-    "check_env_specs fails with 'dtypes of the real and fake tensordict don't match for key <an outcome "
-    "flag>. Got fake=torch.float32 and real=torch.bool'",
-)
 def test_torchrl_check_env_specs_passes() -> None:
     run_isolated(_torchrl_check_env_specs, "intersection", 3)
 

@@ -61,6 +61,7 @@ def _config(out: Path | str, **changes: Any) -> SACConfig:
         metrics_every=200,
         checkpoint_every=200,
         critic_prefit_updates=20,
+        utd=1.0,
         env_overrides={"time_limit_s": TIME_LIMIT_S},
     )
     return replace(cfg, **changes)
@@ -163,12 +164,6 @@ def test_metrics_rows_hold_frames_reward_rates_losses_alpha_and_speed(run: dict[
     assert [r["frames"] for r in rows] == sorted({r["frames"] for r in rows})
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="rl/sac.py: the IDM warm-up (_warm_up, called from main) never writes a metrics row and "
-    "main computes next_metrics only after it, so the row due at 200 frames (metrics_every=200, "
-    "init_random_frames=200) is skipped: rows are [400, 600]",
-)
 @pytest.mark.sumo
 def test_a_metrics_row_every_metrics_every_frames_warm_up_included(run: dict[str, Any]) -> None:
     assert [r["frames"] for r in _metrics(run["out"])] == [200, 400, 600]
