@@ -94,4 +94,6 @@ def load_policy(spec: str | Path, net: str | None = None) -> Policy:
         actor(TensorDict({"observation": torch.zeros(1, int(meta["obs_dim"]))}, [1]))
     actor.load_state_dict(payload["actor"])
     actor.eval()
+    # one small forward pass per decision: extra intra-op threads only fight each other (6x slower)
+    torch.set_num_threads(1)
     return Policy(path=path, meta=meta, _actor=actor)
