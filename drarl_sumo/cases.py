@@ -484,6 +484,33 @@ def _check_size(field: str, value: float) -> None:
         raise CaseFormatError(f"non-positive size: {field} = {_fmt(value)} (must be finite and > 0)")
 
 
+def validate_ego_track(ego: EgoTrack, T: int) -> None:
+    """Check an ego track of ``T`` frames (shapes, finite values, positive size).
+
+    Raises:
+        CaseFormatError: naming the field and the value.
+    """
+    _validate_ego(ego, T)
+
+
+def validate_object_tracks(
+    objects: ObjectTracks, T: int, limits: CaseLimits | None = None, *, allow_never_valid: bool = False
+) -> None:
+    """Check object tracks over ``T`` frames (shapes, ids, kinds, sizes, finite values where valid).
+
+    Args:
+        objects: the tracks.
+        T: number of frames.
+        limits: bounds on the number of objects (default: :class:`CaseLimits`).
+        allow_never_valid: accept objects that are absent in every frame (a case may not hold
+            them; an episode of the history may).
+
+    Raises:
+        CaseFormatError: naming the field and the value.
+    """
+    _validate_objects(objects, T, limits or CaseLimits(), allow_never_valid=allow_never_valid)
+
+
 def _validate_ego(ego: EgoTrack, T: int) -> None:
     for name in _STATE_FIELDS:
         _check_shape(f"ego.{name}", getattr(ego, name), (T,))
@@ -493,7 +520,9 @@ def _validate_ego(ego: EgoTrack, T: int) -> None:
     _check_size("ego.width_m", ego.width_m)
 
 
-def _validate_objects(objects: ObjectTracks, T: int, limits: CaseLimits) -> None:
+def _validate_objects(
+    objects: ObjectTracks, T: int, limits: CaseLimits, *, allow_never_valid: bool = False
+) -> None:
     N = len(objects.ids)
     if limits.max_objects < N:
         raise CaseFormatError(f"too many objects: {N} objects > max_objects = {limits.max_objects}")
@@ -522,7 +551,7 @@ def _validate_objects(objects: ObjectTracks, T: int, limits: CaseLimits) -> None
     for name in _STATE_FIELDS:
         _check_finite(f"objects.{name}", getattr(objects, name), objects.valid)
     never = np.flatnonzero(~objects.valid.any(axis=1)) if N else np.zeros(0, dtype=np.int64)
-    if never.size:
+    if never.size and not allow_never_valid:
         i = int(never[0])
         raise CaseFormatError(
             f"object never valid: objects.ids[{i}] = {objects.ids[i]!r} is absent in every frame"

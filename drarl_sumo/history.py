@@ -68,7 +68,15 @@ from typing import Any
 
 import numpy as np
 
-from drarl_sumo.cases import OBJECT_KINDS, EgoTrack, ObjectTracks
+from drarl_sumo.cases import (
+    OBJECT_KINDS,
+    CaseLimits,
+    EgoTrack,
+    ObjectTracks,
+    validate_ego_track,
+    validate_object_tracks,
+)
+from drarl_sumo.durable import fsync_dir
 from drarl_sumo.errors import CaseFormatError, ConfigError
 
 logger = logging.getLogger(__name__)
@@ -204,66 +212,20 @@ def _finite_float(field: str, value: Any) -> float:
     return out
 
 
-def _check_shape(field: str, arr: np.ndarray, shape: tuple[int, ...]) -> None:
-    if arr.shape != shape:
-        raise CaseFormatError(f"shape mismatch: {field} has shape {arr.shape}, expected {shape}")
-
-
-def _check_finite(field: str, arr: np.ndarray, mask: np.ndarray | None = None) -> None:
-    bad = ~np.isfinite(arr)
-    if mask is not None:
-        bad &= mask
-    if bad.any():
-        where = tuple(int(i) for i in np.argwhere(bad)[0])
-        raise CaseFormatError(
-            f"non-finite value: {field}[{', '.join(map(str, where))}] = {float(arr[where])!r}"
-        )
-
-
-def _check_size(field: str, value: float) -> None:
-    if not (math.isfinite(value) and value > 0):
-        raise CaseFormatError(f"non-positive size: {field} = {float(value)!r} (must be finite and > 0)")
-
-
 def _validate_ego(ego: Any) -> None:
     if not isinstance(ego, EgoTrack):
         raise CaseFormatError(f"bad field: ego is a {type(ego).__name__}, expected an EgoTrack")
     T = ego.num_frames
     if ego.x.ndim != 1 or T == 0:
         raise CaseFormatError(f"empty episode: ego.x has shape {ego.x.shape}, expected (T,) with T >= 1")
-    for name in STATE_FIELDS:
-        _check_shape(f"ego.{name}", getattr(ego, name), (T,))
-        _check_finite(f"ego.{name}", getattr(ego, name))
-    _check_size("ego.length_m", ego.length_m)
-    _check_size("ego.width_m", ego.width_m)
+    validate_ego_track(ego, T)
 
 
 def _validate_objects(objects: Any, T: int) -> None:
     if not isinstance(objects, ObjectTracks):
         raise CaseFormatError(f"bad field: objects is a {type(objects).__name__}, expected ObjectTracks")
-    N = len(objects.ids)
-    if len(objects.kinds) != N:
-        raise CaseFormatError(f"shape mismatch: objects.kinds has {len(objects.kinds)} entries, expected {N}")
-    _check_shape("objects.valid", objects.valid, (N, T))
-    for name in STATE_FIELDS:
-        _check_shape(f"objects.{name}", getattr(objects, name), (N, T))
-        _check_finite(f"objects.{name}", getattr(objects, name), objects.valid)
-    _check_shape("objects.length_m", objects.length_m, (N,))
-    _check_shape("objects.width_m", objects.width_m, (N,))
-    seen: dict[str, int] = {}
-    for i, (obj_id, kind) in enumerate(zip(objects.ids, objects.kinds, strict=True)):
-        if not isinstance(obj_id, str) or not obj_id:
-            raise CaseFormatError(f"bad id: objects.ids[{i}] = {obj_id!r} (expected a non-empty string)")
-        if obj_id in seen:
-            raise CaseFormatError(f"duplicate object id: {obj_id!r} at objects.ids[{seen[obj_id]}] and [{i}]")
-        seen[obj_id] = i
-        if kind not in OBJECT_KINDS:
-            raise CaseFormatError(
-                f"unknown kind: objects.kinds[{i}] = {kind!r} for object {obj_id!r} "
-                f"(known: {', '.join(OBJECT_KINDS)})"
-            )
-        _check_size(f"objects.length_m[{i}] (object {obj_id!r})", objects.length_m[i])
-        _check_size(f"objects.width_m[{i}] (object {obj_id!r})", objects.width_m[i])
+    # an episode keeps every object SUMO reported, so objects never valid are allowed here
+    validate_object_tracks(objects, T, CaseLimits(max_objects=10**9), allow_never_valid=True)
 
 
 def episodes_equal(a: Episode, b: Episode) -> bool:
@@ -343,21 +305,7 @@ def _write_atomic_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
         raise
-    _fsync_dir(path.parent)
-
-
-def _fsync_dir(folder: Path) -> None:
-    """Make a rename or a new file durable (POSIX); a no-op where folders cannot be opened."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+    fsync_dir(path.parent)
 
 
 def _read_shard(path: Path, names: Iterable[str] | None = None) -> dict[str, np.ndarray]:
@@ -638,7 +586,7 @@ class HistoryWriter:
             f.flush()
             os.fsync(f.fileno())
         if created:
-            _fsync_dir(self.root)
+            fsync_dir(self.root)
 
     def _own_shards(self) -> dict[int, str]:
         shards = {}

@@ -55,6 +55,7 @@ from drarl_sumo.cases import (
     EgoTrack,
     ObjectTracks,
 )
+from drarl_sumo.durable import fsync_dir
 from drarl_sumo.errors import CaseFormatError, ConfigError
 
 PROFILE = "drarl"
@@ -288,22 +289,8 @@ def write_case(case: Case, path: str | os.PathLike[str], *, limits: CaseLimits |
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
         raise
-    _fsync_dir(path.parent)
+    fsync_dir(path.parent)
     return path
-
-
-def _fsync_dir(folder: Path) -> None:
-    """Make the rename durable (POSIX); a no-op where folders cannot be opened."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 # ==================================================================================== reading
