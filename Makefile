@@ -28,7 +28,9 @@ run: $(STAMP)
 	$(BIN)/drarl case show runs/demo/intersection.mcap
 	$(BIN)/drarl case plot runs/demo/intersection.mcap -o runs/demo/intersection.png
 
+# the benchmarks compare against highway-env (the `bench` extra)
 bench: $(STAMP)
+	$(BIN)/python -m pip install --quiet -e ".[bench]"
 	@for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
 
 nets: $(STAMP)
