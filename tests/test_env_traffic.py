@@ -345,3 +345,50 @@ def test_history_sink_writes_every_episode_with_net_outcome_and_frames(tmp_path:
     assert [e["episode"] for e in reader.index] == [0, 1, 2]
     assert [e["outcome"] for e in reader.index] == [r["outcome"] for r in driven]
     assert [e["frames"] for e in reader.index] == [ep.num_frames for ep in episodes]
+
+
+def _outcomes_with_and_without_history(net: str, seeds: list[int]) -> tuple[list, list]:
+    """Drive the same episodes twice: once reading every SUMO step in full (history on), once with
+    the between-decision shortcut that reads only the objects near the ego (history off)."""
+    from drarl_sumo.envs.traffic import TrafficEnv
+
+    runs = []
+    for sink in (lambda rec: None, None):
+        env = TrafficEnv(TrafficEnvConfig(net=net), on_episode_end=sink)
+        out = []
+        for seed in seeds:
+            env.reset(seed=seed)
+            total, done, steps = 0.0, False, 0
+            info: dict[str, Any] = {}
+            while not done:
+                _, r, term, trunc, info = env.step(np.array([0.6, 0.0], dtype=np.float32))
+                total += r
+                steps += 1
+                done = term or trunc
+            out.append((info["outcome"], steps, round(total, 9)))
+        env.close()
+        runs.append(out)
+    return runs[0], runs[1]
+
+
+def test_collision_shortcut_between_decisions_changes_no_outcome() -> None:
+    full, shortcut = run_isolated(_outcomes_with_and_without_history, "intersection", [11, 12, 13, 14])
+    assert shortcut == full
+    assert any(outcome == "collision" for outcome, _, _ in full)  # the check was exercised
+
+
+def _history_twice(net: str, root_a: str, root_b: str) -> bool:
+    from drarl_sumo.history import episodes_equal
+    from drarl_sumo.rl.evaluate import evaluate_policy
+    from drarl_sumo.rl.policy import load_policy
+
+    policy = load_policy("original", net)
+    for root in (root_a, root_b):
+        evaluate_policy(policy, net, 2, 21, env_overrides=policy.env_overrides, history_dir=root)
+    a = list(HistoryReader(Path(root_a)).episodes())
+    b = list(HistoryReader(Path(root_b)).episodes())
+    return len(a) == 2 and len(b) == 2 and all(episodes_equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+def test_history_is_regenerated_identically_from_the_shipped_policy_and_a_seed(tmp_path: Path) -> None:
+    assert run_isolated(_history_twice, "intersection", str(tmp_path / "a"), str(tmp_path / "b"))
