@@ -15,6 +15,11 @@ from torch import nn
 
 from drarl_sumo.envs.common import EGO_FEATURES, OBJECT_FEATURES, ActionConfig, ObservationConfig
 
+#: Version of the prior's behaviour. A residual policy file records it: the policy's actions are
+#: the prior's plus a learned correction, so changing the prior changes every shipped policy.
+#: Bump it (and keep the old behaviour loadable) whenever IDMPrior.forward changes.
+PRIOR_VERSION = "idm/1"
+
 
 class IDMPrior(nn.Module):
     """``observation -> action`` in [-1, 1]^2, batched.

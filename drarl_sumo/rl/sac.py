@@ -32,6 +32,7 @@ from torch import nn
 
 from drarl_sumo.envs.common import OUTCOMES, outcome_rates
 from drarl_sumo.errors import ConfigError
+from drarl_sumo.rl.prior import PRIOR_VERSION
 
 log = logging.getLogger(__name__)
 
@@ -402,6 +403,7 @@ def save_policy(
         "obs_dim": obs_dim,
         "env_overrides": dict(cfg.env_overrides),
         "actor": cfg.actor,
+        "prior": PRIOR_VERSION if cfg.actor == "residual" else None,
         **(extra or {}),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
