@@ -88,15 +88,15 @@ def load_policy(spec: str | Path, net: str | None = None) -> Policy:
         raise ConfigError(f"policy {path} was trained on net {meta.get('net')!r}, not {net!r}")
     prior = None
     if meta.get("actor", "mlp") == "residual":
-        from drarl_sumo.rl.prior import PRIOR_VERSION
+        from drarl_sumo.rl.prior import PRIOR_VERSIONS
 
         recorded = meta.get("prior") or "idm/1"  # files older than the field used the first prior
-        if recorded != PRIOR_VERSION:
+        if recorded not in PRIOR_VERSIONS:
             raise ConfigError(
-                f"policy {path} was trained around prior {recorded!r}, this code has {PRIOR_VERSION!r}: "
-                "its actions would differ from the trained ones"
+                f"policy {path} was trained around prior {recorded!r}, which this code cannot rebuild "
+                f"(known: {', '.join(PRIOR_VERSIONS)})"
             )
-        prior = make_prior(meta["net"], dict(meta.get("env_overrides", {})))
+        prior = make_prior(meta["net"], dict(meta.get("env_overrides", {})), version=recorded)
     actor, _ = make_sac_agent(int(meta["obs_dim"]), Bounded(-1.0, 1.0, (2,)), tuple(meta["hidden"]), prior)
     with torch.no_grad():
         actor(TensorDict({"observation": torch.zeros(1, int(meta["obs_dim"]))}, [1]))

@@ -19,6 +19,12 @@ from drarl_sumo.envs.common import EGO_FEATURES, OBJECT_FEATURES, ActionConfig, 
 #: the prior's plus a learned correction, so changing the prior changes every shipped policy.
 #: Bump it (and keep the old behaviour loadable) whenever IDMPrior.forward changes.
 PRIOR_VERSION = "idm/1"
+#: Behaviours that can be rebuilt: ``idm/1`` (the default; the shipped policies use it) and the
+#: experimental ``idm/2`` (idm/1 plus: a turning ego gives way, before it enters the junction, to
+#: pedestrians and cyclists moving in the zone of the crossing it turns onto). Measured, prior
+#: alone, right turn, 60 episodes at seed 3000: idm/1 85 % pass / 10 % collision, idm/2 82 % /
+#: 7 % (+3 % stuck, 8 % timeout): not yet good enough to become the default.
+PRIOR_VERSIONS = ("idm/1", "idm/2")
 
 
 class IDMPrior(nn.Module):
@@ -37,8 +43,12 @@ class IDMPrior(nn.Module):
         action_cfg: ActionConfig | None = None,
         desired_speed_mps: float = 11.0,
         noise_std: float = 0.25,
+        version: str = PRIOR_VERSION,
     ) -> None:
         super().__init__()
+        if version not in PRIOR_VERSIONS:
+            raise ValueError(f"unknown prior version {version!r}; known: {PRIOR_VERSIONS}")
+        self.version = version
         self.obs_cfg = obs_cfg or ObservationConfig()
         self.action_cfg = action_cfg or ActionConfig()
         self.desired = desired_speed_mps
@@ -74,6 +84,18 @@ class IDMPrior(nn.Module):
         oncoming = present & (objs[..., 4] > 0.5) & (rx > 0.0) & (ry > 1.5) & (ry < 6.0) & (rvx < -2.0)
         arrival_s = rx / (-rvx).clamp(min=0.1)
         conflict = (oncoming & (arrival_s < 5.0)).any(dim=1) & left & (junction_m > 0.5) & (junction_m < 30.0)
+        if self.version != "idm/1":
+            # a turning ego gives way, before the junction, to pedestrians and cyclists moving in
+            # the zone of the crossing it turns onto (ahead-right for a right turn, ahead-left
+            # for a left one): they have priority there, and stopping later blocks the crossing
+            vulnerable = present & ((objs[..., 5] > 0.5) | (objs[..., 6] > 0.5))
+            moving = torch.hypot(rvx + v[:, None], rvy) > 0.3
+            right = obs[:, 6] > 0.5
+            jm = junction_m[:, None]
+            zone_x = (rx > jm - 2.0) & (rx < jm + 14.0)
+            zone_y = torch.where(right[:, None], (ry < 1.0) & (ry > -14.0), (ry > -1.0) & (ry < 16.0))
+            in_zone = (vulnerable & moving & zone_x & zone_y).any(dim=1)
+            conflict = conflict | (in_zone & turning & (junction_m > 0.5) & (junction_m < 25.0))
         stop_gap = (junction_m - 1.0).clamp(min=0.1)
         use_stop = conflict & (stop_gap < g)
         g = torch.where(use_stop, stop_gap, g)

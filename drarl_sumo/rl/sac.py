@@ -286,13 +286,15 @@ def make_collector(
     )
 
 
-def make_prior(net: str, env_overrides: dict[str, Any], noise_std: float = 0.0) -> nn.Module:
-    """The IDM behaviour prior for an env configuration."""
+def make_prior(
+    net: str, env_overrides: dict[str, Any], noise_std: float = 0.0, version: str = PRIOR_VERSION
+) -> nn.Module:
+    """The IDM behaviour prior (of a given behaviour version) for an env configuration."""
     from drarl_sumo.envs.traffic import TrafficEnvConfig
     from drarl_sumo.rl.prior import IDMPrior
 
     env_cfg = TrafficEnvConfig.from_overrides(net, env_overrides)
-    return IDMPrior(env_cfg.observation, env_cfg.action, noise_std=noise_std)
+    return IDMPrior(env_cfg.observation, env_cfg.action, noise_std=noise_std, version=version)
 
 
 def make_warmup_policy(cfg: SACConfig) -> nn.Module:
