@@ -109,7 +109,9 @@ def test_build_net_failure_reports_netconvert_stderr(tmp_path: Path, monkeypatch
 
 
 def test_build_net_without_netconvert(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(netbuild.shutil, "which", lambda *_a, **_k: None)
+    from drarl_sumo.sim import tools
+
+    monkeypatch.setattr(tools.shutil, "which", lambda *_a, **_k: None)
     with pytest.raises(SimError, match="netconvert not found"):
         build_net("intersection")
 

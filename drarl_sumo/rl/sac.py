@@ -298,14 +298,11 @@ def make_prior(
 
 
 def make_warmup_policy(cfg: SACConfig) -> nn.Module:
-    """The policy that fills the buffer before SAC acts: the IDM prior (or random actions)."""
-    from drarl_sumo.envs.traffic import TrafficEnvConfig
+    """The policy that fills the buffer before SAC acts: the IDM prior with exploration noise."""
     from drarl_sumo.rl.prior import IDMPrior
 
-    env_cfg = TrafficEnvConfig.from_overrides(cfg.net, cfg.env_overrides)
-    return TensorDictModule(
-        IDMPrior(env_cfg.observation, env_cfg.action), in_keys=["observation"], out_keys=["action"]
-    )
+    prior = make_prior(cfg.net, cfg.env_overrides, noise_std=IDMPrior().noise_std)
+    return TensorDictModule(prior, in_keys=["observation"], out_keys=["action"])
 
 
 # ------------------------------------------------------------------------ checkpoints

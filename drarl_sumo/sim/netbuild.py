@@ -26,7 +26,6 @@ from __future__ import annotations
 import itertools
 import logging
 import os
-import shutil
 import subprocess
 import tempfile
 import tomllib
@@ -42,6 +41,7 @@ import sumolib
 
 from drarl_sumo.errors import ConfigError, SimError
 from drarl_sumo.nets import NETS_DIR, NetInfo, known_nets, normalized_net_bytes
+from drarl_sumo.sim.tools import sumo_tool
 
 __all__ = [
     "LAYOUT_FILE",
@@ -81,40 +81,6 @@ def _net_info(name: str) -> NetInfo:
     return NetInfo(name=name, folder=NETS_DIR / name)
 
 
-def _sumo_homes() -> list[Path]:
-    """Candidate SUMO installations: the pinned ``eclipse-sumo`` pip package, then $SUMO_HOME."""
-    homes = []
-    try:
-        import sumo
-    except ImportError:
-        pass
-    else:
-        homes.append(Path(sumo.SUMO_HOME))
-    if os.environ.get("SUMO_HOME"):
-        homes.append(Path(os.environ["SUMO_HOME"]))
-    return homes
-
-
-def _netconvert_binary() -> tuple[Path, Path | None]:
-    """``(netconvert executable, its SUMO_HOME or None)``.
-
-    Looks in ``<home>/bin`` of :func:`_sumo_homes`, then on ``PATH``.
-
-    Raises:
-        SimError: no netconvert binary can be found.
-    """
-    homes = _sumo_homes()
-    for home in homes:
-        found = shutil.which("netconvert", path=str(home / "bin"))
-        if found:
-            return Path(found), home
-    found = shutil.which("netconvert")
-    if found is None:
-        where = ", ".join(str(h / "bin") for h in homes) or "(no SUMO_HOME)"
-        raise SimError(f"netconvert not found in {where} nor on PATH; install eclipse-sumo==1.28.0")
-    return Path(found), None
-
-
 def build_net(name: str, out_dir: Path | None = None) -> Path:
     """Build one shipped net from its plain-XML sources with ``netconvert -c <name>.netccfg``.
 
@@ -134,7 +100,7 @@ def build_net(name: str, out_dir: Path | None = None) -> Path:
             of its stderr).
     """
     info = _net_info(name)
-    binary, home = _netconvert_binary()
+    binary, home = sumo_tool("netconvert")
     target_dir = info.folder if out_dir is None else Path(out_dir)
     target_dir.mkdir(parents=True, exist_ok=True)
     target = (target_dir / f"{name}.net.xml").resolve()

@@ -15,10 +15,8 @@ from __future__ import annotations
 import contextlib
 import importlib
 import os
-import shutil
 import sys
 from dataclasses import dataclass, field, replace
-from functools import cache
 from pathlib import Path
 from types import ModuleType
 from typing import Any, Literal
@@ -28,6 +26,7 @@ import numpy as np
 from drarl_sumo.errors import ConfigError, SimError
 from drarl_sumo.nets import NetInfo, get_net
 from drarl_sumo.sim.geometry import FloatArray, pose_from_sumo
+from drarl_sumo.sim.tools import sumo_tool
 
 #: Shipped vehicle and person types, loaded into every simulation.
 VTYPES_FILE = Path(__file__).with_name("vtypes.add.xml")
@@ -120,21 +119,9 @@ class SimConfig:
         ]
 
 
-@cache
 def sumo_binary() -> str:
-    """Path of the ``sumo`` binary (from the eclipse-sumo package, else PATH)."""
-    try:
-        import sumo  # the eclipse-sumo package; sets SUMO_HOME when unset
-
-        candidate = Path(sumo.SUMO_HOME) / "bin" / "sumo"
-        if candidate.is_file():
-            return str(candidate)
-    except ImportError:
-        pass
-    found = shutil.which("sumo")
-    if found is None:
-        raise SimError("the `sumo` binary was not found: install eclipse-sumo (make setup)")
-    return found
+    """Path of the ``sumo`` binary (see :func:`drarl_sumo.sim.tools.sumo_tool`)."""
+    return str(sumo_tool("sumo")[0])
 
 
 @dataclass(frozen=True)

@@ -115,7 +115,8 @@ class RandomTraffic:
             self._walks = [w for a in edges for b in edges if a != b and (w := self.sim.walking_route(a, b))]
         return self._walks
 
-    def _alive(self, population: str) -> int:
+    def _forget_gone(self) -> None:
+        """Drop the objects that left the simulation (one read of SUMO's id lists per top-up)."""
         ts = self.sim.ts
         present = (
             set(ts.vehicle.getIDList()) | set(ts.person.getIDList()) | set(ts.simulation.getPendingVehicles())
@@ -129,6 +130,8 @@ class RandomTraffic:
         ]
         for oid in gone:
             del self._mine[oid]
+
+    def _alive(self, population: str) -> int:
         return sum(1 for pop, _ in self._mine.values() if pop == population)
 
     def step(self) -> None:
@@ -140,6 +143,7 @@ class RandomTraffic:
             return
         self._next_check_s = now + self.config.check_interval_s
         cfg, rng = self.config, self.rng
+        self._forget_gone()
         for _ in range(min(cfg.max_new_per_check, cfg.vehicles - self._alive("vehicle"))):
             routes = self._vehicle_routes("passenger")
             if routes:
