@@ -138,7 +138,7 @@ def measure_snapshot_centres() -> dict:
                     "id": vid, "kind": snap.kinds[j], "time": snap.time_s,
                     "x": float(snap.x[j]), "y": float(snap.y[j]), "yaw": float(snap.yaw[j]),
                     "speed": float(snap.speed[j]), "vx": float(snap.vx[j]), "vy": float(snap.vy[j]),
-                    "length": float(snap.length[j]), "width": float(snap.width[j]), "lane": snap.lane_ids[j],
+                    "length": float(snap.length[j]), "width": float(snap.width[j]),
                     "xf": xf, "yf": yf, "angle": sim.ts.vehicle.getAngle(vid),
                     "sumo_length": sim.ts.vehicle.getLength(vid), "sumo_speed": sim.ts.vehicle.getSpeed(vid),
                     "sumo_lane": sim.ts.vehicle.getLaneID(vid),
@@ -156,7 +156,6 @@ def test_snapshot_reports_box_centres() -> None:
     assert any(10 < a < 80 or 280 < a < 350 for a in angles), angles
     for r in rows:
         assert r["kind"] == "vehicle"
-        assert r["lane"] == r["sumo_lane"]
         assert r["length"] == r["sumo_length"]
         assert r["speed"] == pytest.approx(r["sumo_speed"])
         # centre = SUMO's front bumper minus half a length along the heading, computed here directly
@@ -169,7 +168,7 @@ def test_snapshot_reports_box_centres() -> None:
         assert math.cos(r["yaw"] - heading) == pytest.approx(1.0, abs=1e-9)
         assert math.hypot(r["vx"], r["vy"]) == pytest.approx(r["speed"], abs=1e-9)
     # on W2C (eastbound, lane 1 at y = -1.6) the centre is 2.25 m behind the bumper, on the lane
-    straight = [r for r in rows if r["id"] == "straight" and r["lane"] == "W2C_1"]
+    straight = [r for r in rows if r["id"] == "straight" and r["sumo_lane"] == "W2C_1"]
     assert straight
     for r in straight:
         assert r["y"] == pytest.approx(-1.6, abs=1e-6)

@@ -187,11 +187,11 @@ def measure_parked_car_and_through_traffic() -> dict:
             if "parked" in idx:
                 j = idx["parked"]
                 parked.append((snap.time_s, float(snap.x[j]), float(snap.y[j]), float(snap.speed[j]),
-                               snap.lane_ids[j], snap.kinds[j]))
+                               sim.ts.vehicle.getLaneID("parked"), snap.kinds[j]))
             if "thru" in idx:
                 j = idx["thru"]
                 thru.append((snap.time_s, float(snap.x[j]), float(snap.y[j]), float(snap.speed[j]),
-                             snap.lane_ids[j]))
+                             sim.ts.vehicle.getLaneID("thru")))
                 if "parked" in idx:
                     gaps.append(float(box_distance(_box(snap, j), _box(snap, idx["parked"]))))
             assert not sim.collisions()

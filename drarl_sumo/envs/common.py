@@ -21,6 +21,7 @@ Driver-model parameters are never observed.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -64,9 +65,9 @@ def observation_size(cfg: ObservationConfig) -> int:
     return EGO_FEATURES + cfg.k_nearest * OBJECT_FEATURES
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class EgoView:
-    """What the observation needs to know about the ego (world frame, SI units)."""
+    """What the observation needs to know about the ego (world frame, SI units); built every step."""
 
     x: float
     y: float
@@ -85,7 +86,7 @@ class EgoView:
 
 def ego_features(ego: EgoView, cfg: ObservationConfig) -> np.ndarray:
     """The ego block ``(EGO_FEATURES,)`` of the observation."""
-    junction = 1.0 if ego.next_junction_m is None else float(np.clip(ego.next_junction_m / 50.0, -1.0, 1.0))
+    junction = 1.0 if ego.next_junction_m is None else min(max(ego.next_junction_m / 50.0, -1.0), 1.0)
     return np.array(
         [
             ego.v_s / cfg.speed_ref_mps,
@@ -112,6 +113,52 @@ def to_ego_frame(
     return c * dx + s * dy, -s * dx + c * dy, c * dvx + s * dvy, -s * dvx + c * dvy
 
 
+@dataclass(slots=True)
+class RelativeObjects:
+    """Objects in the ego frame (x forward, y left), computed once per decision and shared by the
+    observation, the stuck rule and the collision pre-filter.
+
+    Attributes:
+        kinds: ``(N,)`` object kinds.
+        rx, ry: relative positions [m]; rvx, rvy: relative velocities [m/s]; dist: ``hypot(rx, ry)``.
+    """
+
+    kinds: tuple[str, ...]
+    rx: np.ndarray
+    ry: np.ndarray
+    rvx: np.ndarray
+    rvy: np.ndarray
+    dist: np.ndarray
+
+
+def relative_objects(
+    ego: EgoView, kinds: tuple[str, ...], x: np.ndarray, y: np.ndarray, vx: np.ndarray, vy: np.ndarray
+) -> RelativeObjects:
+    """World-frame objects ``(N,)`` -> :class:`RelativeObjects`."""
+    rx, ry, rvx, rvy = to_ego_frame(ego, x, y, vx, vy)
+    return RelativeObjects(kinds=kinds, rx=rx, ry=ry, rvx=rvx, rvy=rvy, dist=np.hypot(rx, ry))
+
+
+def object_features_rel(rel: RelativeObjects, cfg: ObservationConfig) -> np.ndarray:
+    """The K object blocks ``(K, OBJECT_FEATURES)`` from objects already in the ego frame."""
+    out = np.zeros((cfg.k_nearest, OBJECT_FEATURES), dtype=np.float32)
+    if len(rel.kinds) == 0:
+        return out
+    order = np.argsort(rel.dist, kind="stable")[: cfg.k_nearest]
+    order = order[rel.dist[order] <= cfg.radius_m]
+    n = len(order)
+    if n == 0:
+        return out
+    pos, vel = cfg.position_scale_m, cfg.speed_scale_mps
+    out[:n, :4] = np.stack(
+        [rel.rx[order] / pos, rel.ry[order] / pos, rel.rvx[order] / vel, rel.rvy[order] / vel], 1
+    )
+    kinds = rel.kinds
+    out[np.arange(n), [4 + _KIND_INDEX[kinds[i]] for i in order.tolist()]] = 1.0
+    out[:n, 8] = 1.0
+    return out
+
+
 def object_features(
     ego: EgoView,
     kinds: tuple[str, ...],
@@ -129,20 +176,12 @@ def object_features(
         x, y, vx, vy: ``(N,)`` world-frame centres [m] and velocities [m/s].
         cfg: observation layout.
     """
-    out = np.zeros((cfg.k_nearest, OBJECT_FEATURES), dtype=np.float32)
-    if len(kinds) == 0:
-        return out
-    rx, ry, rvx, rvy = to_ego_frame(ego, x, y, vx, vy)
-    dist = np.hypot(rx, ry)
-    order = [i for i in np.argsort(dist, kind="stable") if dist[i] <= cfg.radius_m][: cfg.k_nearest]
-    for slot, i in enumerate(order):
-        out[slot, 0] = rx[i] / cfg.position_scale_m
-        out[slot, 1] = ry[i] / cfg.position_scale_m
-        out[slot, 2] = rvx[i] / cfg.speed_scale_mps
-        out[slot, 3] = rvy[i] / cfg.speed_scale_mps
-        out[slot, 4 + _KIND_INDEX[kinds[i]]] = 1.0
-        out[slot, 8] = 1.0
-    return out
+    return object_features_rel(relative_objects(ego, kinds, x, y, vx, vy), cfg)
+
+
+def build_observation_rel(ego: EgoView, rel: RelativeObjects, cfg: ObservationConfig) -> np.ndarray:
+    """The full observation vector (float32) from objects already in the ego frame."""
+    return np.concatenate([ego_features(ego, cfg), object_features_rel(rel, cfg).ravel()])
 
 
 def build_observation(
@@ -155,7 +194,7 @@ def build_observation(
     cfg: ObservationConfig,
 ) -> np.ndarray:
     """The full observation vector (float32)."""
-    return np.concatenate([ego_features(ego, cfg), object_features(ego, kinds, x, y, vx, vy, cfg).ravel()])
+    return build_observation_rel(ego, relative_objects(ego, kinds, x, y, vx, vy), cfg)
 
 
 @dataclass(frozen=True)
@@ -173,9 +212,22 @@ class ActionConfig:
 
 def scale_action(action: np.ndarray, cfg: ActionConfig) -> tuple[float, float]:
     """``a in [-1, 1]^2`` -> (longitudinal, lateral) acceleration [m/s^2]; out-of-range is clipped."""
-    a = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -1.0, 1.0)
-    lon = a[0] * (cfg.max_accel_mps2 if a[0] >= 0 else cfg.max_decel_mps2)
-    return float(lon), float(a[1] * cfg.max_lat_accel_mps2)
+    return accelerations(clip_action(action), cfg)
+
+
+def accelerations(clipped: tuple[float, float], cfg: ActionConfig) -> tuple[float, float]:
+    """An action already in [-1, 1]^2 (:func:`clip_action`) -> (longitudinal, lateral) [m/s^2]."""
+    a0, a1 = clipped
+    return a0 * (cfg.max_accel_mps2 if a0 >= 0 else cfg.max_decel_mps2), a1 * cfg.max_lat_accel_mps2
+
+
+def clip_action(action: np.ndarray) -> tuple[float, float]:
+    """The two action components clipped to [-1, 1], as floats (NaN raises)."""
+    a = np.asarray(action, dtype=np.float64).reshape(2)
+    a0, a1 = float(a[0]), float(a[1])
+    if math.isnan(a0) or math.isnan(a1):
+        raise ValueError(f"the action has a NaN: {a.tolist()}")
+    return min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0)
 
 
 @dataclass(frozen=True)
@@ -200,7 +252,7 @@ def reward_terms(
 ) -> dict[str, float]:
     """The three reward terms of one decision."""
     return {
-        "r_e": cfg.efficiency_weight * float(np.clip(v_s / cfg.speed_ref_mps, 0.0, 1.0)),
+        "r_e": cfg.efficiency_weight * min(max(v_s / cfg.speed_ref_mps, 0.0), 1.0),
         "r_p": cfg.progress_weight * float(ds) / max(route_length_m, 1e-6),
         "r_c": cfg.collision_penalty if collided else 0.0,
     }
@@ -227,6 +279,11 @@ def road_is_free(ego: EgoView, x: np.ndarray, y: np.ndarray, rule: StuckRule) ->
         return True
     zeros = np.zeros(len(x))
     rx, ry, _, _ = to_ego_frame(ego, x, y, zeros + ego.vx, zeros + ego.vy)
+    return road_is_free_rel(rx, ry, rule)
+
+
+def road_is_free_rel(rx: np.ndarray, ry: np.ndarray, rule: StuckRule) -> bool:
+    """:func:`road_is_free` from ego-frame positions ``(N,)``."""
     blocked = (rx > 0.0) & (rx < rule.free_distance_m) & (np.abs(ry) < rule.free_half_width_m)
     return not bool(blocked.any())
 

@@ -29,14 +29,17 @@ from drarl_sumo.envs.common import (
     ActionConfig,
     EgoView,
     ObservationConfig,
+    RelativeObjects,
     RewardConfig,
     StuckClock,
     StuckRule,
-    build_observation,
+    accelerations,
+    build_observation_rel,
+    clip_action,
     observation_size,
+    relative_objects,
     reward_terms,
-    road_is_free,
-    scale_action,
+    road_is_free_rel,
 )
 from drarl_sumo.errors import ConfigError, SimError
 from drarl_sumo.sim.ego import Ego, EgoLimits, EgoState
@@ -205,16 +208,18 @@ class TrafficEnv(gym.Env):
         if self._sim is None or self._ego is None:
             raise SimError("step() before reset()")
         cfg, sim, ego = self.config, self._sim, self._ego
-        a_lon, a_lat = scale_action(action, cfg.action)
+        clipped = clip_action(action)
+        a_lon, a_lat = accelerations(clipped, cfg.action)
         s_before = ego.state.s
         collided = False
-        snap = sim.snapshot()
-        near = self._near_objects(snap)
+        fast = self._recorder is None and cfg.decision_steps > 1
+        rel: RelativeObjects | None = None
+        near = self._near_objects(sim.snapshot()) if fast else []
         for sub in range(cfg.decision_steps):
             ego.apply(a_lon, a_lat)
             self._traffic.step()
             sim.step()
-            if self._recorder is None and sub < cfg.decision_steps - 1:
+            if fast and sub < cfg.decision_steps - 1:
                 # between decisions only the objects that can reach the ego matter
                 if self._collides_near(near):
                     collided = True
@@ -223,18 +228,22 @@ class TrafficEnv(gym.Env):
                 continue
             snap = sim.snapshot()
             self._record(snap)
-            if self._collides(snap):
+            if sub == cfg.decision_steps - 1:  # the decision's objects, shared with the collision check
+                view = self._view()
+                rel = relative_objects(view, snap.kinds, snap.x, snap.y, snap.vx, snap.vy)
+            if self._collides(snap, rel.dist if rel is not None else None):
                 collided = True
                 break
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -1.0, 1.0)
-        self._prev_action = (float(a[0]), float(a[1]))
+        self._prev_action = clipped
         terms = reward_terms(
             ego.state.v_s, ego.state.s - s_before, self._reference.length_m, collided, cfg.reward
         )
-        view = self._view()
+        if rel is None:  # the decision ended early (a collision between sub-steps)
+            view = self._view()
+            rel = relative_objects(view, snap.kinds, snap.x, snap.y, snap.vx, snap.vy)
         elapsed = sim.time_s - self._t_start
         stuck = self._stuck.update(
-            ego.state.v_s, road_is_free(view, snap.x, snap.y, cfg.stuck), cfg.decision_steps * sim.dt
+            ego.state.v_s, road_is_free_rel(rel.rx, rel.ry, cfg.stuck), cfg.decision_steps * sim.dt
         )
         passed = ego.state.s >= self._reference.length_m - ego.length_m
         outcome = ""
@@ -263,7 +272,7 @@ class TrafficEnv(gym.Env):
         if outcome:
             self._finish(outcome)
         reward = float(terms["r_e"] + terms["r_p"] + terms["r_c"])
-        return self._observe(snap, view), reward, terminated, truncated, info
+        return self._observe(snap, view, rel), reward, terminated, truncated, info
 
     def close(self) -> None:
         if self._sim is not None:
@@ -302,20 +311,26 @@ class TrafficEnv(gym.Env):
             prev_action=self._prev_action,
         )
 
-    def _observe(self, snap: Snapshot, view: EgoView | None = None) -> np.ndarray:
+    def _observe(
+        self, snap: Snapshot, view: EgoView | None = None, rel: RelativeObjects | None = None
+    ) -> np.ndarray:
         view = view or self._view()
-        obs = build_observation(view, snap.kinds, snap.x, snap.y, snap.vx, snap.vy, self.config.observation)
-        return np.clip(obs, -10.0, 10.0).astype(np.float32)
+        rel = rel or relative_objects(view, snap.kinds, snap.x, snap.y, snap.vx, snap.vy)
+        obs = build_observation_rel(view, rel, self.config.observation)
+        return np.clip(obs, -10.0, 10.0, out=obs)
 
-    def _collides(self, snap: Snapshot) -> bool:
+    def _collides(self, snap: Snapshot, dist: np.ndarray | None = None) -> bool:
+        """Whether the ego's box overlaps an object's; ``dist``: centre distances if known."""
         ego = self._ego
         assert ego is not None
         if len(snap) == 0:
             return False
         x, y, yaw = ego.pose()
+        if dist is None:
+            dist = np.hypot(snap.x - x, snap.y - y)
         # only boxes whose bounding circles touch the ego's can overlap it
         reach = 0.5 * math.hypot(ego.length_m, ego.width_m) + 0.5 * np.hypot(snap.length, snap.width)
-        near = np.hypot(snap.x - x, snap.y - y) <= reach
+        near = dist <= reach
         if not near.any():
             return False
         hit = boxes_overlap(

@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from drarl_sumo.errors import SimError
-from drarl_sumo.sim.geometry import FloatArray, polyline_arclength, sumo_from_pose, wrap_angle
+from drarl_sumo.sim.geometry import FloatArray, polyline_arclength, wrap_angle
 from drarl_sumo.sim.session import EGO_ID, SumoSim
 
 
@@ -243,8 +243,11 @@ class Ego:
         if not self._spawned:
             raise SimError("the ego has not been spawned")
         x, y, yaw = self.pose()
-        xf, yf, angle = sumo_from_pose(x, y, yaw, self.length_m)
-        self.sim.ts.vehicle.moveToXY(EGO_ID, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=3)
+        # scalar sumo_from_pose (numpy costs more than the rest of the step here)
+        half = 0.5 * self.length_m
+        angle = (90.0 - math.degrees(yaw)) % 360.0
+        xf, yf = x + half * math.cos(yaw), y + half * math.sin(yaw)
+        self.sim.ts.vehicle.moveToXY(EGO_ID, "", -1, xf, yf, angle=angle, keepRoute=3)
 
     def apply(self, accel_lon_mps2: float, accel_lat_mps2: float) -> EgoState:
         """Advance the kinematics by one simulation step under an action and push the pose."""

@@ -16,7 +16,7 @@ import contextlib
 import importlib
 import os
 import sys
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from types import ModuleType
 from typing import Any, Literal
@@ -25,7 +25,7 @@ import numpy as np
 
 from drarl_sumo.errors import ConfigError, SimError
 from drarl_sumo.nets import NetInfo, get_net
-from drarl_sumo.sim.geometry import FloatArray, pose_from_sumo
+from drarl_sumo.sim.geometry import FloatArray, pose_from_sumo, yaw_from_sumo_angle
 from drarl_sumo.sim.tools import sumo_tool
 
 #: Shipped vehicle and person types, loaded into every simulation.
@@ -137,7 +137,6 @@ class Snapshot:
         vx, vy: world-frame velocity ``(N,)`` [m/s].
         speed: ``(N,)`` [m/s].
         length, width: box size ``(N,)`` [m].
-        lane_ids: SUMO lane of each object (``""`` when off-road) ``(N,)``.
     """
 
     time_s: float
@@ -151,7 +150,6 @@ class Snapshot:
     speed: FloatArray
     length: FloatArray
     width: FloatArray
-    lane_ids: tuple[str, ...]
 
     def index(self) -> dict[str, int]:
         """Map object id -> row."""
@@ -184,11 +182,6 @@ class Collision:
     lane: str
 
 
-@dataclass
-class _Registry:
-    kinds: dict[str, str] = field(default_factory=dict)
-
-
 def _constants(module: ModuleType) -> Any:
     return module.constants if hasattr(module, "constants") else module
 
@@ -211,8 +204,10 @@ class SumoSim:
         self.net_info = config.net_info
         self._ts: Any = None
         self._c: Any = None
-        self._registry = _Registry()
+        self._kinds: dict[str, str] = {}  # kinds declared by register()
+        self._static: dict[str, tuple[str, float, float]] = {}  # id -> (kind, length, width)
         self._snapshot: Snapshot | None = None
+        self._time_s = 0.0
         self._ego_present = False
         self._route_ids: dict[tuple[str, ...], str] = {}
         self._veh_vars: list[int] = []
@@ -252,25 +247,19 @@ class SumoSim:
             _ACTIVE_LIBSUMO = self
         self._ts = module
         c = self._c = _constants(module)
-        self._veh_vars = [
-            c.VAR_POSITION,
-            c.VAR_ANGLE,
-            c.VAR_SPEED,
-            c.VAR_LENGTH,
-            c.VAR_WIDTH,
-            c.VAR_LANE_ID,
-            c.VAR_VEHICLECLASS,
-        ]
-        # person size subscriptions answer for the person's type: sizes are read once instead
-        self._per_vars = [c.VAR_POSITION, c.VAR_ANGLE, c.VAR_SPEED, c.VAR_LANE_ID]
+        # only what changes every step is subscribed; kind and size are read once per object
+        # (see _static_of): fewer variables make every step's subscription results cheaper
+        self._veh_vars = [c.VAR_POSITION, c.VAR_ANGLE, c.VAR_SPEED]
+        self._per_vars = [c.VAR_POSITION, c.VAR_ANGLE, c.VAR_SPEED]
         self._fresh_state()
 
     def _fresh_state(self) -> None:
         """Forget everything about the previous run (after start or reload)."""
         c = self._c
-        self._person_size: dict[str, tuple[float, float]] = {}
-        self._registry = _Registry()
+        self._kinds = {}
+        self._static = {}
         self._route_ids = {}
+        self._time_s = float(self._ts.simulation.getTime())
         self._ts.simulation.subscribe(
             [
                 c.VAR_DEPARTED_VEHICLES_IDS,
@@ -326,7 +315,8 @@ class SumoSim:
     @property
     def time_s(self) -> float:
         """Current simulation time [s]."""
-        return float(self.ts.simulation.getTime())
+        self.ts  # noqa: B018 - raises when closed
+        return self._time_s
 
     @property
     def dt(self) -> float:
@@ -337,6 +327,7 @@ class SumoSim:
         """Advance one step and subscribe the objects that departed in it."""
         ts = self.ts
         ts.simulationStep()
+        self._time_s = float(ts.simulation.getTime())
         self._snapshot = None
         res = ts.simulation.getSubscriptionResults()
         c = self._c
@@ -354,7 +345,8 @@ class SumoSim:
 
     def register(self, obj_id: str, kind: str) -> None:
         """Declare the kind of an object the project spawns (SUMO does not know kinds)."""
-        self._registry.kinds[obj_id] = kind
+        self._kinds[obj_id] = kind
+        self._static.pop(obj_id, None)
 
     def remove(self, obj_id: str, *, person: bool = False) -> None:
         """Take a vehicle (or person) out of the simulation.
@@ -371,59 +363,63 @@ class SumoSim:
 
     def kind_of(self, obj_id: str, vclass: str = "passenger") -> str:
         """Kind of an object: the registered one, else inferred from its SUMO vehicle class."""
-        kind = self._registry.kinds.get(obj_id)
+        kind = self._kinds.get(obj_id)
         if kind is not None:
             return kind
         return "cyclist" if vclass == "bicycle" else "vehicle"
+
+    def _static_of(self, obj_id: str, person: bool) -> tuple[str, float, float]:
+        """``(kind, length, width)`` of an object, read from SUMO on first sight and cached."""
+        ts = self.ts
+        if person:
+            kind = self._kinds.get(obj_id, "pedestrian")
+            st = (kind, float(ts.person.getLength(obj_id)), float(ts.person.getWidth(obj_id)))
+        else:
+            kind = self.kind_of(obj_id, ts.vehicle.getVehicleClass(obj_id))
+            st = (kind, float(ts.vehicle.getLength(obj_id)), float(ts.vehicle.getWidth(obj_id)))
+        self._static[obj_id] = st
+        return st
 
     def snapshot(self) -> Snapshot:
         """All objects after the last step (cached until the next step)."""
         if self._snapshot is not None:
             return self._snapshot
         c = self._c
+        pos_key, angle_key, speed_key = c.VAR_POSITION, c.VAR_ANGLE, c.VAR_SPEED
+        static = self._static
         ids: list[str] = []
         kinds: list[str] = []
         rows: list[tuple[float, float, float, float, float, float]] = []
-        lanes: list[str] = []
-        veh = self.ts.vehicle.getAllSubscriptionResults()
-        for vid, r in veh.items():
-            if vid == EGO_ID or c.VAR_POSITION not in r:
-                continue
-            x, y = r[c.VAR_POSITION]
-            if x < -1e9:  # not yet inserted
-                continue
-            ids.append(vid)
-            kinds.append(self.kind_of(vid, r[c.VAR_VEHICLECLASS]))
-            rows.append((x, y, r[c.VAR_ANGLE], r[c.VAR_SPEED], r[c.VAR_LENGTH], r[c.VAR_WIDTH]))
-            lanes.append(r[c.VAR_LANE_ID])
-        per = self.ts.person.getAllSubscriptionResults()
-        for pid, r in per.items():
-            pos = r.get(c.VAR_POSITION)
-            if pos is None or pos[0] < -1e9:  # a type entry, or not yet walking
-                continue
-            size = self._person_size.get(pid)
-            if size is None:
-                size = self._person_size[pid] = (self.ts.person.getLength(pid), self.ts.person.getWidth(pid))
-            ids.append(pid)
-            kinds.append(self._registry.kinds.get(pid, "pedestrian"))
-            rows.append((pos[0], pos[1], r[c.VAR_ANGLE], r[c.VAR_SPEED], size[0], size[1]))
-            lanes.append(r[c.VAR_LANE_ID])
+        for person, results in (
+            (False, self.ts.vehicle.getAllSubscriptionResults()),
+            (True, self.ts.person.getAllSubscriptionResults()),
+        ):
+            for oid, r in results.items():
+                pos = r.get(pos_key)
+                # no position: a type entry; x < -1e9: not yet inserted / walking
+                if pos is None or pos[0] < -1e9 or oid == EGO_ID:
+                    continue
+                kind, length, width = static.get(oid) or self._static_of(oid, person)
+                ids.append(oid)
+                kinds.append(kind)
+                rows.append((pos[0], pos[1], r[angle_key], r[speed_key], length, width))
         arr = np.asarray(rows, dtype=np.float64).reshape(-1, 6)
-        xc, yc, yaw = pose_from_sumo(arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 4])
+        yaw = yaw_from_sumo_angle(arr[:, 2])
+        cos, sin = np.cos(yaw), np.sin(yaw)
+        half = 0.5 * arr[:, 4]
         speed = arr[:, 3]
         self._snapshot = Snapshot(
-            time_s=self.time_s,
+            time_s=self._time_s,
             ids=tuple(ids),
             kinds=tuple(kinds),
-            x=xc,
-            y=yc,
+            x=arr[:, 0] - half * cos,  # SUMO's position is the front bumper: box centre
+            y=arr[:, 1] - half * sin,
             yaw=yaw,
-            vx=speed * np.cos(yaw),
-            vy=speed * np.sin(yaw),
+            vx=speed * cos,
+            vy=speed * sin,
             speed=speed,
-            length=arr[:, 4].copy(),
-            width=arr[:, 5].copy(),
-            lane_ids=tuple(lanes),
+            length=arr[:, 4],
+            width=arr[:, 5],
         )
         return self._snapshot
 
