@@ -5,7 +5,10 @@ chatter, including the worker processes', goes to stderr):
 
 * ``env_single`` (one per net): :class:`~drarl_sumo.envs.traffic.TrafficEnv` with
   ``decision_steps=1`` (one 0.1 s SUMO step per env step) in this process, uniformly random
-  actions, ``--steps`` steps including the resets they lead to.
+  actions (drawn before timing, as for highway-env), ``--steps`` steps including the resets
+  they lead to.
+* ``env_decision`` (one per net): the same with the env's own decision period
+  (``decision_steps=3``: 0.3 s per env step, the layout pretraining collects in).
 * ``env_torchrl_single`` (one per net): the same env through
   :func:`~drarl_sumo.rl.sac.make_torchrl_env` in this process, the rollout below on one env, to
   tell the TorchRL wrapper's cost from the worker processes'.
@@ -17,7 +20,8 @@ chatter, including the worker processes', goes to stderr):
   (256, 256) and (128, 128), batch 256, with 1 and 2 torch threads.
 * ``highway_fast`` (single and 2-worker) and ``env_vs_highway`` (one per net and layout):
   gymnasium's ``highway-fast-v0`` in the same two layouts, and the ratio of simulated seconds per
-  wall second, ``drarl / highway``. Without highway-env (or with ``--skip-highway``) one
+  wall second, ``drarl / highway``, for ``single`` (0.1 s steps), ``decision`` (0.3 s steps; both
+  against single-process highway) and ``parallel``. Without highway-env (or with ``--skip-highway``) one
   ``{"benchmark": "highway_fast", "highway_fast": "not installed" | "skipped"}`` line is printed.
 
 Every rate excludes start-up (process spawn, SUMO start, the first reset); later resets are
@@ -62,43 +66,36 @@ def _common() -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------- drarl env
-def _drarl_step_s(net: str) -> tuple[float, float]:
+def _drarl_step_s(net: str, overrides: dict[str, Any] | None = None) -> tuple[float, float]:
     """Simulated seconds per env step and per reset warm-up of the env under test [s]."""
     from drarl_sumo.envs.traffic import TrafficEnvConfig
     from drarl_sumo.sim.session import SimConfig
 
-    cfg = TrafficEnvConfig.from_overrides(net, DRARL_OVERRIDES)
+    cfg = TrafficEnvConfig.from_overrides(net, DRARL_OVERRIDES if overrides is None else overrides)
     dt = SimConfig(net=net).step_length_s  # TrafficEnv starts SUMO with the default step
     return cfg.decision_steps * dt, round(cfg.warmup_s / dt) * dt
 
 
-def bench_env_single(net: str, steps: int) -> dict[str, Any]:
-    """Random actions on one TrafficEnv in this process."""
-    from drarl_sumo.envs.traffic import TrafficEnv, TrafficEnvConfig
+def _timed_steps(env: Any, actions: list[Any]) -> dict[str, Any]:
+    """Reset (untimed: start-up), then one ``env.step`` per action, resetting when an episode ends.
 
-    step_s, warmup_s = _drarl_step_s(net)
-    env = TrafficEnv(TrafficEnvConfig.from_overrides(net, DRARL_OVERRIDES))
-    row = {"benchmark": "env_single", "net": net, **_common()}
-    try:
-        env.action_space.seed(SEED)
-        t0 = time.perf_counter()
-        env.reset(seed=SEED)  # starts SUMO: start-up, not timed
-        startup_s = time.perf_counter() - t0
-        resets, reset_wall_s = 0, 0.0
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            _, _, terminated, truncated, _ = env.step(env.action_space.sample())
-            if terminated or truncated:
-                r0 = time.perf_counter()
-                env.reset()
-                reset_wall_s += time.perf_counter() - r0
-                resets += 1
-        wall_s = time.perf_counter() - t0
-    finally:
-        env.close()
-    sim_s = steps * step_s
+    The actions are drawn before timing, so the action sampler's cost is nobody's.
+    """
+    t0 = time.perf_counter()
+    env.reset(seed=SEED)
+    startup_s = time.perf_counter() - t0
+    resets, reset_wall_s = 0, 0.0
+    t0 = time.perf_counter()
+    for action in actions:
+        _, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            r0 = time.perf_counter()
+            env.reset()
+            reset_wall_s += time.perf_counter() - r0
+            resets += 1
+    wall_s = time.perf_counter() - t0
+    steps = len(actions)
     return {
-        **row,
         "steps": steps,
         "resets": resets,
         "wall_s": round(wall_s, 3),
@@ -106,9 +103,33 @@ def bench_env_single(net: str, steps: int) -> dict[str, Any]:
         "startup_s": round(startup_s, 3),
         "env_steps_per_s": round(steps / wall_s, 1),
         "env_steps_per_s_without_resets": round(steps / max(wall_s - reset_wall_s, 1e-9), 1),
+    }
+
+
+def _sampled_actions(space: Any, steps: int) -> list[Any]:
+    space.seed(SEED)
+    return [space.sample() for _ in range(steps)]
+
+
+def bench_env_single(net: str, steps: int, overrides: dict[str, Any], name: str) -> dict[str, Any]:
+    """Random actions on one TrafficEnv in this process."""
+    from drarl_sumo.envs.traffic import TrafficEnv, TrafficEnvConfig
+
+    step_s, warmup_s = _drarl_step_s(net, overrides)
+    env = TrafficEnv(TrafficEnvConfig.from_overrides(net, overrides))
+    row = {"benchmark": name, "net": net, "decision_steps": env.config.decision_steps, **_common()}
+    try:
+        timed = _timed_steps(env, _sampled_actions(env.action_space, steps))
+    finally:
+        env.close()
+    sim_s = steps * step_s
+    wall_s = timed["wall_s"]
+    return {
+        **row,
+        **timed,
         "sim_s_per_step": step_s,
         "sim_s_per_wall_s": round(sim_s / wall_s, 2),
-        "sumo_s_per_wall_s": round((sim_s + resets * warmup_s) / wall_s, 2),
+        "sumo_s_per_wall_s": round((sim_s + timed["resets"] * warmup_s) / wall_s, 2),
     }
 
 
@@ -307,29 +328,14 @@ def bench_highway_single(steps: int) -> dict[str, Any]:
         **_common(),
     }
     try:
-        env.action_space.seed(SEED)
-        t0 = time.perf_counter()
-        env.reset(seed=SEED)
-        startup_s = time.perf_counter() - t0
-        resets = 0
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            _, _, terminated, truncated, _ = env.step(env.action_space.sample())
-            if terminated or truncated:
-                env.reset()
-                resets += 1
-        wall_s = time.perf_counter() - t0
+        timed = _timed_steps(env, _sampled_actions(env.action_space, steps))
     finally:
         env.close()
     return {
         **row,
-        "steps": steps,
-        "resets": resets,
-        "wall_s": round(wall_s, 3),
-        "startup_s": round(startup_s, 3),
-        "env_steps_per_s": round(steps / wall_s, 1),
+        **timed,
         "sim_s_per_step": step_s,
-        "sim_s_per_wall_s": round(steps * step_s / wall_s, 2),
+        "sim_s_per_wall_s": round(steps * step_s / timed["wall_s"], 2),
     }
 
 
@@ -415,8 +421,12 @@ def main(argv: list[str] | None = None) -> int:
     drarl: dict[tuple[str, str], float] = {}
     for net in args.nets:
         log(f"env_single {net}, {args.steps} steps")
-        row = bench_env_single(net, args.steps)
+        row = bench_env_single(net, args.steps, DRARL_OVERRIDES, "env_single")
         drarl[net, "single"] = row["sim_s_per_wall_s"]
+        emit(row)
+        log(f"env_decision {net}, {args.steps} steps")
+        row = bench_env_single(net, args.steps, {}, "env_decision")
+        drarl[net, "decision"] = row["sim_s_per_wall_s"]
         emit(row)
     for net in args.nets:
         log(f"env_torchrl_single {net}, {args.steps} steps")
@@ -441,14 +451,18 @@ def main(argv: list[str] | None = None) -> int:
     log(f"highway_fast parallel, {args.steps} steps over {WORKERS} workers")
     parallel = bench_highway_parallel(args.steps)
     emit(parallel)
-    highway = {"single": single["sim_s_per_wall_s"], "parallel": parallel["sim_s_per_wall_s"]}
+    highway = {
+        "single": single["sim_s_per_wall_s"],
+        "decision": single["sim_s_per_wall_s"],
+        "parallel": parallel["sim_s_per_wall_s"],
+    }
     for (net, layout), sim_rate in drarl.items():
         emit(
             {
                 "benchmark": "env_vs_highway",
                 "net": net,
                 "layout": layout,
-                "workers": 1 if layout == "single" else WORKERS,
+                "workers": WORKERS if layout == "parallel" else 1,
                 "drarl_sim_s_per_wall_s": sim_rate,
                 "highway_sim_s_per_wall_s": highway[layout],
                 "ratio_drarl_over_highway": round(sim_rate / highway[layout], 4),
