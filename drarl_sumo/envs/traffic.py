@@ -194,6 +194,8 @@ class TrafficEnv(gym.Env):
         if not self._traffic.clear_start(self._route[0], start.s + self._ego.length_m + 10.0):
             raise SimError(f"the start of route {route_name!r} on {cfg.net} never became clear")
         self._ego.spawn()
+        self._hidden: frozenset[str] = frozenset()
+        self._start_scenario(rng, options or {})
         sim.step()
         self._t_start = sim.time_s
         self._prev_action = (0.0, 0.0)
@@ -218,6 +220,7 @@ class TrafficEnv(gym.Env):
         for sub in range(cfg.decision_steps):
             ego.apply(a_lon, a_lat)
             self._traffic.step()
+            self._scripted_step()
             sim.step()
             if fast and sub < cfg.decision_steps - 1:
                 # between decisions only the objects that can reach the ego matter
@@ -241,21 +244,9 @@ class TrafficEnv(gym.Env):
         if rel is None:  # the decision ended early (a collision between sub-steps)
             view = self._view()
             rel = relative_objects(view, snap.kinds, snap.x, snap.y, snap.vx, snap.vy)
-        elapsed = sim.time_s - self._t_start
-        stuck = self._stuck.update(
-            ego.state.v_s, road_is_free_rel(rel.rx, rel.ry, cfg.stuck), cfg.decision_steps * sim.dt
-        )
-        passed = ego.state.s >= self._reference.length_m - ego.length_m
-        outcome = ""
-        if collided:
-            outcome = "collision"
-        elif passed:
-            outcome = "passed"
-        elif stuck:
-            outcome = "stuck"
-        elif elapsed >= self._time_limit:
-            outcome = "timeout"
-        terminated = outcome in ("collision", "passed", "stuck")
+        rel = self._perceived(rel, snap)
+        outcome = self._scenario_outcome(snap, self._outcome(collided, rel))
+        terminated = outcome in ("collision", "passed", "stuck", "takeover")
         truncated = outcome == "timeout"
         info = {
             "r_e": np.float32(terms["r_e"]),
@@ -273,6 +264,50 @@ class TrafficEnv(gym.Env):
             self._finish(outcome)
         reward = float(terms["r_e"] + terms["r_p"] + terms["r_c"])
         return self._observe(snap, view, rel), reward, terminated, truncated, info
+
+    def _outcome(self, collided: bool, rel: RelativeObjects) -> str:
+        """``collision | passed | stuck | timeout`` after a decision, or ``""`` (goes on)."""
+        cfg, sim, ego = self.config, self._sim, self._ego
+        assert sim is not None
+        assert ego is not None
+        free = road_is_free_rel(rel.rx, rel.ry, cfg.stuck)
+        stuck = self._stuck.update(ego.state.v_s, free, cfg.decision_steps * sim.dt)
+        if collided:
+            return "collision"
+        if ego.state.s >= self._reference.length_m - ego.length_m:
+            return "passed"
+        if stuck:
+            return "stuck"
+        if sim.time_s - self._t_start >= self._time_limit:
+            return "timeout"
+        return ""
+
+    # ------------------------------------------------------- scenario hooks
+    # The pretraining env has no scenario: these do nothing. Scenario envs
+    # (drarl_sumo.scenarios.runner) override them.
+    def _start_scenario(self, rng: np.random.Generator, options: dict[str, Any]) -> None:
+        """Called once per episode, after the ego is spawned and before its first step."""
+
+    def _scripted_step(self) -> None:
+        """Called before every SUMO step (after the ego's pose and the traffic top-up)."""
+
+    def _scenario_outcome(self, snap: Snapshot, outcome: str) -> str:
+        """The decision's outcome given the env's own (``""`` while the episode goes on)."""
+        return outcome
+
+    def _perceived(self, rel: RelativeObjects, snap: Snapshot) -> RelativeObjects:
+        """``rel`` without the objects in ``self._hidden`` (what the policy does not perceive)."""
+        if not self._hidden:
+            return rel
+        keep = np.array([oid not in self._hidden for oid in snap.ids], dtype=bool)
+        return RelativeObjects(
+            kinds=tuple(k for k, v in zip(rel.kinds, keep, strict=True) if v),
+            rx=rel.rx[keep],
+            ry=rel.ry[keep],
+            rvx=rel.rvx[keep],
+            rvy=rel.rvy[keep],
+            dist=rel.dist[keep],
+        )
 
     def close(self) -> None:
         if self._sim is not None:
@@ -315,7 +350,9 @@ class TrafficEnv(gym.Env):
         self, snap: Snapshot, view: EgoView | None = None, rel: RelativeObjects | None = None
     ) -> np.ndarray:
         view = view or self._view()
-        rel = rel or relative_objects(view, snap.kinds, snap.x, snap.y, snap.vx, snap.vy)
+        rel = rel or self._perceived(
+            relative_objects(view, snap.kinds, snap.x, snap.y, snap.vx, snap.vy), snap
+        )
         obs = build_observation_rel(view, rel, self.config.observation)
         return np.clip(obs, -10.0, 10.0, out=obs)
 
