@@ -13,9 +13,12 @@ import sys
 import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
 from drarl_sumo.errors import ConfigError, DrarlError
+
+if TYPE_CHECKING:
+    from drarl_sumo.scenarios.labels import CaseLabel
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERNAL = 1
@@ -152,13 +155,57 @@ def cmd_case_validate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _label_title(case_id: str, label: CaseLabel) -> str:
+    """Panel / plot title naming the case, its family and its ground-truth reason objects."""
+    reasons = ", ".join(r.id for r in label.reason_objects) or "no reason objects (casual / non-policy)"
+    return f"{label.family}: {case_id}\n{reasons}"
+
+
 def cmd_case_plot(args: argparse.Namespace) -> int:
+    from drarl_sumo.errors import CaseFormatError
     from drarl_sumo.mcap_io import read_case
+    from drarl_sumo.scenarios.labels import label_for, read_labels
     from drarl_sumo.viz import plot_case
 
     case = read_case(args.file, limits=_limits(args))
-    out = plot_case(case, args.output)
+    if args.labels is None:
+        out = plot_case(case, args.output)
+    else:
+        label = label_for(read_labels(args.labels), case.case_id)
+        if label is None:
+            raise CaseFormatError(f"case {case.case_id!r} of {args.file} has no label in {args.labels}")
+        out = plot_case(
+            case, args.output, highlight=label.highlight(), title=_label_title(case.case_id, label)
+        )
     print(f"wrote {out}")
+    return 0
+
+
+def cmd_gallery(args: argparse.Namespace) -> int:
+    from drarl_sumo.errors import CaseFormatError, ConfigError
+    from drarl_sumo.mcap_io import read_case
+    from drarl_sumo.scenarios.labels import LABELS_FILE, read_labels
+    from drarl_sumo.viz import plot_gallery
+
+    folder = Path(args.dir)
+    if not folder.is_dir():
+        raise ConfigError(f"not a folder: {folder}")
+    labels = read_labels(folder / LABELS_FILE)
+    chosen = [lab for lab in labels if args.family is None or lab.family == args.family]
+    if not chosen:
+        families = ", ".join(sorted({lab.family for lab in labels})) or "none"
+        what = f"of family {args.family!r} " if args.family is not None else ""
+        raise ConfigError(f"no cases {what}in {folder / LABELS_FILE} (families: {families})")
+    entries = []
+    for label in chosen[: args.max]:
+        case = read_case(folder / label.file, limits=_limits(args))
+        if case.case_id != label.case_id:
+            raise CaseFormatError(
+                f"{folder / label.file}: holds case {case.case_id!r}, its label says {label.case_id!r}"
+            )
+        entries.append((case, label.highlight(), _label_title(case.case_id, label)))
+    out = plot_gallery(entries, args.output, cols=args.cols)
+    print(f"wrote {out}: {len(entries)} of {len(chosen)} cases")
     return 0
 
 
@@ -336,6 +383,17 @@ def _add_policy_parsers(sub: argparse._SubParsersAction, nets: tuple[str, ...]) 
     p.set_defaults(func=cmd_history)
 
 
+def _add_gallery_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("gallery", help="one PNG grid of bird's-eye plots of the labelled cases of a folder")
+    p.add_argument("dir", help="folder holding labels.jsonl (case paths are relative to it)")
+    p.add_argument("-o", "--output", required=True, help="output .png")
+    p.add_argument("--family", default=None, help="only the cases of this family")
+    p.add_argument("--max", type=_positive_int, default=12, help="at most this many cases (default 12)")
+    p.add_argument("--cols", type=_positive_int, default=4, help="panels per row (default 4)")
+    _add_limit_args(p)
+    p.set_defaults(func=cmd_gallery)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``drarl`` argument parser."""
     from drarl_sumo.nets import known_nets
@@ -368,8 +426,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = case.add_parser("plot", help="bird's-eye PNG of a case")
     p.add_argument("file", type=_existing_file)
     p.add_argument("-o", "--output", required=True, help="output .png")
+    p.add_argument(
+        "--labels",
+        type=_existing_file,
+        default=None,
+        help="labels.jsonl: highlight the case's ground-truth reason objects",
+    )
     _add_limit_args(p)
     p.set_defaults(func=cmd_case_plot)
+    _add_gallery_parser(sub)
 
     sim = sub.add_parser("sim", help="run cases in SUMO").add_subparsers(
         dest="sim_command", required=True, parser_class=_Parser

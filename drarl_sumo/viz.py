@@ -5,6 +5,8 @@ matplotlib runs headless (Agg); every function writes a PNG and returns its path
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from pathlib import Path
 
 import matplotlib as mpl
@@ -70,7 +72,13 @@ def draw_net(ax: plt.Axes, net: str) -> None:
 
 
 def plot_case(
-    case: Case, out: str | Path, *, highlight: dict[str, float] | None = None, ax: plt.Axes | None = None
+    case: Case,
+    out: str | Path | None,
+    *,
+    highlight: dict[str, float] | None = None,
+    ax: plt.Axes | None = None,
+    title: str | None = None,
+    legend: bool = True,
 ) -> Path | None:
     """Bird's-eye view of a case.
 
@@ -79,6 +87,8 @@ def plot_case(
         out: PNG path (ignored when ``ax`` is given).
         highlight: object id -> onset time [s] to emphasise (e.g. ground-truth reason objects).
         ax: draw into these axes instead of a new figure.
+        title: the axes title (default: case id, net, duration and object count).
+        legend: draw the legend.
 
     Returns:
         The PNG path, or None when drawing into ``ax``.
@@ -91,14 +101,16 @@ def plot_case(
     obj = case.objects
     kd = case.disengagement_frame
     highlight = highlight or {}
-    seen_kinds: set[str] = set()
+    seen_labels: set[str] = set()
     for i, oid in enumerate(obj.ids):
         v = obj.valid[i]
         kind = obj.kinds[i]
         colour = KIND_COLOURS.get(kind, "black")
         hot = oid in highlight
-        label = kind if kind not in seen_kinds else None
-        seen_kinds.add(kind)
+        # a highlighted track is crimson whatever its kind: it gets its own legend entry
+        key = "reason object" if hot else kind
+        label = key if key not in seen_labels else None
+        seen_labels.add(key)
         ax.plot(
             obj.x[i, v],
             obj.y[i, v],
@@ -166,15 +178,78 @@ def plot_case(
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_title(
-        f"{case.case_id}  ({case.net}, {case.duration_s:.1f} s, {obj.num_objects} objects)", fontsize=10
-    )
-    ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
+    if title is None:
+        title = f"{case.case_id}  ({case.net}, {case.duration_s:.1f} s, {obj.num_objects} objects)"
+    ax.set_title(title, fontsize=10)
+    if legend:
+        ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
     if not own:
         return None
+    fig.tight_layout()
+    return _save_png(fig, out, dpi=110)
+
+
+def _save_png(fig: plt.Figure, out: str | Path | None, *, dpi: int) -> Path:
+    """Write ``fig`` to ``out`` (creating its folder) and close it."""
+    if out is None:
+        plt.close(fig)
+        raise ValueError("a figure of its own needs an output path")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
+    fig.savefig(out, dpi=dpi)
     plt.close(fig)
     return out
+
+
+#: Size of one gallery panel [in]; at :data:`GALLERY_DPI` a panel is 450 x 450 px.
+GALLERY_PANEL_IN = 4.5
+GALLERY_DPI = 100
+
+
+def plot_gallery(
+    entries: Sequence[tuple[Case, dict[str, float], str]], out: str | Path, *, cols: int = 4
+) -> Path:
+    """A grid of bird's-eye plots, one panel per case, written as one PNG.
+
+    The grid has ``min(cols, len(entries))`` columns and as many rows as needed; each panel is
+    :data:`GALLERY_PANEL_IN` inches square, so the PNG is ``(columns x 450, rows x 450)`` px.
+    Only the first panel carries a legend.
+
+    Args:
+        entries: ``(case, highlight, title)`` per panel; ``highlight`` maps object id -> onset
+            time [s] (see :func:`plot_case`).
+        out: PNG path.
+        cols: maximum number of columns.
+
+    Returns:
+        The PNG path.
+
+    Raises:
+        ValueError: no entries, or ``cols < 1``.
+    """
+    if not entries:
+        raise ValueError("plot_gallery needs at least one case")
+    if cols < 1:
+        raise ValueError(f"cols must be >= 1, got {cols}")
+    ncols = min(cols, len(entries))
+    nrows = math.ceil(len(entries) / ncols)
+    fig, axes = plt.subplots(
+        nrows,
+        ncols,
+        figsize=(GALLERY_PANEL_IN * ncols, GALLERY_PANEL_IN * nrows),
+        squeeze=False,
+        layout="constrained",
+    )
+    flat = axes.ravel()
+    for n, (case, highlight, title) in enumerate(entries):
+        ax = flat[n]
+        plot_case(case, None, highlight=highlight, ax=ax, title=title, legend=False)
+        ax.title.set_fontsize(8)
+        ax.tick_params(labelsize=6)
+        ax.xaxis.label.set_fontsize(7)
+        ax.yaxis.label.set_fontsize(7)
+        if n == 0:
+            ax.legend(loc="upper right", fontsize=6, framealpha=0.9)
+    for ax in flat[len(entries) :]:
+        ax.set_axis_off()
+    return _save_png(fig, out, dpi=GALLERY_DPI)
