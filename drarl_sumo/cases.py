@@ -334,6 +334,26 @@ class Case:
             return self.num_frames - 1
         return right if self.t[right] - time < time - self.t[right - 1] else right - 1
 
+    def window(self, k0: int, k1: int) -> Case:
+        """Frames ``k0 .. k1 - 1`` of this case (objects never seen in them dropped).
+
+        The disengagement time must lie in the window (it is not moved).
+        """
+        k0, k1 = max(int(k0), 0), min(int(k1), self.num_frames)
+        if k1 <= k0:
+            raise CaseFormatError(f"empty window: frames [{k0}, {k1}) of a {self.num_frames}-frame case")
+        ego = self.ego
+        cut_ego = dataclasses.replace(
+            ego, **{name: getattr(ego, name)[k0:k1] for name in ("x", "y", "yaw", "vx", "vy")}
+        )
+        obj = self.objects
+        seen = np.flatnonzero(obj.valid[:, k0:k1].any(axis=1))
+        kept = obj.take(seen)
+        cut_obj = dataclasses.replace(
+            kept, **{name: getattr(kept, name)[:, k0:k1] for name in (*_STATE_FIELDS, "valid")}
+        )
+        return dataclasses.replace(self, t=self.t[k0:k1], ego=cut_ego, objects=cut_obj)
+
     def canonical(self) -> Case:
         """This case with its objects in order of first appearance (the order MCAP reading gives)."""
         objects = self.objects.sorted_by_first_appearance()

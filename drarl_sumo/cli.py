@@ -61,6 +61,13 @@ def _seconds(text: str) -> float:
     return value
 
 
+def _existing_dir(text: str) -> Path:
+    path = Path(text)
+    if not path.is_dir():
+        raise argparse.ArgumentTypeError(f"no such folder: {text}")
+    return path
+
+
 def _existing_file(text: str) -> Path:
     path = Path(text)
     if not path.exists():
@@ -290,6 +297,10 @@ def cmd_evaluate_policy(args: argparse.Namespace) -> int:
     from drarl_sumo.rl.evaluate import evaluate_policy
     from drarl_sumo.rl.policy import load_policy
 
+    if (args.net is None) == (args.suite is None):
+        raise ConfigError("give exactly one of --net NET (random traffic) or --suite DIR (generated cases)")
+    if args.suite is not None:
+        return _evaluate_suite(args)
     policy = load_policy(args.policy, args.net)
     result = evaluate_policy(
         policy, args.net, args.episodes, args.seed, env_overrides=policy.env_overrides, progress=not args.json
@@ -308,6 +319,36 @@ def cmd_evaluate_policy(args: argparse.Namespace) -> int:
             f"  route {route}: {r['episodes']} episodes, pass {r['pass_rate']:.1%}, "
             f"collision {r['collision_rate']:.1%}, stuck {r['stuck_rate']:.1%}"
         )
+    return 0
+
+
+def _evaluate_suite(args: argparse.Namespace) -> int:
+    from drarl_sumo.scenarios.generate import evaluate_suite
+
+    result = evaluate_suite(args.policy, args.suite, progress=not args.json)
+    if args.json:
+        _print_json(result)
+        return 0
+    print(
+        f"{args.policy} on suite {args.suite}: {result['episodes']} cases, "
+        f"mean reward {result['mean_reward']:.3f}, pass {result['pass_rate']:.1%}, "
+        f"collision {result['collision_rate']:.1%}, stuck {result['stuck_rate']:.1%}, "
+        f"timeout {result['timeout_rate']:.1%}, would-be takeovers {result['takeover_rate']:.1%}, "
+        f"failures (collision or takeover) {result['failure_rate']:.1%}"
+    )
+    return 0
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    from drarl_sumo.scenarios.generate import PAPER_SIZES, generate
+
+    n = args.n if args.n is not None else PAPER_SIZES.get(args.family, 100)
+    report = generate(args.family, n, args.seed, args.out, policy=args.policy, progress=not args.quiet)
+    r = report.to_json()
+    print(
+        f"wrote {r['accepted']} {args.family} cases to {args.out} "
+        f"({r['attempts']} scenario draws, acceptance {r['acceptance_rate']:.0%})"
+    )
     return 0
 
 
@@ -365,11 +406,23 @@ def _add_policy_parsers(sub: argparse._SubParsersAction, nets: tuple[str, ...]) 
     p.add_argument(
         "--policy", required=True, help="'original' (the shipped policy) or a policy.pt / run folder"
     )
-    p.add_argument("--net", required=True, choices=nets)
+    p.add_argument("--net", choices=nets, help="random traffic on this net")
+    p.add_argument("--suite", type=_existing_dir, help="re-run every case of a `drarl generate` folder")
     p.add_argument("--episodes", type=_positive_int, default=100)
     p.add_argument("--seed", type=_nonneg_int, default=777)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_evaluate_policy)
+
+    from drarl_sumo.scenarios.spec import family_names
+
+    p = sub.add_parser("generate", help="generate disengagement cases of a scenario family (+ labels.jsonl)")
+    p.add_argument("family", choices=family_names())
+    p.add_argument("--n", type=_positive_int, default=None, help="cases (default: the paper's size)")
+    p.add_argument("--seed", type=_nonneg_int, default=0)
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--policy", default="original", help="the ego: 'original' or a policy.pt / run folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_generate)
 
     p = sub.add_parser(
         "history", help="regenerate the policy's history (data D) by rolling it out in random traffic"

@@ -23,12 +23,10 @@ short label (``"truncated MCAP:"``, ``"missing channel:"``, ...) followed by the
 
 from __future__ import annotations
 
-import contextlib
 import io
 import json
 import math
 import os
-import secrets
 import struct
 import zlib
 from collections.abc import Iterator
@@ -55,7 +53,7 @@ from drarl_sumo.cases import (
     EgoTrack,
     ObjectTracks,
 )
-from drarl_sumo.durable import fsync_dir
+from drarl_sumo.durable import write_bytes_atomic
 from drarl_sumo.errors import CaseFormatError, ConfigError
 
 PROFILE = "drarl"
@@ -275,22 +273,7 @@ def write_case(case: Case, path: str | os.PathLike[str], *, limits: CaseLimits |
         CaseFormatError: the case is invalid (nothing is written).
         OSError: the file system refused the write.
     """
-    path = Path(path)
-    data = case_to_bytes(case, limits=limits)
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-        raise
-    fsync_dir(path.parent)
-    return path
+    return write_bytes_atomic(Path(path), case_to_bytes(case, limits=limits))
 
 
 # ==================================================================================== reading

@@ -18,7 +18,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from drarl_sumo.durable import fsync_dir
+from drarl_sumo.durable import write_text_atomic
 from drarl_sumo.errors import CaseFormatError
 
 LABELS_FILE = "labels.jsonl"
@@ -107,12 +107,4 @@ def write_labels(path: str | os.PathLike[str], labels: list[CaseLabel]) -> Path:
     """Write ``labels.jsonl`` atomically (temp file, fsync, rename)."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.tmp")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        for lab in labels:
-            fh.write(json.dumps(lab.to_json(), sort_keys=True) + "\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, p)
-    fsync_dir(p.parent)
-    return p
+    return write_text_atomic(p, "".join(json.dumps(lab.to_json(), sort_keys=True) + "\n" for lab in labels))

@@ -232,13 +232,13 @@ class LogReplay:
                 ts.vehicle.setWidth(oid, float(obj.width_m[i]))
                 ts.vehicle.setSpeedMode(oid, 0)
                 ts.vehicle.setLaneChangeMode(oid, 0)
-                ts.vehicle.subscribe(oid, self.sim._veh_vars)
+                self.sim.subscribe(oid)
         except SimError:
             raise
         except Exception as err:
             raise SimError(f"cannot add replayed {kind} {oid!r}: {err}") from err
         if kind == "pedestrian":
-            ts.person.subscribe(oid, self.sim._per_vars)
+            self.sim.subscribe(oid, person=True)
         self.sim.register(oid, kind)
         self._present.add(oid)
 

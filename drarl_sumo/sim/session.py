@@ -348,6 +348,15 @@ class SumoSim:
         self._kinds[obj_id] = kind
         self._static.pop(obj_id, None)
 
+    def subscribe(self, obj_id: str, *, person: bool = False) -> None:
+        """Subscribe an object the snapshot would otherwise miss.
+
+        Objects that depart on their own are subscribed when they depart; a person or vehicle
+        placed with ``moveToXY`` before it departed never shows up among the departed.
+        """
+        domain = self.ts.person if person else self.ts.vehicle
+        domain.subscribe(obj_id, self._per_vars if person else self._veh_vars)
+
     def remove(self, obj_id: str, *, person: bool = False) -> None:
         """Take a vehicle (or person) out of the simulation.
 

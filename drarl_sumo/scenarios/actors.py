@@ -1,0 +1,417 @@
+"""The scripted actors of the scenario families: who behaves abnormally, how, and when.
+
+Every actor is a SUMO object (a person or a vehicle, so SUMO's own agents see it) whose pose the
+script writes with ``moveToXY`` before each SUMO step. Its abnormal behaviour starts at an
+*onset* triggered by the ego, as in reality: the ego's time-to-arrival at the conflict point (a
+rush) or the ego's position on its route (a cut-in). ``onset_time`` is the simulation time of
+that trigger: the ground truth a label carries.
+
+- :class:`RushActor`: a pedestrian or cyclist waiting at the kerb of a crossing on the ego's path.
+  ``rush``: at the onset it accelerates across against priority, timed (``arrival_offset_s``)
+  to reach the ego's path about when the ego does. ``mild``: a slight start (a step or two
+  towards the kerb), then it waits until the ego has passed and crosses normally.
+- :class:`OvertakeActor`: a vehicle following the ego on the two-lane road. ``cut_in``: at the
+  onset it swings out into the opposite lane, passes the ego and, with an oncoming car on its
+  way, cuts back in sharply ``cut_gap_m`` in front of it. ``mild``: it closes up and drifts a
+  little towards the centre line inside its own lane, then drops back.
+- :func:`place_debris`: static debris on the ego's route (the non-policy family).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from drarl_sumo.errors import ConfigError, SimError
+from drarl_sumo.sim.ego import Ego, ReferenceLine
+from drarl_sumo.sim.geometry import sumo_from_pose
+from drarl_sumo.sim.netgeom import lane_points, nearest_lane
+from drarl_sumo.sim.session import SumoSim
+from drarl_sumo.sim.spawn import DriverParamRanges, spawn_debris, spawn_vehicle
+
+#: Ids of scripted actors look like background traffic (``bg_<kind><n>``; the generator counts
+#: from 1): an id must not tell the reasoning which object is abnormal.
+RUSH_IDS = {"pedestrian": "bg_ped0", "cyclist": "bg_bike0"}
+OVERTAKER_ID = "bg_veh0"
+ONCOMING_ID = "bg_veh00"
+DEBRIS_ID = "bg_static0"
+
+_WALK_SPEED = {"pedestrian": 1.2, "cyclist": 3.5}
+_SIZE = {"pedestrian": (0.3, 0.5), "cyclist": (1.8, 0.65)}  # the vtypes "ped" and "bike"
+
+
+def _smooth(u: float) -> float:
+    """0 -> 1 cosine ramp for ``u`` in [0, 1] (clipped)."""
+    u = min(max(u, 0.0), 1.0)
+    return 0.5 - 0.5 * math.cos(math.pi * u)
+
+
+def time_to_cover(distance_m: float, accel_mps2: float, top_speed_mps: float) -> float:
+    """Time to cover ``distance_m`` from rest, accelerating at ``accel_mps2`` up to ``top_speed_mps`` [s]."""
+    if distance_m <= 0:
+        return 0.0
+    d_acc = top_speed_mps**2 / (2.0 * accel_mps2)
+    if distance_m <= d_acc:
+        return math.sqrt(2.0 * distance_m / accel_mps2)
+    return top_speed_mps / accel_mps2 + (distance_m - d_acc) / top_speed_mps
+
+
+class RushActor:
+    """A pedestrian or cyclist at a crossing of the ego's route (see the module docstring).
+
+    Args:
+        sim: the running simulation.
+        net: the net (``intersection``).
+        ego: the ego (its reference line and state are read every step).
+        params: the case's parameters: ``kind`` (pedestrian|cyclist), ``crossing`` (a crossing
+            lane id), ``side`` (near|far: the ego's right or left kerb), ``lateral_m`` (offset
+            along the road inside the crossing's width), ``curb_offset_m`` (how far back from the
+            kerb it waits), ``rush_speed_mps``, ``rush_accel_mps2``, ``arrival_offset_s``;
+            mild only: ``nudge_speed_mps``, ``nudge_s``.
+        mild: the mild variant.
+    """
+
+    def __init__(self, sim: SumoSim, net: str, ego: Ego, params: dict[str, Any], *, mild: bool) -> None:
+        self.sim, self.ego, self.mild = sim, ego, mild
+        self.kind = str(params["kind"])
+        if self.kind not in RUSH_IDS:
+            raise ConfigError(f"rush kind must be pedestrian or cyclist, got {self.kind!r}")
+        self.id = RUSH_IDS[self.kind]
+        self.p = params
+        a, b = (np.asarray(q, dtype=np.float64) for q in lane_points(net, str(params["crossing"]))[[0, -1]])
+        ref = ego.reference
+        (sa, da), (sb, db) = ref.project(*a), ref.project(*b)
+        if da * db >= 0:
+            raise ConfigError(f"crossing {params['crossing']!r} does not cross the ego's route")
+        near, far = (a, b) if da < 0 else (b, a)  # near: the ego's right-hand kerb
+        start_end, other_end = (near, far) if params["side"] == "near" else (far, near)
+        across = (other_end - start_end) / np.linalg.norm(other_end - start_end)
+        along = np.array([-across[1], across[0]])
+        lateral = float(params["lateral_m"]) * along
+        # it waits with its front `curb_offset_m` back from the kerb
+        start = start_end - across * (float(params["curb_offset_m"]) + 0.5 * _SIZE[self.kind][0]) + lateral
+        kerb_far = other_end + across * 1.0 + lateral
+        # after crossing: walk on along the far kerb, away from the junction
+        away = along if np.dot(along, kerb_far) >= 0 else -along
+        self.path = ReferenceLine(np.stack([start, kerb_far, kerb_far + 120.0 * away]))
+        # the conflict point: where the crossing line meets the ego's path
+        s_c = sa + (sb - sa) * (0.0 - da) / (db - da)
+        path_yaw = ref.pose_at(float(s_c))[2]
+        self.s_conflict = float(s_c + np.dot(lateral, (math.cos(path_yaw), math.sin(path_yaw))))
+        d_start = ref.project(*start)[1]
+        half = 0.5 * ego.width_m + 0.5 * _SIZE[self.kind][1]
+        self.reach_m = max(abs(d_start) - half, 0.0)
+        self.t_reach = time_to_cover(
+            self.reach_m, float(params["rush_accel_mps2"]), float(params["rush_speed_mps"])
+        )
+        self.u = 0.0  # arc length along the path
+        self.v = 0.0
+        self.phase = "waiting"
+        self.onset_time: float | None = None
+        self._phase_t0 = 0.0
+        self._spawn()
+
+    def _spawn(self) -> None:
+        ts, sim = self.sim.ts, self.sim
+        x, y, _ = self.path.pose_at(0.0)
+        x1, y1, _ = self.path.pose_at(self.path.length_m - 1.0)
+        try:
+            if self.kind == "pedestrian":
+                e0 = nearest_lane(sim.config.net, x, y, "pedestrian", normal_only=True).edge_id
+                e1 = nearest_lane(sim.config.net, x1, y1, "pedestrian", normal_only=True).edge_id
+                walk = sim.walking_route(e0, e1) or (e0, e1)
+                ts.person.add(self.id, walk[0], 0.0, typeID="ped")
+                ts.person.appendWalkingStage(self.id, list(walk), -1.0)
+                sim.register(self.id, "pedestrian")
+            else:
+                e0 = nearest_lane(sim.config.net, x, y, "bicycle", normal_only=True).edge_id
+                ts.vehicle.add(self.id, sim.route_id((e0,)), typeID="bike", departSpeed="0")
+                ts.vehicle.setSpeedMode(self.id, 0)
+                ts.vehicle.setLaneChangeMode(self.id, 0)
+                sim.register(self.id, "cyclist")
+            sim.subscribe(self.id, person=self.kind == "pedestrian")
+        except Exception as err:
+            raise SimError(f"cannot add the scenario's {self.kind} {self.id!r}: {err}") from err
+        self._push()
+
+    def _push(self) -> None:
+        x, y, yaw = self.path.pose_at(self.u)
+        length = _SIZE[self.kind][0]
+        xf, yf, angle = sumo_from_pose(x, y, yaw, length)
+        if self.kind == "pedestrian":
+            self.sim.ts.person.moveToXY(self.id, "", float(xf), float(yf), angle=float(angle), keepRoute=2)
+        else:
+            self.sim.ts.vehicle.moveToXY(
+                self.id, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=2
+            )
+            self.sim.ts.vehicle.setSpeed(self.id, self.v)
+
+    def ego_time_to_arrival(self) -> float:
+        """The ego front's time to reach the conflict point at its current speed [s] (inf: passed)."""
+        st = self.ego.state
+        gap = self.s_conflict - (st.s + 0.5 * self.ego.length_m)
+        if gap < 0:
+            return math.inf
+        return gap / max(st.v_s, 0.1)
+
+    def _target_speed(self, now: float) -> tuple[float, float]:
+        """(target speed, acceleration limit) of the current phase."""
+        p = self.p
+        walk = _WALK_SPEED[self.kind]
+        if self.phase == "waiting":
+            return 0.0, 3.0
+        if self.phase == "rush":
+            return float(p["rush_speed_mps"]), float(p["rush_accel_mps2"])
+        if self.phase == "nudge":
+            if now - self._phase_t0 < float(p["nudge_s"]):
+                return float(p["nudge_speed_mps"]), 2.0
+            return 0.0, 3.0
+        return walk, 1.5  # "walk": crossing normally, or walking on after the crossing
+
+    def step(self) -> None:
+        """Advance one SUMO step (call before ``sim.step()``)."""
+        now, dt = self.sim.time_s, self.sim.dt
+        if self.phase == "waiting" and self.ego_time_to_arrival() <= self.t_reach + float(
+            self.p["arrival_offset_s"]
+        ):
+            self.phase = "nudge" if self.mild else "rush"
+            self.onset_time = now + dt  # takes effect in the coming step
+            self._phase_t0 = now
+        elif self.phase == "nudge" and self.ego_time_to_arrival() == math.inf:
+            # the ego is past the conflict point: wait a moment, then cross as usual
+            if now - self._phase_t0 > float(self.p["nudge_s"]) + 1.0:
+                self.phase = "walk"
+        elif self.phase == "rush" and self.u > np.linalg.norm(self.path.points[1] - self.path.points[0]):
+            self.phase = "walk"
+        target, accel = self._target_speed(now)
+        dv = target - self.v
+        self.v += max(min(dv, accel * dt), -3.0 * dt)
+        self.u += self.v * dt
+        self._push()
+
+    def events(self) -> dict[str, Any]:
+        """What happened (for the scenario's record)."""
+        return {"onset_time": self.onset_time, "t_reach_s": self.t_reach, "s_conflict_m": self.s_conflict}
+
+
+@dataclass
+class _Frenet:
+    s: float
+    d: float
+    v: float
+
+
+class OvertakeActor:
+    """A vehicle behind the ego on a two-lane road (see the module docstring).
+
+    Args:
+        sim, ego: the simulation and the ego.
+        params: ``follow_gap_m`` (bumper gap behind the ego), ``onset_s_m`` (the ego's route
+            position that triggers the onset), cut_in: ``pass_speed_gain_mps``, ``swing_out_s``,
+            ``cut_gap_m``, ``cut_in_s``, ``after_speed_gain_mps``, ``oncoming_speed_mps``;
+            mild: ``close_gap_m``, ``drift_m``, ``drift_s``, ``hold_s``.
+        rng: draws of the oncoming car's driver.
+        mild: the mild variant.
+    """
+
+    LANE_OFFSET_M = 3.2  # opposite lane centre, left of the ego's
+
+    def __init__(
+        self, sim: SumoSim, ego: Ego, params: dict[str, Any], rng: np.random.Generator, *, mild: bool
+    ) -> None:
+        self.sim, self.ego, self.p, self.mild, self.rng = sim, ego, params, mild, rng
+        self.id = OVERTAKER_ID
+        self.length_m, self.width_m = 4.5, 1.8
+        st = ego.state
+        gap = float(params["follow_gap_m"])
+        self.f = _Frenet(s=st.s - 0.5 * (ego.length_m + self.length_m) - gap, d=0.0, v=st.v_s)
+        if self.f.s < 0.5 * self.length_m:
+            raise ConfigError(f"the ego starts too early on its route for a follower {gap} m behind it")
+        self.phase = "follow"
+        self.onset_time: float | None = None
+        self._t0 = 0.0
+        self._released = False
+        self._v_after = 0.0
+        ts = sim.ts
+        try:
+            ts.vehicle.add(self.id, sim.route_id(ego.route), typeID="npc", departSpeed="0")
+            ts.vehicle.setSpeedMode(self.id, 0)
+            ts.vehicle.setLaneChangeMode(self.id, 0)
+        except Exception as err:
+            raise SimError(f"cannot add the scenario's vehicle {self.id!r}: {err}") from err
+        sim.register(self.id, "vehicle")
+        self._push()
+
+    def _push(self) -> None:
+        x, y, yaw = self.ego.reference.pose_at(self.f.s, self.f.d)
+        xf, yf, angle = sumo_from_pose(x, y, yaw, self.length_m)
+        ts = self.sim.ts
+        ts.vehicle.moveToXY(self.id, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=2)
+        ts.vehicle.setSpeed(self.id, max(self.f.v, 0.0))
+
+    def _gap_ahead_m(self) -> float:
+        """Bumper gap from the ego's front to this vehicle's rear (negative: not yet ahead)."""
+        return self.f.s - self.ego.state.s - 0.5 * (self.ego.length_m + self.length_m)
+
+    def _spawn_oncoming(self) -> None:
+        """An oncoming car timed to meet the overtaker about 1.5 s after its cut-in."""
+        p, st = self.p, self.ego.state
+        v_pass = st.v_s + float(p["pass_speed_gain_mps"])
+        rel = float(p["pass_speed_gain_mps"])
+        to_pass = -self._gap_ahead_m() + float(p["cut_gap_m"])
+        t_cut = float(p["swing_out_s"]) + max(to_pass, 0.0) / max(rel, 0.5) + float(p["cut_in_s"])
+        v_on = float(p["oncoming_speed_mps"])
+        s_meet = self.f.s + v_pass * t_cut
+        s_on = s_meet + v_on * (t_cut + 1.5)
+        ref = self.ego.reference
+        if not 5.0 < s_on < ref.length_m - 5.0:
+            return  # the road ends first: traffic there is what it is
+        x, y, _ = ref.pose_at(s_on, self.LANE_OFFSET_M)
+        lane = nearest_lane(self.sim.config.net, x, y, "passenger", normal_only=True)
+        try:
+            spawn_vehicle(
+                self.sim,
+                ONCOMING_ID,
+                (lane.edge_id,),
+                replace(DriverParamRanges().sample(self.rng), desired_speed_mps=v_on),
+                depart_pos=float(lane.offset_m),
+                depart_lane=int(lane.lane_id.rsplit("_", 1)[1]),
+                depart_speed=v_on,
+            )
+        except SimError:
+            return  # the spot is taken by background traffic: it provides the oncoming car
+
+    def _follow_speed(self, gap_m: float) -> float:
+        """Speed that holds a bumper gap ``gap_m`` behind the ego."""
+        st = self.ego.state
+        desired = st.s - 0.5 * (self.ego.length_m + self.length_m) - gap_m
+        return st.v_s + 0.5 * (desired - self.f.s)
+
+    def _phase_speed(self, now: float) -> float | None:
+        """Advance the phase, set the lateral offset; the target speed (None: released)."""
+        p, st, f, dt = self.p, self.ego.state, self.f, self.sim.dt
+        t = now - self._t0
+        if self.phase == "follow":
+            if st.s >= float(p["onset_s_m"]):
+                self.phase = "drift" if self.mild else "swing"
+                self.onset_time, self._t0 = now + dt, now
+                if not self.mild:
+                    self._spawn_oncoming()
+            return self._follow_speed(float(p["follow_gap_m"]))
+        if self.phase == "swing":  # out into the opposite lane, speeding up
+            f.d = self.LANE_OFFSET_M * _smooth(t / float(p["swing_out_s"]))
+            if t >= float(p["swing_out_s"]) and self._gap_ahead_m() >= float(p["cut_gap_m"]):
+                self.phase, self._t0 = "cut", now
+                self._v_after = max(st.v_s + float(p["after_speed_gain_mps"]), 0.0)
+            return st.v_s + float(p["pass_speed_gain_mps"])
+        if self.phase == "cut":  # sharply back in front of the ego
+            f.d = self.LANE_OFFSET_M * (1.0 - _smooth(t / float(p["cut_in_s"])))
+            if t >= float(p["cut_in_s"]) + 3.0:
+                self._release()
+                return None
+            return self._v_after  # relative to the ego's speed when the cut-in began
+        if self.phase == "drift":  # mild: close up, drift towards the centre line, drop back
+            drift_s, hold_s = float(p["drift_s"]), float(p["hold_s"])
+            if t < drift_s + hold_s:
+                f.d = float(p["drift_m"]) * _smooth(t / drift_s)
+                return self._follow_speed(float(p["close_gap_m"]))
+            f.d = float(p["drift_m"]) * (1.0 - _smooth((t - drift_s - hold_s) / drift_s))
+            if t > 2 * drift_s + hold_s:
+                self.phase = "follow_after"
+        f.d = 0.0 if self.phase == "follow_after" else f.d
+        return self._follow_speed(float(p["follow_gap_m"]))
+
+    def step(self) -> None:
+        """Advance one SUMO step (call before ``sim.step()``)."""
+        if self._released:
+            return
+        target_v = self._phase_speed(self.sim.time_s)
+        if target_v is None:
+            return
+        f, dt = self.f, self.sim.dt
+        brake = 6.0 if self.phase == "cut" else 4.0  # the emergency cut-in brakes hard
+        f.v = max(f.v + max(min(target_v - f.v, 3.0 * dt), -brake * dt), 0.0)
+        f.s += f.v * dt
+        self._push()
+
+    def _release(self) -> None:
+        """Hand the vehicle to SUMO's car-following on its lane."""
+        ts = self.sim.ts
+        x, y, yaw = self.ego.reference.pose_at(self.f.s, 0.0)
+        xf, yf, angle = sumo_from_pose(x, y, yaw, self.length_m)
+        ts.vehicle.moveToXY(self.id, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=1)
+        ts.vehicle.setSpeedMode(self.id, 31)
+        ts.vehicle.setSpeed(self.id, -1)
+        self._released = True
+
+    def events(self) -> dict[str, Any]:
+        return {"onset_time": self.onset_time, "phase": self.phase}
+
+
+class DebrisActor:
+    """Debris that falls onto the ego's lane ``appear_ahead_m`` ahead of it (e.g. off a truck).
+
+    It appears only then, and never beyond the ego's leader (it lands between the two when the
+    leader is more than 30 m ahead, else later): SUMO's cars cannot drive around it on a single
+    lane, and a car stopped at it ahead of the ego would leave nothing for the driver to do.
+
+    Args:
+        sim, ego: the simulation and the ego.
+        params: ``debris_s_m`` (route arc length of the debris) and ``appear_ahead_m``.
+    """
+
+    def __init__(self, sim: SumoSim, ego: Ego, params: dict[str, Any]) -> None:
+        self.sim, self.ego = sim, ego
+        self.s_m = float(params["debris_s_m"])
+        self.appear_ahead_m = float(params["appear_ahead_m"])
+        self.id = DEBRIS_ID
+        self.placed = False
+        self.onset_time: float | None = None  # not a reason: debris is no policy failure
+
+    def step(self) -> None:
+        if self.placed:
+            return
+        front = self.ego.state.s + 0.5 * self.ego.length_m
+        if front < self.s_m - self.appear_ahead_m:
+            return
+        lead = self._leader_s(front)
+        if lead is not None and lead < self.s_m + 10.0:
+            if lead - front > 30.0:
+                self.s_m = front + 0.6 * (lead - front)  # between the ego and its leader
+            else:
+                # a car between the ego and the spot would stop there instead of the ego: try
+                # further on
+                self.s_m += 20.0
+                if self.s_m > self.ego.reference.length_m - 30.0:
+                    self.placed = True  # the road ends first: no debris this time
+                return
+        place_debris(self.sim, self.ego, self.s_m)
+        self.sim.subscribe(self.id)
+        self.placed = True
+
+    def _leader_s(self, front: float) -> float | None:
+        """Route arc length of the nearest vehicle ahead of the ego on its lane (None: none)."""
+        snap = self.sim.snapshot()
+        ref = self.ego.reference
+        best = None
+        for j in range(len(snap)):
+            if snap.kinds[j] not in ("vehicle", "cyclist"):
+                continue
+            s, d = ref.project(float(snap.x[j]), float(snap.y[j]))
+            rear = s - 0.5 * float(snap.length[j])
+            if rear > front and abs(d) < 1.6 and (best is None or rear < best):
+                best = rear
+        return best
+
+
+def place_debris(sim: SumoSim, ego: Ego, s_m: float) -> str:
+    """Static debris on the ego's lane at route arc length ``s_m``; returns its id."""
+    x, y, _ = ego.reference.pose_at(s_m, 0.0)
+    lane = nearest_lane(sim.config.net, x, y, "passenger", normal_only=True)
+    if lane.edge_id not in ego.route:
+        raise ConfigError(f"debris at s = {s_m} m is not on a normal lane of the ego's route")
+    spawn_debris(sim, DEBRIS_ID, lane.edge_id, int(lane.lane_id.rsplit("_", 1)[1]), float(lane.offset_m))
+    return DEBRIS_ID

@@ -1,0 +1,245 @@
+"""Running one scenario closed-loop: a policy drives, the pseudo safety driver watches.
+
+:class:`ScenarioEnv` is the pretraining :class:`~drarl_sumo.envs.traffic.TrafficEnv` (same
+observation, action, reward, random background traffic: the interactive models the policy trained
+with) plus the scenario's scripted actor and the pseudo safety driver. Two modes:
+
+- ``generate``: the driver's takeover ends the episode (outcome ``takeover``); the case is the
+  last ``record_s`` seconds before it (a collision counts as a takeover at that moment).
+- ``evaluate``: the driver only watches (its first would-be takeover is reported); the episode
+  ends as any traffic episode does (collision | passed | stuck | timeout).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from drarl_sumo.cases import Case
+from drarl_sumo.envs.traffic import EpisodeRecord, TrafficEnv, TrafficEnvConfig
+from drarl_sumo.errors import ConfigError
+from drarl_sumo.scenarios.actors import DebrisActor, OvertakeActor, RushActor
+from drarl_sumo.scenarios.driver import DriverConfig, PseudoSafetyDriver, Takeover
+from drarl_sumo.scenarios.labels import CaseLabel, ReasonObject
+from drarl_sumo.scenarios.spec import ScenarioSpec
+from drarl_sumo.sim.session import Snapshot
+
+#: Creation stamp of generated cases: fixed, so that the same seed gives byte-identical files.
+GENERATED_AT = "2026-01-01T00:00:00+00:00"
+MODES = ("generate", "evaluate")
+
+
+class ScenarioEnv(TrafficEnv):
+    """A traffic env that plays one :class:`ScenarioSpec` (see the module docstring).
+
+    Args:
+        spec: the scenario.
+        env_overrides: the policy's TrafficEnvConfig overrides (observation, decision period...).
+        mode: ``generate`` or ``evaluate``.
+    """
+
+    def __init__(
+        self, spec: ScenarioSpec, env_overrides: dict[str, Any] | None = None, mode: str = "generate"
+    ):
+        if mode not in MODES:
+            raise ConfigError(f"mode must be one of {MODES}, got {mode!r}")
+        overrides = {**(env_overrides or {}), **spec.env, "ego_routes": [spec.ego_route]}
+        config = TrafficEnvConfig.from_overrides(spec.net, overrides)
+        super().__init__(config, on_episode_end=self._keep)
+        self.spec, self.mode = spec, mode
+        self.driver_config = DriverConfig(**spec.driver)
+        self.record: EpisodeRecord | None = None
+        self.takeover: Takeover | None = None
+        self.actor: RushActor | OvertakeActor | DebrisActor | None = None
+        self.debris_id: str | None = None
+
+    def _keep(self, record: EpisodeRecord) -> None:
+        self.record = record
+
+    def reset_scenario(self) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset to the scenario (its seed and route)."""
+        return self.reset(seed=self.spec.seed, options={"route": self.spec.ego_route})
+
+    # ----------------------------------------------------------------- hooks
+    def _start_scenario(self, rng: np.random.Generator, options: dict[str, Any]) -> None:
+        spec, sim, ego = self.spec, self._sim, self._ego
+        assert sim is not None
+        assert ego is not None
+        self.record, self.takeover, self.actor, self.debris_id = None, None, None, None
+        casual_at = None
+        if spec.actor == "rush":
+            self.actor = RushActor(sim, spec.net, ego, spec.params, mild=spec.mild)
+        elif spec.actor == "overtake":
+            self.actor = OvertakeActor(sim, ego, spec.params, rng, mild=spec.mild)
+        elif spec.actor == "debris":
+            self.actor = DebrisActor(sim, ego, spec.params)
+            self.debris_id = self.actor.id
+            self._hidden = frozenset({self.debris_id})
+        if "casual_after_s" in spec.params:
+            casual_at = sim.time_s + float(spec.params["casual_after_s"])
+        self.safety_driver = PseudoSafetyDriver(self.driver_config, casual_time_s=casual_at)
+
+    def _scripted_step(self) -> None:
+        if self.actor is not None:
+            self.actor.step()
+
+    def _scenario_outcome(self, snap: Snapshot, outcome: str) -> str:
+        if self.takeover is None:
+            self.takeover = self._check_driver(snap)
+            if self.takeover is None and outcome == "collision":
+                self.takeover = Takeover(snap.time_s, "policy_failure", ttc_s=0.0)
+        if self.mode == "generate" and self.takeover is not None and outcome in ("", "stuck", "timeout"):
+            return "takeover"
+        return outcome
+
+    def _check_driver(self, snap: Snapshot) -> Takeover | None:
+        ego = self._ego
+        assert ego is not None
+        x, y, yaw = ego.pose()
+        objects = (snap.ids, (snap.x, snap.y, snap.yaw, snap.length, snap.width, snap.vx, snap.vy))
+        debris = None
+        if self.debris_id is not None and self.debris_id in snap.ids:
+            j = snap.ids.index(self.debris_id)
+            debris = tuple(a[j : j + 1] for a in (snap.x, snap.y, snap.yaw, snap.length, snap.width))
+        return self.safety_driver.check(
+            snap.time_s,
+            (x, y, yaw, ego.length_m, ego.width_m),
+            ego.velocity(),
+            objects,
+            reference=self._reference,
+            ego_s=ego.state.s + 0.5 * ego.length_m,
+            speed_mps=ego.state.v_s,
+            debris=debris,
+        )
+
+
+@dataclass(frozen=True)
+class ScenarioResult:
+    """One closed-loop run of a scenario."""
+
+    spec: ScenarioSpec
+    outcome: str
+    reward: float
+    steps: int
+    takeover: Takeover | None
+    onset_time: float | None
+    record: EpisodeRecord | None
+
+    @property
+    def failed(self) -> bool:
+        """Collision, or a takeover for a policy failure."""
+        return self.outcome == "collision" or (
+            self.takeover is not None and self.takeover.kind == "policy_failure"
+        )
+
+
+def run_scenario(
+    spec: ScenarioSpec,
+    policy: Callable[[np.ndarray], np.ndarray],
+    env_overrides: dict[str, Any] | None = None,
+    mode: str = "generate",
+    env: ScenarioEnv | None = None,
+) -> ScenarioResult:
+    """Run ``spec`` once with ``policy`` as the ego.
+
+    Args:
+        env: an env to reuse (its SUMO stays open across runs); None opens and closes one.
+    """
+    own = env is None
+    if env is None:
+        env = ScenarioEnv(spec, env_overrides, mode)
+    else:
+        env.spec, env.mode = spec, mode
+        env.driver_config = DriverConfig(**spec.driver)
+        env.config = TrafficEnvConfig.from_overrides(
+            spec.net, {**(env_overrides or {}), **spec.env, "ego_routes": [spec.ego_route]}
+        )
+        env.routes = {spec.ego_route: env.layout.ego_route(spec.ego_route)}
+    try:
+        obs, _ = env.reset_scenario()
+        total, steps, outcome = 0.0, 0, ""
+        while not outcome:
+            obs, reward, terminated, truncated, info = env.step(policy(obs))
+            total += reward
+            steps += 1
+            if terminated or truncated:
+                outcome = info["outcome"]
+        onset = env.actor.onset_time if env.actor is not None else None
+        return ScenarioResult(spec, outcome, total, steps, env.takeover, onset, env.record)
+    finally:
+        if own:
+            env.close()
+
+
+def reason_objects(result: ScenarioResult) -> tuple[ReasonObject, ...]:
+    """The ground truth of a run: the abnormal actor and its onset (none for mild variants)."""
+    spec = result.spec
+    if spec.mild or spec.actor not in ("rush", "overtake") or result.onset_time is None:
+        return ()
+    from drarl_sumo.scenarios.actors import OVERTAKER_ID, RUSH_IDS
+
+    actor_id = RUSH_IDS[str(spec.params["kind"])] if spec.actor == "rush" else OVERTAKER_ID
+    return (ReasonObject(id=actor_id, onset_time=round(float(result.onset_time), 6)),)
+
+
+def accept(result: ScenarioResult) -> bool:
+    """Whether a generation run gave a case of its family.
+
+    Abnormal families need a policy-failure takeover after the onset; casual and non_policy need
+    their own takeover kind (a policy failure there is not what the family is about); mild
+    variants keep every run (they are test scenarios, disengaged at the end).
+    """
+    spec, tk = result.spec, result.takeover
+    if spec.mild:
+        return result.record is not None
+    if tk is None or result.record is None:
+        return False
+    if spec.actor in ("rush", "overtake"):
+        # the takeover must be for the actor, after its onset (else the case is about something else)
+        reasons = reason_objects(result)
+        return (
+            tk.kind == "policy_failure"
+            and bool(reasons)
+            and tk.object_id == reasons[0].id
+            and tk.time_s >= reasons[0].onset_time
+        )
+    if spec.actor == "debris":
+        return tk.kind == "non_policy"
+    return tk.kind == "casual"
+
+
+def case_of(result: ScenarioResult, vehicle_id: str) -> tuple[Case, CaseLabel]:
+    """The case (last ``record_s`` seconds up to the disengagement) and its label."""
+    rec, spec = result.record, result.spec
+    if rec is None:
+        raise ConfigError(f"scenario {spec.case_id} has no recording")
+    recorder = rec.recorder
+    t = np.asarray(recorder.t)
+    d = result.takeover.time_s if result.takeover is not None and not spec.mild else float(t[-1])
+    full = recorder.to_case(
+        case_id=spec.case_id,
+        vehicle_id=vehicle_id,
+        net=spec.net,
+        dt=rec.dt,
+        ego_route=rec.route,
+        disengagement_time=min(max(d, float(t[0])), float(t[-1])),
+        source=f"generated:{spec.family}",
+        ego_size_m=(float(rec.ego.length_m), float(rec.ego.width_m)),
+        created_at=GENERATED_AT,
+    )
+    k_end = full.frame_index(full.disengagement_time) + 1
+    k0 = max(0, k_end - round(spec.record_s / rec.dt))
+    case = full.window(k0, k_end).validate()
+    reasons = reason_objects(result)
+    case_ids = set(case.objects.ids)
+    reasons = tuple(r for r in reasons if r.id in case_ids and case.t[0] <= r.onset_time <= case.t[-1])
+    label = CaseLabel(case.case_id, spec.family, "", reasons)
+    return case, label
+
+
+def with_file(label: CaseLabel, file: str) -> CaseLabel:
+    """The label pointing at its case file."""
+    return replace(label, file=file)
