@@ -20,6 +20,7 @@ that trigger: the ground truth a label carries.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -30,14 +31,12 @@ from drarl_sumo.sim.ego import Ego, ReferenceLine
 from drarl_sumo.sim.geometry import sumo_from_pose
 from drarl_sumo.sim.netgeom import lane_points, nearest_lane
 from drarl_sumo.sim.session import SumoSim
-from drarl_sumo.sim.spawn import DriverParamRanges, spawn_debris, spawn_vehicle
+from drarl_sumo.sim.spawn import DriverParamRanges, spawn_vehicle
 
-#: Ids of scripted actors look like background traffic (``bg_<kind><n>``; the generator counts
-#: from 1): an id must not tell the reasoning which object is abnormal.
-RUSH_IDS = {"pedestrian": "bg_ped0", "cyclist": "bg_bike0"}
-OVERTAKER_ID = "bg_veh0"
-ONCOMING_ID = "bg_veh00"
-DEBRIS_ID = "bg_static0"
+#: Scripted actors take their ids from the background traffic generator
+#: (:meth:`~drarl_sumo.sim.traffic.RandomTraffic.new_id`, with these kind words): an id must not
+#: tell the reasoning which object is abnormal.
+ID_WORDS = {"pedestrian": "ped", "cyclist": "bike", "vehicle": "veh", "debris": "debris"}
 
 _WALK_SPEED = {"pedestrian": 1.2, "cyclist": 3.5}
 _SIZE = {"pedestrian": (0.3, 0.5), "cyclist": (1.8, 0.65)}  # the vtypes "ped" and "bike"
@@ -74,12 +73,21 @@ class RushActor:
         mild: the mild variant.
     """
 
-    def __init__(self, sim: SumoSim, net: str, ego: Ego, params: dict[str, Any], *, mild: bool) -> None:
+    def __init__(
+        self,
+        sim: SumoSim,
+        net: str,
+        ego: Ego,
+        params: dict[str, Any],
+        new_id: Callable[[str], str],
+        *,
+        mild: bool,
+    ) -> None:
         self.sim, self.ego, self.mild = sim, ego, mild
         self.kind = str(params["kind"])
-        if self.kind not in RUSH_IDS:
+        if self.kind not in ("pedestrian", "cyclist"):
             raise ConfigError(f"rush kind must be pedestrian or cyclist, got {self.kind!r}")
-        self.id = RUSH_IDS[self.kind]
+        self.id = new_id(ID_WORDS[self.kind])
         self.p = params
         a, b = (np.asarray(q, dtype=np.float64) for q in lane_points(net, str(params["crossing"]))[[0, -1]])
         ref = ego.reference
@@ -209,6 +217,7 @@ class OvertakeActor:
 
     Args:
         sim, ego: the simulation and the ego.
+        new_id: makes an id like the background traffic's (``new_id("veh")``).
         params: ``follow_gap_m`` (bumper gap behind the ego), ``onset_s_m`` (the ego's route
             position that triggers the onset), cut_in: ``pass_speed_gain_mps``, ``swing_out_s``,
             ``cut_gap_m``, ``cut_in_s``, ``after_speed_gain_mps``, ``oncoming_speed_mps``;
@@ -220,10 +229,18 @@ class OvertakeActor:
     LANE_OFFSET_M = 3.2  # opposite lane centre, left of the ego's
 
     def __init__(
-        self, sim: SumoSim, ego: Ego, params: dict[str, Any], rng: np.random.Generator, *, mild: bool
+        self,
+        sim: SumoSim,
+        ego: Ego,
+        params: dict[str, Any],
+        rng: np.random.Generator,
+        new_id: Callable[[str], str],
+        *,
+        mild: bool,
     ) -> None:
         self.sim, self.ego, self.p, self.mild, self.rng = sim, ego, params, mild, rng
-        self.id = OVERTAKER_ID
+        self.new_id = new_id
+        self.id = new_id(ID_WORDS["vehicle"])
         self.length_m, self.width_m = 4.5, 1.8
         st = ego.state
         gap = float(params["follow_gap_m"])
@@ -274,7 +291,7 @@ class OvertakeActor:
         try:
             spawn_vehicle(
                 self.sim,
-                ONCOMING_ID,
+                self.new_id(ID_WORDS["vehicle"]),
                 (lane.edge_id,),
                 replace(DriverParamRanges().sample(self.rng), desired_speed_mps=v_on),
                 depart_pos=float(lane.offset_m),
@@ -355,7 +372,7 @@ class DebrisActor:
     """Debris that falls onto the ego's lane ``appear_ahead_m`` ahead of it (e.g. off a truck).
 
     It appears only then, and never beyond the ego's leader (it lands between the two when the
-    leader is more than 30 m ahead, else later): SUMO's cars cannot drive around it on a single
+    leader is more than 8 m ahead, else later): SUMO's cars cannot drive around it on a single
     lane, and a car stopped at it ahead of the ego would leave nothing for the driver to do.
 
     Args:
@@ -363,24 +380,26 @@ class DebrisActor:
         params: ``debris_s_m`` (route arc length of the debris) and ``appear_ahead_m``.
     """
 
-    def __init__(self, sim: SumoSim, ego: Ego, params: dict[str, Any]) -> None:
+    def __init__(self, sim: SumoSim, ego: Ego, params: dict[str, Any], new_id: Callable[[str], str]) -> None:
         self.sim, self.ego = sim, ego
         self.s_m = float(params["debris_s_m"])
         self.appear_ahead_m = float(params["appear_ahead_m"])
-        self.id = DEBRIS_ID
+        self.id = new_id(ID_WORDS["debris"])
         self.placed = False
         self.onset_time: float | None = None  # not a reason: debris is no policy failure
 
     def step(self) -> None:
         if self.placed:
+            if self.id in self.sim.ts.vehicle.getIDList():
+                pin_debris(self.sim, self.ego, self.s_m, self.id)
             return
         front = self.ego.state.s + 0.5 * self.ego.length_m
         if front < self.s_m - self.appear_ahead_m:
             return
         lead = self._leader_s(front)
         if lead is not None and lead < self.s_m + 10.0:
-            if lead - front > 30.0:
-                self.s_m = front + 0.6 * (lead - front)  # between the ego and its leader
+            if lead - front > 8.0:
+                self.s_m = front + 0.5 * (lead - front)  # between the ego and its leader
             else:
                 # a car between the ego and the spot would stop there instead of the ego: try
                 # further on
@@ -388,8 +407,7 @@ class DebrisActor:
                 if self.s_m > self.ego.reference.length_m - 30.0:
                     self.placed = True  # the road ends first: no debris this time
                 return
-        place_debris(self.sim, self.ego, self.s_m)
-        self.sim.subscribe(self.id)
+        place_debris(self.sim, self.ego, self.s_m, self.id)
         self.placed = True
 
     def _leader_s(self, front: float) -> float | None:
@@ -407,11 +425,33 @@ class DebrisActor:
         return best
 
 
-def place_debris(sim: SumoSim, ego: Ego, s_m: float) -> str:
-    """Static debris on the ego's lane at route arc length ``s_m``; returns its id."""
+def place_debris(sim: SumoSim, ego: Ego, s_m: float, obj_id: str) -> str:
+    """Static debris ``obj_id`` on the ego's lane at route arc length ``s_m``; returns its id.
+
+    It is put there with ``moveToXY`` (SUMO would delay a plain insertion next to moving cars)
+    and must be pinned with :func:`pin_debris` before every step.
+    """
     x, y, _ = ego.reference.pose_at(s_m, 0.0)
     lane = nearest_lane(sim.config.net, x, y, "passenger", normal_only=True)
     if lane.edge_id not in ego.route:
         raise ConfigError(f"debris at s = {s_m} m is not on a normal lane of the ego's route")
-    spawn_debris(sim, DEBRIS_ID, lane.edge_id, int(lane.lane_id.rsplit("_", 1)[1]), float(lane.offset_m))
-    return DEBRIS_ID
+    ts = sim.ts
+    try:
+        ts.vehicle.add(obj_id, sim.route_id((lane.edge_id,)), typeID="debris", departSpeed="0")
+        ts.vehicle.setSpeedMode(obj_id, 0)
+        ts.vehicle.setLaneChangeMode(obj_id, 0)
+    except Exception as err:
+        raise SimError(f"cannot place debris {obj_id!r} at s = {s_m} m: {err}") from err
+    sim.register(obj_id, "static")
+    sim.subscribe(obj_id)
+    pin_debris(sim, ego, s_m, obj_id)
+    return obj_id
+
+
+def pin_debris(sim: SumoSim, ego: Ego, s_m: float, obj_id: str) -> None:
+    """Hold the debris in place (at rest) for the coming step."""
+    x, y, yaw = ego.reference.pose_at(s_m, 0.0)
+    xf, yf, angle = sumo_from_pose(x, y, yaw, 0.8)  # the "debris" vtype is 0.8 m long
+    ts = sim.ts
+    ts.vehicle.moveToXY(obj_id, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=2)
+    ts.vehicle.setSpeed(obj_id, 0.0)

@@ -165,6 +165,7 @@ class PseudoSafetyDriver:
         ego_s: float = 0.0,
         speed_mps: float = 0.0,
         debris: tuple[np.ndarray, ...] | None = None,
+        unperceived: frozenset[str] = frozenset(),
     ) -> Takeover | None:
         """The takeover at this moment, or None.
 
@@ -173,6 +174,8 @@ class PseudoSafetyDriver:
             ego: ``(x, y, yaw, length, width)``; ego_velocity: ``(vx, vy)``.
             objects: ``(ids, (x, y, yaw, length, width, vx, vy))`` of every moving or static object.
             reference, ego_s, speed_mps, debris: the planner's view (debris boxes), if any.
+            unperceived: ids of objects the policy does not perceive (an imminent collision with
+                one of them is a ``non_policy`` takeover).
         """
         cfg = self.config
         ids, arrays = objects
@@ -187,7 +190,9 @@ class PseudoSafetyDriver:
                 j = int(np.argmin(ttc))
                 if ttc[j] < cfg.ttc_threshold_s:
                     oid = [o for o, m in zip(ids, near, strict=True) if m][j]
-                    return Takeover(time_s, "policy_failure", object_id=oid, ttc_s=float(ttc[j]))
+                    # about to hit what the policy cannot perceive: not the policy's failure
+                    kind = "non_policy" if oid in unperceived else "policy_failure"
+                    return Takeover(time_s, kind, object_id=oid, ttc_s=float(ttc[j]))
         if debris is not None and reference is not None and len(debris[0]):
             gap = debris_ahead_m(reference, ego_s, ego[4], debris, cfg)
             if gap < speed_mps**2 / (2.0 * cfg.stop_decel_mps2) + cfg.stop_margin_m:

@@ -17,6 +17,7 @@ seed gives the same cases. The casual and non-policy sets of the paper count *fr
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -69,6 +70,13 @@ class GenerateReport:
         }
 
 
+def opaque_case_id(family: str, seed: int, index: int) -> str:
+    """A case id that says nothing about the family (ground truth stays in ``labels.jsonl``), unique
+    across families and seeds."""
+    digest = hashlib.sha256(f"{family}/{seed}/{index}".encode()).hexdigest()
+    return f"case-{digest[:16]}"
+
+
 def _policies(policy: str) -> Callable[[str], Any]:
     from drarl_sumo.rl.policy import load_policy
 
@@ -119,7 +127,7 @@ def generate(
                     f"(rejections: {report.rejected_outcomes}); the scenario does not make this "
                     "policy disengage"
                 )
-            case_id = f"{fam.name}-s{seed}-{len(labels):05d}"
+            case_id = opaque_case_id(fam.name, seed, len(labels))
             spec = ScenarioSpec.draw(fam, rng, case_id)
             pol = get_policy(spec.net)
             # one SUMO per process: reuse one env per (net, route); only one is open at a time

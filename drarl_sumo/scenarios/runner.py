@@ -71,11 +71,11 @@ class ScenarioEnv(TrafficEnv):
         self.record, self.takeover, self.actor, self.debris_id = None, None, None, None
         casual_at = None
         if spec.actor == "rush":
-            self.actor = RushActor(sim, spec.net, ego, spec.params, mild=spec.mild)
+            self.actor = RushActor(sim, spec.net, ego, spec.params, self._traffic.new_id, mild=spec.mild)
         elif spec.actor == "overtake":
-            self.actor = OvertakeActor(sim, ego, spec.params, rng, mild=spec.mild)
+            self.actor = OvertakeActor(sim, ego, spec.params, rng, self._traffic.new_id, mild=spec.mild)
         elif spec.actor == "debris":
-            self.actor = DebrisActor(sim, ego, spec.params)
+            self.actor = DebrisActor(sim, ego, spec.params, self._traffic.new_id)
             self.debris_id = self.actor.id
             self._hidden = frozenset({self.debris_id})
         if "casual_after_s" in spec.params:
@@ -113,6 +113,7 @@ class ScenarioEnv(TrafficEnv):
             ego_s=ego.state.s + 0.5 * ego.length_m,
             speed_mps=ego.state.v_s,
             debris=debris,
+            unperceived=self._hidden,
         )
 
 
@@ -127,6 +128,7 @@ class ScenarioResult:
     takeover: Takeover | None
     onset_time: float | None
     record: EpisodeRecord | None
+    actor_id: str | None = None
 
     @property
     def failed(self) -> bool:
@@ -168,7 +170,8 @@ def run_scenario(
             if terminated or truncated:
                 outcome = info["outcome"]
         onset = env.actor.onset_time if env.actor is not None else None
-        return ScenarioResult(spec, outcome, total, steps, env.takeover, onset, env.record)
+        actor_id = env.actor.id if env.actor is not None else None
+        return ScenarioResult(spec, outcome, total, steps, env.takeover, onset, env.record, actor_id)
     finally:
         if own:
             env.close()
@@ -179,10 +182,8 @@ def reason_objects(result: ScenarioResult) -> tuple[ReasonObject, ...]:
     spec = result.spec
     if spec.mild or spec.actor not in ("rush", "overtake") or result.onset_time is None:
         return ()
-    from drarl_sumo.scenarios.actors import OVERTAKER_ID, RUSH_IDS
-
-    actor_id = RUSH_IDS[str(spec.params["kind"])] if spec.actor == "rush" else OVERTAKER_ID
-    return (ReasonObject(id=actor_id, onset_time=round(float(result.onset_time), 6)),)
+    assert result.actor_id is not None
+    return (ReasonObject(id=result.actor_id, onset_time=round(float(result.onset_time), 6)),)
 
 
 def accept(result: ScenarioResult) -> bool:
@@ -226,7 +227,7 @@ def case_of(result: ScenarioResult, vehicle_id: str) -> tuple[Case, CaseLabel]:
         dt=rec.dt,
         ego_route=rec.route,
         disengagement_time=min(max(d, float(t[0])), float(t[-1])),
-        source=f"generated:{spec.family}",
+        source="generated",  # not the family: that would tell the reasoning the answer
         ego_size_m=(float(rec.ego.length_m), float(rec.ego.width_m)),
         created_at=GENERATED_AT,
     )

@@ -91,7 +91,9 @@ class RandomTraffic:
         self._mine: dict[str, tuple[str, float]] = {}  # id -> (population, time added)
         self._parked = False
 
-    def _new_id(self, what: str) -> str:
+    def new_id(self, what: str) -> str:
+        """A fresh id of this generator's kind (``<prefix>_<what><n>``), e.g. for a scripted object
+        that must look like the rest of the traffic."""
         self._count += 1
         return f"{self.prefix}_{what}{self._count}"
 
@@ -147,13 +149,13 @@ class RandomTraffic:
         for _ in range(min(cfg.max_new_per_check, cfg.vehicles - self._alive("vehicle"))):
             routes = self._vehicle_routes("passenger")
             if routes:
-                oid = self._new_id("veh")
+                oid = self.new_id("veh")
                 spawn_vehicle(self.sim, oid, routes[rng.integers(len(routes))], cfg.driver.sample(rng))
                 self._mine[oid] = ("vehicle", self.sim.time_s)
         for _ in range(min(cfg.max_new_per_check, cfg.cyclists - self._alive("cyclist"))):
             routes = self._vehicle_routes("bicycle")
             if routes:
-                oid = self._new_id("bike")
+                oid = self.new_id("bike")
                 spawn_cyclist(
                     self.sim,
                     oid,
@@ -165,7 +167,7 @@ class RandomTraffic:
             walks = self._walking_routes()
             if walks:
                 walk = walks[rng.integers(len(walks))]
-                oid = self._new_id("ped")
+                oid = self.new_id("ped")
                 length = self.sim.edge_length(walk[0])
                 spawn_pedestrian(
                     self.sim,
@@ -182,7 +184,7 @@ class RandomTraffic:
         if not areas:
             return
         for _ in range(self.config.parked_cars):
-            oid = self._new_id("parked")
+            oid = self.new_id("parked")
             spawn_parked_car(self.sim, oid, areas[int(self.rng.integers(len(areas)))])
             self._mine[oid] = ("parked", self.sim.time_s)
 
