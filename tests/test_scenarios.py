@@ -1,0 +1,300 @@
+"""Scenario families: specs, the pseudo safety driver, generation, labels and closed-loop suites.
+
+Pure parts are tested in this process; everything that runs SUMO runs in a spawned process
+(:func:`sumo_isolation.run_isolated`). Generation tests use 1-2 cases per family.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sumo_isolation import run_isolated
+
+from drarl_sumo import cli
+from drarl_sumo.errors import CaseFormatError, ConfigError
+from drarl_sumo.scenarios.actors import time_to_cover
+from drarl_sumo.scenarios.driver import DriverConfig, PseudoSafetyDriver, debris_ahead_m, time_to_collision
+from drarl_sumo.scenarios.generate import opaque_case_id, summarise
+from drarl_sumo.scenarios.labels import CaseLabel, ReasonObject, read_labels, write_labels
+from drarl_sumo.scenarios.spec import FamilySpec, ScenarioSpec, family_names, load_family
+from drarl_sumo.sim.ego import ReferenceLine
+
+FAMILIES = ("pedestrian_rush", "cut_in", "casual", "non_policy", "pedestrian_rush_mild", "cut_in_mild")
+
+
+# ----------------------------------------------------------------------------- specs
+def test_every_family_of_the_issue_ships_and_draws_its_net_and_route() -> None:
+    assert set(FAMILIES) <= set(family_names())
+    rng = np.random.default_rng(0)
+    for name in FAMILIES:
+        fam = load_family(name)
+        for _ in range(5):
+            spec = ScenarioSpec.draw(fam, rng, "c")
+            assert spec.net in ("intersection", "two_lane_road")
+            assert spec.ego_route
+            assert "net" not in spec.params
+            assert json.loads(json.dumps(spec.to_json())) == spec.to_json()
+    # the by-tables apply to the value drawn: pedestrians rush from the near kerb only
+    rush = load_family("pedestrian_rush")
+    draws = [rush.sample(np.random.default_rng(s)) for s in range(40)]
+    assert {d["kind"] for d in draws} == {"pedestrian", "cyclist"}
+    assert all(d["side"] == "near" for d in draws if d["kind"] == "pedestrian")
+    assert all(2.5 <= d["rush_speed_mps"] <= 3.5 for d in draws if d["kind"] == "pedestrian")
+    assert all(4.5 <= d["rush_speed_mps"] <= 6.5 for d in draws if d["kind"] == "cyclist")
+
+
+def test_drawing_is_seeded_and_spec_files_round_trip(tmp_path: Path) -> None:
+    fam = load_family("cut_in")
+    a = [ScenarioSpec.draw(fam, np.random.default_rng(3), f"c{i}") for i in range(3)]
+    b = [ScenarioSpec.draw(fam, np.random.default_rng(3), f"c{i}") for i in range(3)]
+    assert a == b
+    path = a[0].write(tmp_path / "s.json")
+    assert ScenarioSpec.read(path) == a[0]
+
+
+def test_bad_family_files_name_the_problem(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="unknown scenario family 'nope'"):
+        load_family("nope")
+    bad = tmp_path / "bad.toml"
+    bad.write_text('family = "x"\nactor = "teleport"\n[params]\nnet = ["intersection"]\n')
+    with pytest.raises(ConfigError, match="actor must be one of"):
+        load_family(bad)
+    bad.write_text('family = "x"\nactor = "none"\n[params]\nnet = ["intersection"]\nspeed = [3.0, 1.0]\n')
+    with pytest.raises(ConfigError, match=r"x\.params\.speed: range \[lo, hi\] needs lo <= hi"):
+        load_family(bad).sample(np.random.default_rng(0))
+    no_route = FamilySpec(name="x", actor="none", mild=False, record_s=5.0, params={"net": ["intersection"]})
+    with pytest.raises(ConfigError, match="draws no 'ego_route'"):
+        no_route.sample(np.random.default_rng(0))
+    with pytest.raises(ConfigError, match=r"not a drarl\.scenario/1"):
+        ScenarioSpec.from_json({"case_id": "c"})
+
+
+def test_case_ids_are_opaque_and_unique() -> None:
+    ids = {opaque_case_id(f, s, i) for f in FAMILIES for s in (0, 1) for i in range(20)}
+    assert len(ids) == len(FAMILIES) * 2 * 20
+    assert not any(f in cid for cid in ids for f in ("rush", "cut", "casual", "policy"))
+
+
+# ---------------------------------------------------------------------------- driver
+def _obj(x: float, y: float, yaw: float = 0.0, vx: float = 0.0, vy: float = 0.0, length: float = 4.5):
+    return tuple(np.array([v]) for v in (x, y, yaw, length, 1.8, vx, vy))
+
+
+def test_time_to_collision_of_constant_velocity_boxes() -> None:
+    ego = (0.0, 0.0, 0.0, 4.5, 1.8)
+    # a stopped car 14.5 m ahead (centres; 10 m bumper gap) at 10 m/s: contact after 1.0 s
+    assert time_to_collision(ego, (10.0, 0.0), _obj(14.5, 0.0), 3.0, 0.1)[0] == pytest.approx(1.0)
+    # the same car in the next lane never touches
+    assert math.isinf(time_to_collision(ego, (10.0, 0.0), _obj(14.5, 3.5), 3.0, 0.1)[0])
+    # already overlapping: 0
+    assert time_to_collision(ego, (0.0, 0.0), _obj(2.0, 0.5), 3.0, 0.1)[0] == 0.0
+    # a pedestrian walking into the ego's path from the right
+    ttc = time_to_collision(ego, (8.0, 0.0), _obj(8.0, -3.0, yaw=math.pi / 2, vy=3.0, length=0.3), 3.0, 0.1)
+    assert 0.5 < ttc[0] < 1.2
+
+
+def test_driver_takes_over_for_imminent_collisions_but_not_for_cars_behind() -> None:
+    driver = PseudoSafetyDriver(DriverConfig(ttc_threshold_s=1.0))
+    ego = (0.0, 0.0, 0.0, 4.5, 1.8)
+    ahead = (("car",), _obj(12.0, 0.0))
+    tk = driver.check(5.0, ego, (10.0, 0.0), ahead)
+    assert tk is not None
+    assert (tk.kind, tk.object_id) == ("policy_failure", "car")
+    assert driver.check(5.0, ego, (10.0, 0.0), (("car",), _obj(40.0, 0.0))) is None
+    # a faster car closing in from behind is that car's to avoid
+    behind = (("rear",), _obj(-8.0, 0.0, vx=20.0))
+    assert driver.check(5.0, ego, (5.0, 0.0), behind) is None
+    # about to hit something the policy cannot perceive: a non-policy takeover
+    tk = driver.check(5.0, ego, (10.0, 0.0), ahead, unperceived=frozenset({"car"}))
+    assert tk is not None
+    assert tk.kind == "non_policy"
+
+
+def test_occupancy_planner_stops_for_debris_in_the_corridor_only() -> None:
+    ref = ReferenceLine([[0.0, 0.0], [200.0, 0.0]])
+    cfg = DriverConfig()
+    debris = tuple(np.array([v]) for v in (50.0, 0.3, 0.0, 0.8, 0.8))
+    assert debris_ahead_m(ref, 20.0, 1.8, debris, cfg) == pytest.approx(29.5, abs=cfg.cell_m)
+    beside = tuple(np.array([v]) for v in (50.0, 3.0, 0.0, 0.8, 0.8))
+    assert math.isinf(debris_ahead_m(ref, 20.0, 1.8, beside, cfg))
+    driver = PseudoSafetyDriver(cfg)
+    ego = (17.75, 0.0, 0.0, 4.5, 1.8)
+    none = ((), tuple(np.zeros(0) for _ in range(7)))
+    # 29.5 m ahead at 10 m/s: stopping needs 100/6 + 6 = 22.7 m, not yet
+    assert (
+        driver.check(1.0, ego, (10.0, 0.0), none, reference=ref, ego_s=20.0, speed_mps=10.0, debris=debris)
+        is None
+    )
+    tk = driver.check(1.0, ego, (12.0, 0.0), none, reference=ref, ego_s=20.0, speed_mps=12.0, debris=debris)
+    assert tk is not None
+    assert tk.kind == "non_policy"
+
+
+def test_casual_takeover_comes_at_its_time() -> None:
+    driver = PseudoSafetyDriver(casual_time_s=30.0)
+    ego, none = (0.0, 0.0, 0.0, 4.5, 1.8), ((), tuple(np.zeros(0) for _ in range(7)))
+    assert driver.check(29.9, ego, (5.0, 0.0), none) is None
+    tk = driver.check(30.0, ego, (5.0, 0.0), none)
+    assert tk is not None
+    assert tk.kind == "casual"
+
+
+def test_time_to_cover_matches_the_kinematics() -> None:
+    assert time_to_cover(1.0, 2.0, 10.0) == pytest.approx(1.0)  # 1 m at 2 m/s^2 from rest
+    assert time_to_cover(10.0, 2.0, 2.0) == pytest.approx(1.0 + 9.0 / 2.0)  # 1 m to top speed, then 9 m
+    assert time_to_cover(0.0, 2.0, 2.0) == 0.0
+
+
+# ---------------------------------------------------------------------------- labels
+def test_labels_round_trip_and_bad_lines_are_named(tmp_path: Path) -> None:
+    labels = [
+        CaseLabel("a", "pedestrian_rush", "cases/a.mcap", (ReasonObject("bg_ped3", 12.5),)),
+        CaseLabel("b", "casual", "cases/b.mcap"),
+    ]
+    path = write_labels(tmp_path / "labels.jsonl", labels)
+    assert read_labels(tmp_path) == labels
+    assert json.loads(path.read_text().splitlines()[1])["reason_objects"] == []
+    path.write_text(
+        path.read_text() + '{"case_id": "c", "family": "x", "file": "f", "reason_objects": [{"id": 3}]}\n'
+    )
+    with pytest.raises(CaseFormatError, match=r"labels\.jsonl:3: reason_objects\[0\]"):
+        read_labels(path)
+    with pytest.raises(CaseFormatError, match="cannot read labels"):
+        read_labels(tmp_path / "missing.jsonl")
+
+
+def test_suite_summary_counts_failures() -> None:
+    rows = [
+        {"family": "cut_in", "outcome": "collision", "reward": -9.0, "takeover": True, "failed": True},
+        {"family": "cut_in", "outcome": "passed", "reward": 7.0, "takeover": True, "failed": True},
+        {"family": "cut_in", "outcome": "passed", "reward": 8.0, "takeover": False, "failed": False},
+    ]
+    out = summarise(rows)
+    assert out["episodes"] == 3
+    assert out["collision_rate"] == pytest.approx(1 / 3)
+    assert out["pass_rate"] == pytest.approx(2 / 3)
+    assert out["failure_rate"] == pytest.approx(2 / 3)
+    assert out["mean_reward"] == pytest.approx(2.0)
+    assert out["per_family"]["cut_in"]["episodes"] == 3
+
+
+# ---------------------------------------------------------------- generation (SUMO)
+def _digest(folder: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
+
+
+def generate_and_check(family: str, n: int, seed: int, out: str) -> dict:
+    """Generate through the CLI and read everything back (runs in a spawned process)."""
+    from drarl_sumo.mcap_io import read_case
+
+    code = cli.main(["generate", family, "--n", str(n), "--seed", str(seed), "--out", out, "--quiet"])
+    folder = Path(out)
+    labels = read_labels(folder)
+    cases = []
+    for lab in labels:
+        data = (folder / lab.file).read_bytes()
+        case = read_case(folder / lab.file)
+        cases.append(
+            {
+                "case_id": case.case_id,
+                "ids": list(case.objects.ids),
+                "t0": float(case.t[0]),
+                "t1": float(case.t[-1]),
+                "d": case.disengagement_time,
+                "frames": case.num_frames,
+                "source": case.source,
+                "leaks": [w for w in (family.encode(), b"onset", b"reason") if w in data],
+            }
+        )
+    return {
+        "code": code,
+        "labels": [lab.to_json() for lab in labels],
+        "cases": cases,
+        "specs": sorted(p.name for p in (folder / "specs").glob("*.json")),
+        "report": json.loads((folder / "generate.json").read_text()),
+        "digest": _digest(folder),
+    }
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict]:
+    root = tmp_path_factory.mktemp("gen")
+    out = {}
+    for family in FAMILIES:
+        n = 2 if family in ("pedestrian_rush", "casual") else 1
+        out[family] = run_isolated(generate_and_check, family, n, 5, str(root / family))
+        out[family]["folder"] = str(root / family)
+    return out
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_generate_gives_valid_labelled_cases(generated: dict[str, dict], family: str) -> None:
+    g = generated[family]
+    assert g["code"] == 0
+    n = 2 if family in ("pedestrian_rush", "casual") else 1
+    assert len(g["labels"]) == len(g["cases"]) == len(g["specs"]) == n
+    assert g["report"]["accepted"] == n
+    assert g["report"]["attempts"] >= n
+    for lab, case in zip(g["labels"], g["cases"], strict=True):
+        assert lab["family"] == family
+        assert lab["case_id"] == case["case_id"]
+        assert f"{case['case_id']}.json" in g["specs"]
+        assert case["source"] == "generated"
+        assert case["leaks"] == [], "ground truth (family, onset) in the MCAP bytes"
+        assert case["t0"] <= case["d"] <= case["t1"]
+        assert case["d"] == pytest.approx(case["t1"])  # the recording ends at the disengagement
+        assert case["frames"] <= 201  # record_s = 20 s at 0.1 s
+        if family in ("pedestrian_rush", "cut_in"):
+            assert len(lab["reason_objects"]) == 1
+            reason = lab["reason_objects"][0]
+            assert reason["id"] in case["ids"]
+            assert case["t0"] <= reason["onset_time"] < case["d"]
+        else:
+            assert lab["reason_objects"] == []
+
+
+def test_generate_is_deterministic(generated: dict[str, dict], tmp_path: Path) -> None:
+    again = run_isolated(generate_and_check, "pedestrian_rush", 2, 5, str(tmp_path / "again"))
+    assert again["digest"] == generated["pedestrian_rush"]["digest"]
+    other = run_isolated(generate_and_check, "pedestrian_rush", 1, 6, str(tmp_path / "other"))
+    assert other["labels"][0]["case_id"] != generated["pedestrian_rush"]["labels"][0]["case_id"]
+
+
+def suite_json(folder: str) -> tuple[int, dict]:
+    """``drarl evaluate-policy --policy original --suite FOLDER --json`` (in a spawned process)."""
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        code = cli.main(["evaluate-policy", "--policy", "original", "--suite", folder, "--json"])
+    return code, json.loads(buf.getvalue())
+
+
+def test_suite_reruns_every_case_closed_loop(generated: dict[str, dict]) -> None:
+    code, result = run_isolated(suite_json, generated["pedestrian_rush"]["folder"])
+    assert code == 0
+    for key in ("pass_rate", "collision_rate", "stuck_rate", "mean_reward", "episodes", "takeover_rate"):
+        assert key in result
+    assert result["episodes"] == 2
+    # the cases are disengagements of this very policy: re-run, they fail again
+    assert result["failure_rate"] == 1.0
+
+
+def test_evaluate_policy_needs_exactly_one_of_net_and_suite(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    assert cli.main(["evaluate-policy", "--policy", "original"]) == 2
+    assert "exactly one of --net" in capsys.readouterr().err
+    assert cli.main(["evaluate-policy", "--policy", "original", "--suite", str(tmp_path)]) == 2
+    assert "no scenario specs" in capsys.readouterr().err
+    assert cli.main(["generate", "no_such_family", "--out", str(tmp_path)]) == 2
