@@ -346,7 +346,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
     report = generate(args.family, n, args.seed, args.out, policy=args.policy, progress=not args.quiet)
     r = report.to_json()
     print(
-        f"wrote {r['accepted']} {args.family} cases to {args.out} "
+        f"wrote {r['accepted']} {args.family} case{'' if r['accepted'] == 1 else 's'} to {args.out} "
         f"({r['attempts']} scenario draws, acceptance {r['acceptance_rate']:.0%})"
     )
     return 0

@@ -71,6 +71,28 @@ def draw_net(ax: plt.Axes, net: str) -> None:
         ax.add_patch(poly)
 
 
+#: Colour of highlighted (reason) objects: magenta, apart from the ego's red.
+HIGHLIGHT_COLOUR = "#c000c0"
+#: Smallest extent of a case plot along x and y [m].
+FRAME_MIN_M = 60.0
+#: A case plot frames the last seconds before the disengagement (tracks are drawn whole).
+FRAME_FOCUS_S = 8.0
+
+
+def _frame(ax: plt.Axes, case: Case, kd: int, hot_rows: list[int]) -> None:
+    """Limits framing the ego and the highlighted objects over the last FRAME_FOCUS_S before the
+    disengagement, plus a margin, at least FRAME_MIN_M wide each way."""
+    obj, ego = case.objects, case.ego
+    w = slice(max(0, kd - round(FRAME_FOCUS_S / max(case.dt, 1e-6))), kd + 1)
+    xs = np.concatenate([ego.x[w], *(obj.x[i, w][obj.valid[i, w]] for i in hot_rows)])
+    ys = np.concatenate([ego.y[w], *(obj.y[i, w][obj.valid[i, w]] for i in hot_rows)])
+    pad = 20.0
+    for lo, hi, setter in ((xs.min(), xs.max(), ax.set_xlim), (ys.min(), ys.max(), ax.set_ylim)):
+        half = max(0.5 * (hi - lo) + pad, 0.5 * FRAME_MIN_M)
+        mid = 0.5 * (lo + hi)
+        setter(mid - half, mid + half)
+
+
 def plot_case(
     case: Case,
     out: str | Path | None,
@@ -107,14 +129,14 @@ def plot_case(
         kind = obj.kinds[i]
         colour = KIND_COLOURS.get(kind, "black")
         hot = oid in highlight
-        # a highlighted track is crimson whatever its kind: it gets its own legend entry
+        # a highlighted track is HIGHLIGHT_COLOUR whatever its kind: it gets its own legend entry
         key = "reason object" if hot else kind
         label = key if key not in seen_labels else None
         seen_labels.add(key)
         ax.plot(
             obj.x[i, v],
             obj.y[i, v],
-            color="crimson" if hot else colour,
+            color=HIGHLIGHT_COLOUR if hot else colour,
             linewidth=2.4 if hot else 1.0,
             alpha=0.95 if hot else 0.7,
             label=label,
@@ -141,7 +163,7 @@ def plot_case(
                     obj.x[i, onset],
                     obj.y[i, onset],
                     marker="o",
-                    color="crimson",
+                    color=HIGHLIGHT_COLOUR,
                     markersize=9,
                     markerfacecolor="none",
                     markeredgewidth=2,
@@ -152,7 +174,7 @@ def plot_case(
                     (obj.x[i, onset], obj.y[i, onset]),
                     textcoords="offset points",
                     xytext=(8, 8),
-                    color="crimson",
+                    color=HIGHLIGHT_COLOUR,
                     fontsize=8,
                 )
     ego = case.ego
@@ -169,12 +191,7 @@ def plot_case(
         label=f"disengagement t={case.disengagement_time:.1f}s",
         zorder=7,
     )
-    # frame the scene: everything that moved, plus a margin
-    xs = np.concatenate([ego.x, obj.x[obj.valid]])
-    ys = np.concatenate([ego.y, obj.y[obj.valid]])
-    pad = 15.0
-    ax.set_xlim(xs.min() - pad, xs.max() + pad)
-    ax.set_ylim(ys.min() - pad, ys.max() + pad)
+    _frame(ax, case, kd, [i for i, oid in enumerate(obj.ids) if oid in highlight])
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")

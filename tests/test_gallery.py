@@ -1,5 +1,5 @@
 """``drarl case plot --labels`` and ``drarl gallery``: ground-truth reason objects are drawn in
-crimson, the gallery is one panel per labelled case, bad folders and labels exit 2.
+highlight-coloured, the gallery is one panel per labelled case, bad folders and labels exit 2.
 
 Three short recordings (4 s after a 5 s warm-up) are made once in a fresh libsumo process
 (:func:`sumo_isolation.run_isolated`); every plot runs through :func:`drarl_sumo.cli.main`.
@@ -22,7 +22,7 @@ from drarl_sumo.sim.record import RecordConfig, record_random_traffic
 from drarl_sumo.viz import GALLERY_DPI, GALLERY_PANEL_IN
 
 PANEL_PX = round(GALLERY_PANEL_IN * GALLERY_DPI)
-CRIMSON = np.array([220, 20, 60]) / 255.0  # matplotlib "crimson": highlighted reason objects
+HIGHLIGHT = np.array([192, 0, 192]) / 255.0  # viz.HIGHLIGHT_COLOUR: highlighted reason objects
 
 #: (net, seed, family); the casual case has no reason object.
 RUNS = (
@@ -75,8 +75,8 @@ def _image(path: Path) -> np.ndarray:
     return plt.imread(path)[..., :3]
 
 
-def _crimson_pixels(img: np.ndarray) -> int:
-    return int((np.abs(img - CRIMSON).max(axis=-1) < 0.06).sum())
+def _highlight_pixels(img: np.ndarray) -> int:
+    return int((np.abs(img - HIGHLIGHT).max(axis=-1) < 0.06).sum())
 
 
 def _err_line(capsys: pytest.CaptureFixture[str]) -> str:
@@ -87,7 +87,7 @@ def _err_line(capsys: pytest.CaptureFixture[str]) -> str:
     return lines[0]
 
 
-def test_plot_with_labels_draws_the_reason_object_in_crimson(case_dir: Path, tmp_path: Path) -> None:
+def test_plot_with_labels_draws_the_reason_object_highlighted(case_dir: Path, tmp_path: Path) -> None:
     case_file = _labelled(case_dir, "pedestrian_rush")
     plain, hot = tmp_path / "plain.png", tmp_path / "hot.png"
     assert main(["case", "plot", str(case_file), "-o", str(plain)]) == 0
@@ -97,8 +97,8 @@ def test_plot_with_labels_draws_the_reason_object_in_crimson(case_dir: Path, tmp
     a, b = _image(plain), _image(hot)
     assert a.shape == b.shape
     assert not np.array_equal(a, b)
-    assert _crimson_pixels(a) == 0
-    assert _crimson_pixels(b) > 200  # the track, the onset ring and its annotation
+    assert _highlight_pixels(a) == 0
+    assert _highlight_pixels(b) > 200  # the track, the onset ring and its annotation
 
 
 def test_plot_with_an_empty_reason_list_highlights_nothing(case_dir: Path, tmp_path: Path) -> None:
@@ -110,7 +110,7 @@ def test_plot_with_an_empty_reason_list_highlights_nothing(case_dir: Path, tmp_p
         == 0
     )
     a, b = _image(plain), _image(labelled)
-    assert _crimson_pixels(b) == 0
+    assert _highlight_pixels(b) == 0
     assert not np.array_equal(a, b)  # the title names the family and "no reason objects"
 
 
@@ -152,8 +152,8 @@ def test_gallery_grows_with_panels_and_columns(
     img = _image(out)
     rows, cols = shape
     assert img.shape[:2] == (rows * PANEL_PX, cols * PANEL_PX)
-    # only reason-object cases put crimson in the picture
-    assert (_crimson_pixels(img) > 0) == ("casual" not in extra)
+    # only reason-object cases put highlight-coloured in the picture
+    assert (_highlight_pixels(img) > 0) == ("casual" not in extra)
 
 
 def test_gallery_of_an_unknown_family_exits_2(
