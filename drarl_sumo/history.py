@@ -49,14 +49,13 @@ therefore reads back as the float32-rounded values of what was written, as float
 
 from __future__ import annotations
 
-import contextlib
+import io
 import json
 import logging
 import math
 import operator
 import os
 import re
-import secrets
 import zipfile
 import zlib
 from collections import Counter, OrderedDict
@@ -76,7 +75,7 @@ from drarl_sumo.cases import (
     validate_ego_track,
     validate_object_tracks,
 )
-from drarl_sumo.durable import fsync_dir
+from drarl_sumo.durable import fsync_dir, write_bytes_atomic
 from drarl_sumo.errors import CaseFormatError, ConfigError
 
 logger = logging.getLogger(__name__)
@@ -293,19 +292,9 @@ def _write_atomic_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """Write a shard: temp file in the same folder, fsync, rename; never over an existing shard."""
     if path.exists():
         raise FileExistsError(f"shard {path} already exists (two writers with the same worker number?)")
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-        raise
-    fsync_dir(path.parent)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    write_bytes_atomic(path, buf.getvalue())
 
 
 def _read_shard(path: Path, names: Iterable[str] | None = None) -> dict[str, np.ndarray]:
