@@ -6,8 +6,8 @@ with) plus the scenario's scripted actor and the pseudo safety driver. Two modes
 
 - ``generate``: the driver's takeover ends the episode (outcome ``takeover``); the case is the
   last ``record_s`` seconds before it (a collision counts as a takeover at that moment).
-- ``evaluate``: the driver only watches (its first would-be takeover is reported); the episode
-  ends as any traffic episode does (collision | passed | stuck | timeout).
+- ``evaluate``: the driver only watches (its first would-be takeover for a policy failure is
+  reported); the episode ends as any traffic episode does (collision | passed | stuck | timeout).
 """
 
 from __future__ import annotations
@@ -87,11 +87,19 @@ class ScenarioEnv(TrafficEnv):
             self.actor.step()
 
     def _scenario_outcome(self, snap: Snapshot, outcome: str) -> str:
+        if self.mode == "evaluate":
+            # only watching: the first takeover the policy would have caused (a casual or
+            # non-policy one says nothing about the policy, and must not hide a later failure)
+            if self.takeover is None:
+                tk = self._check_driver(snap)
+                if tk is not None and tk.kind == "policy_failure":
+                    self.takeover = tk
+            return outcome
         if self.takeover is None:
             self.takeover = self._check_driver(snap)
             if self.takeover is None and outcome == "collision":
                 self.takeover = Takeover(snap.time_s, "policy_failure", ttc_s=0.0)
-        if self.mode == "generate" and self.takeover is not None and outcome in ("", "stuck", "timeout"):
+        if self.takeover is not None and outcome in ("", "stuck", "timeout"):
             return "takeover"
         return outcome
 
