@@ -407,7 +407,13 @@ class DebrisActor:
                 if self.s_m > self.ego.reference.length_m - 30.0:
                     self.placed = True  # the road ends first: no debris this time
                 return
-        place_debris(self.sim, self.ego, self.s_m, self.id)
+        try:
+            place_debris(self.sim, self.ego, self.s_m, self.id)
+        except ConfigError:  # the spot is inside a junction: a little further on
+            self.s_m += 5.0
+            if self.s_m > self.ego.reference.length_m - 30.0:
+                self.placed = True
+            return
         self.placed = True
 
     def _leader_s(self, front: float) -> float | None:
