@@ -127,20 +127,16 @@ class RushActor:
         x, y, _ = self.path.pose_at(0.0)
         x1, y1, _ = self.path.pose_at(self.path.length_m - 1.0)
         try:
-            if self.kind == "pedestrian":
-                e0 = nearest_lane(sim.config.net, x, y, "pedestrian", normal_only=True).edge_id
-                e1 = nearest_lane(sim.config.net, x1, y1, "pedestrian", normal_only=True).edge_id
-                walk = sim.walking_route(e0, e1) or (e0, e1)
-                ts.person.add(self.id, walk[0], 0.0, typeID="ped")
-                ts.person.appendWalkingStage(self.id, list(walk), -1.0)
-                sim.register(self.id, "pedestrian")
-            else:
-                e0 = nearest_lane(sim.config.net, x, y, "bicycle", normal_only=True).edge_id
-                ts.vehicle.add(self.id, sim.route_id((e0,)), typeID="bike", departSpeed="0")
-                ts.vehicle.setSpeedMode(self.id, 0)
-                ts.vehicle.setLaneChangeMode(self.id, 0)
-                sim.register(self.id, "cyclist")
-            sim.subscribe(self.id, person=self.kind == "pedestrian")
+            # both kinds are SUMO persons (a cyclist with a bike-sized type): a vehicle placed on
+            # the kerb would be mapped onto the road lane next to it and stop the cars there
+            e0 = nearest_lane(sim.config.net, x, y, "pedestrian", normal_only=True).edge_id
+            e1 = nearest_lane(sim.config.net, x1, y1, "pedestrian", normal_only=True).edge_id
+            walk = sim.walking_route(e0, e1) or (e0, e1)
+            vtype = "ped" if self.kind == "pedestrian" else "crossing_bike"
+            ts.person.add(self.id, walk[0], 0.0, typeID=vtype)
+            ts.person.appendWalkingStage(self.id, list(walk), -1.0)
+            sim.register(self.id, self.kind)
+            sim.subscribe(self.id, person=True)
         except Exception as err:
             raise SimError(f"cannot add the scenario's {self.kind} {self.id!r}: {err}") from err
         self._push()
@@ -149,13 +145,7 @@ class RushActor:
         x, y, yaw = self.path.pose_at(self.u)
         length = _SIZE[self.kind][0]
         xf, yf, angle = sumo_from_pose(x, y, yaw, length)
-        if self.kind == "pedestrian":
-            self.sim.ts.person.moveToXY(self.id, "", float(xf), float(yf), angle=float(angle), keepRoute=2)
-        else:
-            self.sim.ts.vehicle.moveToXY(
-                self.id, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=2
-            )
-            self.sim.ts.vehicle.setSpeed(self.id, self.v)
+        self.sim.ts.person.moveToXY(self.id, "", float(xf), float(yf), angle=float(angle), keepRoute=2)
 
     def ego_time_to_arrival(self) -> float:
         """The ego front's time to reach the conflict point at its current speed [s] (inf: passed)."""

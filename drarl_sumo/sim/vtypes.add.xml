@@ -22,4 +22,8 @@
     <vType id="debris" vClass="passenger" length="0.8" width="0.8" minGap="0.5" speedDev="0" color="0.5,0.3,0.1"/>
     <vType id="ped" vClass="pedestrian" length="0.3" width="0.5" minGap="0.25" maxSpeed="1.3"
            speedDev="0" jmTimegapMinor="2.0"/>
+    <!-- a scripted cyclist that rides across a pedestrian crossing (the pedestrian_rush family):
+         a person, so that SUMO maps it onto walking areas and crossings, never onto a road lane -->
+    <vType id="crossing_bike" vClass="pedestrian" length="1.8" width="0.65" minGap="0.5" maxSpeed="7.0"
+           speedDev="0"/>
 </additional>
