@@ -39,6 +39,8 @@ from drarl_sumo.sim.spawn import DriverParamRanges, spawn_vehicle
 ID_WORDS = {"pedestrian": "ped", "cyclist": "bike", "vehicle": "veh", "debris": "debris"}
 
 _WALK_SPEED = {"pedestrian": 1.2, "cyclist": 3.5}
+#: How far a rusher goes on along the far kerb after crossing [m].
+WALK_ON_M = 40.0
 _SIZE = {"pedestrian": (0.3, 0.5), "cyclist": (1.8, 0.65)}  # the vtypes "ped" and "bike"
 
 
@@ -102,9 +104,10 @@ class RushActor:
         # it waits with its front `curb_offset_m` back from the kerb
         start = start_end - across * (float(params["curb_offset_m"]) + 0.5 * _SIZE[self.kind][0]) + lateral
         kerb_far = other_end + across * 1.0 + lateral
-        # after crossing: walk on along the far kerb, away from the junction
+        # after crossing: walk on along the far kerb, away from the junction, for WALK_ON_M (then
+        # stand: the arms are longer, and a person moved off the network crashes SUMO)
         away = along if np.dot(along, kerb_far) >= 0 else -along
-        self.path = ReferenceLine(np.stack([start, kerb_far, kerb_far + 120.0 * away]))
+        self.path = ReferenceLine(np.stack([start, kerb_far, kerb_far + WALK_ON_M * away]))
         # the conflict point: where the crossing line meets the ego's path
         s_c = sa + (sb - sa) * (0.0 - da) / (db - da)
         path_yaw = ref.pose_at(float(s_c))[2]
@@ -167,6 +170,8 @@ class RushActor:
             if now - self._phase_t0 < float(p["nudge_s"]):
                 return float(p["nudge_speed_mps"]), 2.0
             return 0.0, 3.0
+        if self.u >= self.path.length_m - 1.0:
+            return 0.0, 3.0  # the end of its path: it stands
         return walk, 1.5  # "walk": crossing normally, or walking on after the crossing
 
     def step(self) -> None:
