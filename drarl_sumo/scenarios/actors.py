@@ -9,7 +9,7 @@ that trigger: the ground truth a label carries.
 - :class:`RushActor`: a pedestrian or cyclist waiting at the kerb of a crossing on the ego's path.
   ``rush``: at the onset it accelerates across against priority, timed (``arrival_offset_s``)
   to reach the ego's path about when the ego does. ``mild``: a slight start (a step or two
-  towards the kerb), then it waits until the ego has passed and crosses normally.
+  towards the kerb), then it waits until the ego is past the crossing and crosses normally.
 - :class:`OvertakeActor`: a vehicle following the ego on the two-lane road. ``cut_in``: at the
   onset it swings out into the opposite lane, passes the ego and, with an oncoming car on its
   way, cuts back in sharply ``cut_gap_m`` in front of it. ``mild``: it closes up and drifts a
@@ -158,6 +158,10 @@ class RushActor:
             return math.inf
         return gap / max(st.v_s, 0.1)
 
+    def _ego_cleared(self) -> bool:
+        """Whether the ego's rear bumper is past the crossing (half its 4 m width plus 1 m)."""
+        return self.ego.state.s - 0.5 * self.ego.length_m > self.s_conflict + 3.0
+
     def _target_speed(self, now: float) -> tuple[float, float]:
         """(target speed, acceleration limit) of the current phase."""
         p = self.p
@@ -183,8 +187,8 @@ class RushActor:
             self.phase = "nudge" if self.mild else "rush"
             self.onset_time = now + dt  # takes effect in the coming step
             self._phase_t0 = now
-        elif self.phase == "nudge" and self.ego_time_to_arrival() == math.inf:
-            # the ego is past the conflict point: wait a moment, then cross as usual
+        elif self.phase == "nudge" and self._ego_cleared():
+            # the ego's rear is past the crossing: wait a moment, then cross as usual
             if now - self._phase_t0 > float(self.p["nudge_s"]) + 1.0:
                 self.phase = "walk"
         elif self.phase == "rush" and self.u > np.linalg.norm(self.path.points[1] - self.path.points[0]):
