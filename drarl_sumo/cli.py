@@ -343,7 +343,9 @@ def cmd_generate(args: argparse.Namespace) -> int:
     from drarl_sumo.scenarios.generate import PAPER_SIZES, generate
 
     n = args.n if args.n is not None else PAPER_SIZES.get(args.family, 100)
-    report = generate(args.family, n, args.seed, args.out, policy=args.policy, progress=not args.quiet)
+    report = generate(
+        args.family, n, args.seed, args.out, policy=args.policy, progress=not args.quiet, force=args.force
+    )
     r = report.to_json()
     print(
         f"wrote {r['accepted']} {args.family} case{'' if r['accepted'] == 1 else 's'} to {args.out} "
@@ -422,6 +424,7 @@ def _add_policy_parsers(sub: argparse._SubParsersAction, nets: tuple[str, ...]) 
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--policy", default="original", help="the ego: 'original' or a policy.pt / run folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--force", action="store_true", help="replace the dataset in a non-empty --out")
     p.set_defaults(func=cmd_generate)
 
     p = sub.add_parser(

@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -18,9 +19,16 @@ from sumo_isolation import run_isolated
 from drarl_sumo import cli
 from drarl_sumo.errors import CaseFormatError, ConfigError
 from drarl_sumo.scenarios.actors import time_to_cover
-from drarl_sumo.scenarios.driver import DriverConfig, PseudoSafetyDriver, debris_ahead_m, time_to_collision
+from drarl_sumo.scenarios.driver import (
+    DriverConfig,
+    PseudoSafetyDriver,
+    Takeover,
+    debris_ahead_m,
+    time_to_collision,
+)
 from drarl_sumo.scenarios.generate import opaque_case_id, summarise
 from drarl_sumo.scenarios.labels import CaseLabel, ReasonObject, read_labels, write_labels
+from drarl_sumo.scenarios.runner import ScenarioResult, accept
 from drarl_sumo.scenarios.spec import FamilySpec, ScenarioSpec, family_names, load_family
 from drarl_sumo.sim.ego import ReferenceLine
 
@@ -75,9 +83,27 @@ def test_bad_family_files_name_the_problem(tmp_path: Path) -> None:
 
 
 def test_case_ids_are_opaque_and_unique() -> None:
-    ids = {opaque_case_id(f, s, i) for f in FAMILIES for s in (0, 1) for i in range(20)}
-    assert len(ids) == len(FAMILIES) * 2 * 20
-    assert not any(f in cid for cid in ids for f in ("rush", "cut", "casual", "policy"))
+    ids = {
+        opaque_case_id(f, s, i, p)
+        for f in FAMILIES
+        for s in (0, 1)
+        for i in range(20)
+        for p in ("original", "x.pt")
+    }
+    assert len(ids) == len(FAMILIES) * 2 * 20 * 2
+    assert all(re.fullmatch(r"case-[0-9a-f]{16}", cid) for cid in ids)
+
+
+def test_families_must_draw_what_their_actor_reads(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text(
+        'family = "x"\nactor = "debris"\n[params]\nnet = ["intersection"]\nego_route = ["straight"]\n'
+    )
+    with pytest.raises(ConfigError, match=r"draws no \['appear_ahead_m', 'debris_s_m'\]"):
+        load_family(bad).sample(np.random.default_rng(0))
+    bad.write_text('family = "x"\nactor = "none"\nmild = "false"\n[params]\nnet = ["intersection"]\n')
+    with pytest.raises(ConfigError, match="mild must be true or false"):
+        load_family(bad)
 
 
 # ---------------------------------------------------------------------------- driver
@@ -120,8 +146,10 @@ def test_occupancy_planner_stops_for_debris_in_the_corridor_only() -> None:
     cfg = DriverConfig()
     debris = tuple(np.array([v]) for v in (50.0, 0.3, 0.0, 0.8, 0.8))
     assert debris_ahead_m(ref, 20.0, 1.8, debris, cfg) == pytest.approx(29.5, abs=cfg.cell_m)
-    beside = tuple(np.array([v]) for v in (50.0, 3.0, 0.0, 0.8, 0.8))
-    assert math.isinf(debris_ahead_m(ref, 20.0, 1.8, beside, cfg))
+    # the corridor is the ego's width + 0.3 m on each side, centred on the path
+    for lateral, inside in ((1.45, True), (-1.45, True), (1.75, False), (-1.75, False), (3.0, False)):
+        box = tuple(np.array([v]) for v in (50.0, lateral, 0.0, 0.8, 0.8))
+        assert math.isfinite(debris_ahead_m(ref, 20.0, 1.8, box, cfg)) == inside, lateral
     driver = PseudoSafetyDriver(cfg)
     ego = (17.75, 0.0, 0.0, 4.5, 1.8)
     none = ((), tuple(np.zeros(0) for _ in range(7)))
@@ -148,6 +176,29 @@ def test_time_to_cover_matches_the_kinematics() -> None:
     assert time_to_cover(1.0, 2.0, 10.0) == pytest.approx(1.0)  # 1 m at 2 m/s^2 from rest
     assert time_to_cover(10.0, 2.0, 2.0) == pytest.approx(1.0 + 9.0 / 2.0)  # 1 m to top speed, then 9 m
     assert time_to_cover(0.0, 2.0, 2.0) == 0.0
+
+
+def _result(family: str, takeover: Takeover | None, onset: float | None, actor: str | None = "bg_ped3"):
+    spec = ScenarioSpec.draw(load_family(family), np.random.default_rng(0), "c")
+    return ScenarioResult(spec, "takeover", 0.0, 10, takeover, onset, record=object(), actor_id=actor)  # type: ignore[arg-type]
+
+
+def test_accept_keeps_only_disengagements_of_the_family() -> None:
+    rush = "pedestrian_rush"
+    assert accept(_result(rush, Takeover(50.0, "policy_failure", "bg_ped3", 0.5), 49.0))
+    assert not accept(_result(rush, Takeover(50.0, "policy_failure", "bg_veh9", 0.5), 49.0)), "another object"
+    assert not accept(_result(rush, Takeover(48.0, "policy_failure", "bg_ped3", 0.5), 49.0)), (
+        "before the onset"
+    )
+    assert not accept(_result(rush, Takeover(80.0, "policy_failure", "bg_ped3", 0.5), 49.0)), (
+        "onset not in the case"
+    )
+    assert not accept(_result(rush, None, 49.0)), "the policy coped"
+    assert accept(_result("casual", Takeover(30.0, "casual"), None, None))
+    assert not accept(_result("casual", Takeover(30.0, "policy_failure", "bg_veh1", 0.3), None, None))
+    assert accept(_result("non_policy", Takeover(30.0, "non_policy", "bg_debris4", 0.6), None, None))
+    assert accept(_result("pedestrian_rush_mild", None, 40.0))
+    assert not accept(_result("pedestrian_rush_mild", None, None)), "the mild manoeuvre never happened"
 
 
 # ---------------------------------------------------------------------------- labels
@@ -197,11 +248,11 @@ def generate_and_check(family: str, n: int, seed: int, out: str) -> dict:
     from drarl_sumo.mcap_io import read_case
 
     code = cli.main(["generate", family, "--n", str(n), "--seed", str(seed), "--out", out, "--quiet"])
+    again = cli.main(["generate", family, "--n", str(n), "--seed", str(seed), "--out", out, "--quiet"])
     folder = Path(out)
     labels = read_labels(folder)
     cases = []
     for lab in labels:
-        data = (folder / lab.file).read_bytes()
         case = read_case(folder / lab.file)
         cases.append(
             {
@@ -212,11 +263,12 @@ def generate_and_check(family: str, n: int, seed: int, out: str) -> dict:
                 "d": case.disengagement_time,
                 "frames": case.num_frames,
                 "source": case.source,
-                "leaks": [w for w in (family.encode(), b"onset", b"reason") if w in data],
+                "vehicle_id": case.vehicle_id,
             }
         )
     return {
         "code": code,
+        "again_code": again,
         "labels": [lab.to_json() for lab in labels],
         "cases": cases,
         "specs": sorted(p.name for p in (folder / "specs").glob("*.json")),
@@ -248,8 +300,13 @@ def test_generate_gives_valid_labelled_cases(generated: dict[str, dict], family:
         assert lab["family"] == family
         assert lab["case_id"] == case["case_id"]
         assert f"{case['case_id']}.json" in g["specs"]
+        # nothing in the case tells the answer: opaque id, neutral source, traffic-like object ids
+        assert re.fullmatch(r"case-[0-9a-f]{16}", case["case_id"])
         assert case["source"] == "generated"
-        assert case["leaks"] == [], "ground truth (family, onset) in the MCAP bytes"
+        assert case["vehicle_id"] == "drarl-original"
+        assert all(re.fullmatch(r"bg_(veh|bike|ped|parked|debris)\d+", oid) for oid in case["ids"]), case[
+            "ids"
+        ]
         assert case["t0"] <= case["d"] <= case["t1"]
         assert case["d"] == pytest.approx(case["t1"])  # the recording ends at the disengagement
         assert case["frames"] <= 201  # record_s = 20 s at 0.1 s
@@ -262,9 +319,15 @@ def test_generate_gives_valid_labelled_cases(generated: dict[str, dict], family:
             assert lab["reason_objects"] == []
 
 
-def test_generate_is_deterministic(generated: dict[str, dict], tmp_path: Path) -> None:
-    again = run_isolated(generate_and_check, "pedestrian_rush", 2, 5, str(tmp_path / "again"))
-    assert again["digest"] == generated["pedestrian_rush"]["digest"]
+def test_generate_refuses_to_mix_datasets(generated: dict[str, dict]) -> None:
+    assert generated["casual"]["again_code"] == 2  # a second run into the same folder without --force
+
+
+@pytest.mark.parametrize("family", ["pedestrian_rush", "cut_in"])
+def test_generate_is_deterministic(generated: dict[str, dict], tmp_path: Path, family: str) -> None:
+    n = len(generated[family]["labels"])
+    again = run_isolated(generate_and_check, family, n, 5, str(tmp_path / "again"))
+    assert again["digest"] == generated[family]["digest"]
     other = run_isolated(generate_and_check, "pedestrian_rush", 1, 6, str(tmp_path / "other"))
     assert other["labels"][0]["case_id"] != generated["pedestrian_rush"]["labels"][0]["case_id"]
 
@@ -286,7 +349,8 @@ def test_suite_reruns_every_case_closed_loop(generated: dict[str, dict]) -> None
     for key in ("pass_rate", "collision_rate", "stuck_rate", "mean_reward", "episodes", "takeover_rate"):
         assert key in result
     assert result["episodes"] == 2
-    # the cases are disengagements of this very policy: re-run, they fail again
+    # the cases are disengagements of this very policy: re-run from their specs, it fails again
+    # (the closed-loop re-run reproduces the generation run)
     assert result["failure_rate"] == 1.0
 
 

@@ -29,7 +29,7 @@ import numpy as np
 from drarl_sumo.errors import ConfigError, SimError
 from drarl_sumo.sim.ego import Ego, ReferenceLine
 from drarl_sumo.sim.geometry import sumo_from_pose
-from drarl_sumo.sim.netgeom import lane_points, nearest_lane
+from drarl_sumo.sim.netgeom import lane_points, load_net, nearest_lane
 from drarl_sumo.sim.session import SumoSim
 from drarl_sumo.sim.spawn import DriverParamRanges, spawn_vehicle
 
@@ -106,7 +106,9 @@ class RushActor:
         kerb_far = other_end + across * 1.0 + lateral
         # after crossing: walk on along the far kerb, away from the junction, for WALK_ON_M (then
         # stand: the arms are longer, and a person moved off the network crashes SUMO)
-        away = along if np.dot(along, kerb_far) >= 0 else -along
+        junction = str(params["crossing"]).lstrip(":").split("_")[0]  # ":C_c3_0" -> node C
+        centre = np.asarray(load_net(net).getNode(junction).getCoord(), dtype=np.float64)
+        away = along if np.dot(along, kerb_far - centre) >= 0 else -along
         self.path = ReferenceLine(np.stack([start, kerb_far, kerb_far + WALK_ON_M * away]))
         # the conflict point: where the crossing line meets the ego's path
         s_c = sa + (sb - sa) * (0.0 - da) / (db - da)

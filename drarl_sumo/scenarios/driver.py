@@ -135,8 +135,8 @@ def debris_ahead_m(
         for px, py in pts:
             s, off = reference.project(float(px), float(py))
             ks = math.floor((s - ego_s) / cfg.cell_m)
-            kd = math.floor((off + half) / cfg.cell_m)
-            if 0 <= ks < n_s and 0 <= kd < n_d:
+            kd = math.floor((off + 0.5 * n_d * cfg.cell_m) / cfg.cell_m)  # grid centred on the path
+            if 0 <= ks < n_s and 0 <= kd < n_d and abs(off) <= half:
                 grid[ks, kd] = True
     rows = np.flatnonzero(grid.any(axis=1))
     return float(rows[0] * cfg.cell_m) if len(rows) else math.inf

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +29,7 @@ import numpy as np
 
 from drarl_sumo.durable import write_text_atomic
 from drarl_sumo.envs.common import outcome_rates
-from drarl_sumo.errors import ConfigError
+from drarl_sumo.errors import ConfigError, SimError
 from drarl_sumo.mcap_io import write_case
 from drarl_sumo.scenarios.labels import LABELS_FILE, CaseLabel, write_labels
 from drarl_sumo.scenarios.runner import ScenarioEnv, accept, case_of, run_scenario, with_file
@@ -57,6 +58,9 @@ class GenerateReport:
     accepted: int = 0
     rejected_outcomes: dict[str, int] = field(default_factory=dict)
 
+    def reject(self, why: str) -> None:
+        self.rejected_outcomes[why] = self.rejected_outcomes.get(why, 0) + 1
+
     def to_json(self) -> dict[str, Any]:
         return {
             "family": self.family,
@@ -70,10 +74,11 @@ class GenerateReport:
         }
 
 
-def opaque_case_id(family: str, seed: int, index: int) -> str:
+def opaque_case_id(family: str, seed: int, index: int, policy: str = "original") -> str:
     """A case id that says nothing about the family (ground truth stays in ``labels.jsonl``), unique
-    across families and seeds."""
-    digest = hashlib.sha256(f"{family}/{seed}/{index}".encode()).hexdigest()
+    across families, seeds and generating policies."""
+    key = f"{family}/{seed}/{index}" if policy == "original" else f"{family}/{seed}/{index}/{policy}"
+    digest = hashlib.sha256(key.encode()).hexdigest()
     return f"case-{digest[:16]}"
 
 
@@ -99,20 +104,24 @@ def generate(
     policy: str = "original",
     max_attempts_per_case: int = 20,
     progress: bool = True,
+    force: bool = False,
 ) -> GenerateReport:
     """Generate ``n`` cases of ``family`` into ``out`` (see the module docstring).
 
+    ``labels.jsonl`` and ``generate.json`` are rewritten (atomically) after every accepted case,
+    so an interrupted run leaves a consistent, smaller dataset. A draw whose simulation fails is
+    counted as a rejection (``error:<type>``) and the next one is drawn on a fresh SUMO.
+
     Raises:
-        ConfigError: an unknown family, ``n < 1``, or too many draws without a case.
+        ConfigError: an unknown family, ``n < 1``, a non-empty ``out`` without ``force``, or too
+            many draws without a case.
     """
     from tqdm import tqdm
 
     fam = load_family(family)
     if n < 1:
         raise ConfigError(f"n must be >= 1, got {n!r}")
-    out = Path(out)
-    (out / "cases").mkdir(parents=True, exist_ok=True)
-    (out / "specs").mkdir(parents=True, exist_ok=True)
+    out = _prepare_out(Path(out), force)
     rng = np.random.default_rng(seed)
     get_policy = _policies(policy)
     report = GenerateReport(fam.name, n, seed, policy)
@@ -127,7 +136,7 @@ def generate(
                     f"(rejections: {report.rejected_outcomes}); the scenario does not make this "
                     "policy disengage"
                 )
-            case_id = opaque_case_id(fam.name, seed, len(labels))
+            case_id = opaque_case_id(fam.name, seed, len(labels), policy)
             spec = ScenarioSpec.draw(fam, rng, case_id)
             pol = get_policy(spec.net)
             # one SUMO per process: reuse one env per (net, route); only one is open at a time
@@ -137,35 +146,64 @@ def generate(
                     other.close()
                 envs = {key: ScenarioEnv(spec, pol.env_overrides, "generate")}
             report.attempts += 1
-            result = run_scenario(spec, pol, pol.env_overrides, "generate", env=envs[key])
-            if not accept(result):
-                why = result.takeover.kind if result.takeover is not None else result.outcome
-                report.rejected_outcomes[why] = report.rejected_outcomes.get(why, 0) + 1
+            try:
+                result = run_scenario(spec, pol, pol.env_overrides, "generate", env=envs[key])
+            except SimError as err:  # a broken draw must not end a long run: next one, fresh SUMO
+                report.reject(f"error:{type(err).__name__}")
+                envs.pop(key).close()
                 continue
-            case, label = case_of(result, vehicle_id=f"drarl-{policy}")
+            if not accept(result):
+                report.reject(result.takeover.kind if result.takeover is not None else result.outcome)
+                continue
+            case, label = case_of(result, vehicle_id=vehicle_id(policy))
             rel = f"cases/{case_id}.mcap"
             write_case(case, out / rel)
             spec.write(out / "specs" / f"{case_id}.json")
             labels.append(with_file(label, rel))
             report.accepted += 1
+            write_labels(out / LABELS_FILE, labels)
+            write_text_atomic(out / "generate.json", json.dumps(report.to_json(), indent=1) + "\n")
             bar.update(1)
     finally:
         bar.close()
         for env in envs.values():
             env.close()
-    write_labels(out / LABELS_FILE, labels)
-    write_text_atomic(out / "generate.json", json.dumps(report.to_json(), indent=1) + "\n")
     return report
 
 
+def _prepare_out(out: Path, force: bool) -> Path:
+    """The output folder, empty but for what ``force`` allows to be replaced."""
+    if out.exists() and any(out.iterdir()):
+        if not force:
+            raise ConfigError(f"--out {out} is not empty (use --force to replace its dataset)")
+        for sub in ("cases", "specs"):
+            for f in (out / sub).glob("*"):
+                f.unlink()
+    (out / "cases").mkdir(parents=True, exist_ok=True)
+    (out / "specs").mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def vehicle_id(policy: str) -> str:
+    """The ``vehicle_id`` of cases a policy generated (a safe key segment, no path)."""
+    name = "original" if policy == "original" else Path(policy).stem
+    return "drarl-" + re.sub(r"[^A-Za-z0-9_.-]", "_", name)
+
+
 def read_specs(folder: str | Path) -> list[ScenarioSpec]:
-    """Every scenario spec of a dataset folder (``specs/*.json``), in case-id order.
+    """The scenario specs of a dataset folder: those of the cases in ``labels.jsonl``, in its order
+    (else every ``specs/*.json``, in name order).
 
     Raises:
         ConfigError: no specs there.
     """
     folder = Path(folder)
-    files = sorted((folder / "specs").glob("*.json"))
+    if (folder / LABELS_FILE).is_file():
+        from drarl_sumo.scenarios.labels import read_labels
+
+        files = [folder / "specs" / f"{lab.case_id}.json" for lab in read_labels(folder)]
+    else:
+        files = sorted((folder / "specs").glob("*.json"))
     if not files:
         raise ConfigError(f"{folder} has no scenario specs (specs/*.json): not a `drarl generate` folder")
     return [ScenarioSpec.read(f) for f in files]

@@ -50,7 +50,7 @@ class ScenarioEnv(TrafficEnv):
         config = TrafficEnvConfig.from_overrides(spec.net, overrides)
         super().__init__(config, on_episode_end=self._keep)
         self.spec, self.mode = spec, mode
-        self.driver_config = DriverConfig(**spec.driver)
+        self.driver_config = driver_config(spec)
         self.record: EpisodeRecord | None = None
         self.takeover: Takeover | None = None
         self.actor: RushActor | OvertakeActor | DebrisActor | None = None
@@ -161,9 +161,13 @@ def run_scenario(
     own = env is None
     if env is None:
         env = ScenarioEnv(spec, env_overrides, mode)
+    elif env.config.net != spec.net:
+        raise ConfigError(
+            f"scenario {spec.case_id} is on {spec.net!r}, the env given runs {env.config.net!r}"
+        )
     else:
         env.spec, env.mode = spec, mode
-        env.driver_config = DriverConfig(**spec.driver)
+        env.driver_config = driver_config(spec)
         env.config = TrafficEnvConfig.from_overrides(
             spec.net, {**(env_overrides or {}), **spec.env, "ego_routes": [spec.ego_route]}
         )
@@ -185,6 +189,14 @@ def run_scenario(
             env.close()
 
 
+def driver_config(spec: ScenarioSpec) -> DriverConfig:
+    """The spec's pseudo-driver settings (a bad field raises ConfigError naming it)."""
+    unknown = set(spec.driver) - set(DriverConfig.__dataclass_fields__)
+    if unknown:
+        raise ConfigError(f"{spec.family}: unknown [driver] fields {sorted(unknown)}")
+    return DriverConfig(**spec.driver)
+
+
 def reason_objects(result: ScenarioResult) -> tuple[ReasonObject, ...]:
     """The ground truth of a run: the abnormal actor and its onset (none for mild variants)."""
     spec = result.spec
@@ -202,9 +214,11 @@ def accept(result: ScenarioResult) -> bool:
     variants keep every run (they are test scenarios, disengaged at the end).
     """
     spec, tk = result.spec, result.takeover
+    if result.record is None:
+        return False
     if spec.mild:
-        return result.record is not None
-    if tk is None or result.record is None:
+        return spec.actor not in ("rush", "overtake") or result.onset_time is not None
+    if tk is None:
         return False
     if spec.actor in ("rush", "overtake"):
         # the takeover must be for the actor, after its onset (else the case is about something else)
@@ -213,7 +227,7 @@ def accept(result: ScenarioResult) -> bool:
             tk.kind == "policy_failure"
             and bool(reasons)
             and tk.object_id == reasons[0].id
-            and tk.time_s >= reasons[0].onset_time
+            and tk.time_s - spec.record_s < reasons[0].onset_time <= tk.time_s  # inside the case
         )
     if spec.actor == "debris":
         return tk.kind == "non_policy"
@@ -227,7 +241,16 @@ def case_of(result: ScenarioResult, vehicle_id: str) -> tuple[Case, CaseLabel]:
         raise ConfigError(f"scenario {spec.case_id} has no recording")
     recorder = rec.recorder
     t = np.asarray(recorder.t)
-    d = result.takeover.time_s if result.takeover is not None and not spec.mild else float(t[-1])
+    if spec.mild:
+        # a test scenario: the recording ends (disengaged) at its end, or early enough to hold the
+        # mild manoeuvre
+        d = (
+            float(t[-1])
+            if result.onset_time is None
+            else min(float(t[-1]), result.onset_time + 0.5 * spec.record_s)
+        )
+    else:
+        d = result.takeover.time_s if result.takeover is not None else float(t[-1])
     full = recorder.to_case(
         case_id=spec.case_id,
         vehicle_id=vehicle_id,

@@ -28,6 +28,39 @@ from drarl_sumo.errors import ConfigError
 #: The folder of the family TOML files (top-level ``scenarios/`` of the repository).
 SCENARIOS_DIR = Path(__file__).resolve().parents[2] / "scenarios"
 ACTORS = ("rush", "overtake", "debris", "none")
+#: Parameters each actor reads (beyond ``net`` and ``ego_route``), by (actor, mild).
+REQUIRED_PARAMS: dict[tuple[str, bool], frozenset[str]] = {
+    ("rush", False): frozenset(
+        {
+            "kind",
+            "crossing",
+            "side",
+            "lateral_m",
+            "curb_offset_m",
+            "rush_speed_mps",
+            "rush_accel_mps2",
+            "arrival_offset_s",
+        }
+    ),
+    ("overtake", False): frozenset(
+        {
+            "follow_gap_m",
+            "onset_s_m",
+            "pass_speed_gain_mps",
+            "swing_out_s",
+            "cut_gap_m",
+            "cut_in_s",
+            "after_speed_gain_mps",
+            "oncoming_speed_mps",
+        }
+    ),
+    ("overtake", True): frozenset(
+        {"follow_gap_m", "onset_s_m", "close_gap_m", "drift_m", "drift_s", "hold_s"}
+    ),
+    ("debris", False): frozenset({"debris_s_m", "appear_ahead_m"}),
+    ("none", False): frozenset({"casual_after_s"}),
+}
+REQUIRED_PARAMS[("rush", True)] = REQUIRED_PARAMS[("rush", False)] | {"nudge_speed_mps", "nudge_s"}
 SPEC_VERSION = "drarl.scenario/1"
 
 
@@ -62,6 +95,12 @@ class FamilySpec:
         for required in ("net", "ego_route"):
             if required not in out:
                 raise ConfigError(f"family {self.name!r} draws no {required!r} (add it to [params] or [by])")
+        missing = REQUIRED_PARAMS.get((self.actor, self.mild), frozenset()) - set(out)
+        if missing:
+            raise ConfigError(
+                f"family {self.name!r} ({self.actor} actor{', mild' if self.mild else ''}) draws no "
+                f"{sorted(missing)} (add them to [params] or [by])"
+            )
         return out
 
 
@@ -107,6 +146,8 @@ def load_family(name_or_path: str | os.PathLike[str]) -> FamilySpec:
     actor = raw.get("actor")
     if actor not in ACTORS:
         raise ConfigError(f"{p}: actor must be one of {ACTORS}, got {actor!r}")
+    if not isinstance(raw.get("mild", False), bool):
+        raise ConfigError(f"{p}: mild must be true or false, got {raw['mild']!r}")
     record_s = raw.get("record_s", 20.0)
     if not isinstance(record_s, int | float) or record_s <= 0:
         raise ConfigError(f"{p}: record_s must be a positive number, got {record_s!r}")
