@@ -44,17 +44,25 @@ class ScenarioEnv(TrafficEnv):
     def __init__(
         self, spec: ScenarioSpec, env_overrides: dict[str, Any] | None = None, mode: str = "generate"
     ):
-        if mode not in MODES:
-            raise ConfigError(f"mode must be one of {MODES}, got {mode!r}")
-        overrides = {**(env_overrides or {}), **spec.env, "ego_routes": [spec.ego_route]}
-        config = TrafficEnvConfig.from_overrides(spec.net, overrides)
-        super().__init__(config, on_episode_end=self._keep)
-        self.spec, self.mode = spec, mode
-        self.driver_config = driver_config(spec)
+        super().__init__(_env_config(spec, env_overrides), on_episode_end=self._keep)
+        self.load(spec, env_overrides, mode)
         self.record: EpisodeRecord | None = None
         self.takeover: Takeover | None = None
         self.actor: RushActor | OvertakeActor | DebrisActor | None = None
         self.debris_id: str | None = None
+
+    def load(self, spec: ScenarioSpec, env_overrides: dict[str, Any] | None, mode: str) -> None:
+        """Play ``spec`` from the next :meth:`reset_scenario` (same net: SUMO stays open)."""
+        if mode not in MODES:
+            raise ConfigError(f"mode must be one of {MODES}, got {mode!r}")
+        if spec.net != self.config.net:
+            raise ConfigError(
+                f"scenario {spec.case_id} is on {spec.net!r}, this env runs {self.config.net!r}"
+            )
+        self.spec, self.mode = spec, mode
+        self.driver_config = driver_config(spec)
+        self.config = _env_config(spec, env_overrides)
+        self.routes = {spec.ego_route: self.layout.ego_route(spec.ego_route)}
 
     def _keep(self, record: EpisodeRecord) -> None:
         self.record = record
@@ -161,17 +169,8 @@ def run_scenario(
     own = env is None
     if env is None:
         env = ScenarioEnv(spec, env_overrides, mode)
-    elif env.config.net != spec.net:
-        raise ConfigError(
-            f"scenario {spec.case_id} is on {spec.net!r}, the env given runs {env.config.net!r}"
-        )
     else:
-        env.spec, env.mode = spec, mode
-        env.driver_config = driver_config(spec)
-        env.config = TrafficEnvConfig.from_overrides(
-            spec.net, {**(env_overrides or {}), **spec.env, "ego_routes": [spec.ego_route]}
-        )
-        env.routes = {spec.ego_route: env.layout.ego_route(spec.ego_route)}
+        env.load(spec, env_overrides, mode)
     try:
         obs, _ = env.reset_scenario()
         total, steps, outcome = 0.0, 0, ""
@@ -187,6 +186,12 @@ def run_scenario(
     finally:
         if own:
             env.close()
+
+
+def _env_config(spec: ScenarioSpec, env_overrides: dict[str, Any] | None) -> TrafficEnvConfig:
+    """The policy's env settings plus the scenario's, on the scenario's route."""
+    overrides = {**(env_overrides or {}), **spec.env, "ego_routes": [spec.ego_route]}
+    return TrafficEnvConfig.from_overrides(spec.net, overrides)
 
 
 def driver_config(spec: ScenarioSpec) -> DriverConfig:
