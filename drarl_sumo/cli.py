@@ -510,6 +510,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_sim_replay)
 
     _add_policy_parsers(sub, nets)
+    from drarl_sumo.reasoning.cli import add_parsers as add_reasoning_parsers
+
+    add_reasoning_parsers(sub)
 
     nets_p = sub.add_parser("nets", help="the shipped SUMO networks").add_subparsers(
         dest="nets_command", required=True, parser_class=_Parser

@@ -1,0 +1,308 @@
+"""The reasoning commands of ``drarl``: ``predictor fit``, ``reason``, ``eval-reasoning``.
+
+They live here (not in :mod:`drarl_sumo.cli`) so the top-level CLI stays a table of contents;
+:func:`add_parsers` hangs them on the main parser. Errors follow the main CLI's rule: a
+:class:`~drarl_sumo.errors.DrarlError` with one line naming the problem.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drarl_sumo.errors import ConfigError
+
+ASSETS_PREDICTOR = Path(__file__).resolve().parent.parent / "assets" / "predictor"
+"""Folder of the shipped predictor (``predictor.pt`` + its training report)."""
+
+SHIPPED_PREDICTOR_COMMAND = (
+    "drarl predictor fit --history data/history/intersection --history data/history/two_lane_road "
+    "--max-samples 200000 --epochs 12 --seed 0 --out drarl_sumo/assets/predictor"
+)
+"""The command that made the shipped predictor (histories from ``drarl history ... --seed 0``)."""
+
+
+def resolve_predictor(spec: str | Path | None) -> Path:
+    """``None`` / ``"original"`` → the shipped predictor; a folder → its ``predictor.pt``; else the file.
+
+    Raises:
+        ConfigError: the path does not exist (named).
+    """
+    if spec is None or str(spec) == "original":
+        path = ASSETS_PREDICTOR / "predictor.pt"
+        if not path.is_file():
+            raise ConfigError(
+                f"the shipped predictor {path} is missing (make it with: {SHIPPED_PREDICTOR_COMMAND})"
+            )
+        return path
+    path = Path(spec)
+    if path.is_dir():
+        path = path / "predictor.pt"
+    if not path.is_file():
+        raise ConfigError(f"--predictor {spec}: no such predictor file")
+    return path
+
+
+def _subsample(arrays: dict[str, np.ndarray], n: int, seed: int) -> dict[str, np.ndarray]:
+    size = arrays["object"].size
+    if size <= n:
+        return arrays
+    idx = np.sort(np.random.default_rng(seed).choice(size, size=n, replace=False))
+    return {k: v[idx] for k, v in arrays.items()}
+
+
+def _join(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def _cvae_config(args: argparse.Namespace):
+    from drarl_sumo.reasoning.cvae import CVAEConfig
+
+    table: dict[str, Any] = {}
+    if args.config is not None:
+        try:
+            table = tomllib.loads(Path(args.config).read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"--config {args.config}: not TOML ({exc})") from None
+        table = table.get("cvae", table)
+    overrides = {"epochs": args.epochs, "seed": args.seed, "torch_threads": args.threads}
+    table.update({k: v for k, v in overrides.items() if v is not None})
+    return CVAEConfig.from_json(table)
+
+
+def cmd_predictor_fit(args: argparse.Namespace) -> int:
+    from drarl_sumo.durable import write_text_atomic
+    from drarl_sumo.reasoning.cvae import fit
+    from drarl_sumo.reasoning.history import FeatureConfig, build_history_dataset
+
+    config = _cvae_config(args)
+    features = FeatureConfig(gamma=config.gamma)
+    trains, vals, sources = [], [], []
+    for folder in args.history:
+        ds = build_history_dataset(folder, features, seed=args.seed, progress=not args.quiet)
+        trains.append(ds.train)
+        vals.append(ds.val)
+        sources.append({"history": str(folder), **ds.summary()})
+    train, val = _join(trains), _join(vals)
+    n_train, n_val = train["object"].size, val["object"].size
+    if args.max_samples is not None:
+        train = _subsample(train, args.max_samples, args.seed)
+        val = _subsample(val, max(args.max_samples // 4, 1), args.seed + 1)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = {
+        "sources": sources,
+        "train_samples": int(train["object"].size),
+        "train_samples_available": int(n_train),
+        "val_samples": int(val["object"].size),
+        "val_samples_available": int(n_val),
+    }
+    write_text_atomic(out / "data.json", json.dumps(data, indent=2))
+    print(
+        f"training on {data['train_samples']} samples (of {n_train}), "
+        f"validating on {data['val_samples']} (of {n_val}) from {len(sources)} histor"
+        f"{'y' if len(sources) == 1 else 'ies'}"
+    )
+    metrics = fit(train, val, config, out, features=features, progress=not args.quiet)
+    n = config.eval_best_of
+
+    def fmt(key: str) -> str:
+        value = metrics.get(key)
+        return "n/a" if value is None else f"{value:.3f}"
+
+    print(
+        f"held-out: ADE/FDE best-of-{n} {fmt(f'ade_best_of_{n}')}/{fmt(f'fde_best_of_{n}')} m, "
+        f"most-likely {fmt('ade_most_likely')}/{fmt('fde_most_likely')} m, "
+        f"NLL@gamma {fmt('nll_gamma')} (KDE {fmt('kde_nll_gamma')}), "
+        f"trained in {metrics['train_seconds']:.0f} s -> {out / 'predictor.pt'}"
+    )
+    return 0
+
+
+def _radius(text: str) -> float | None:
+    if text.lower() in ("none", "off", "0"):
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected metres or 'none', got {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a radius > 0 m or 'none', got {text!r}")
+    return value
+
+
+def _probability(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a probability, got {text!r}") from None
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a probability in (0, 1), got {text!r}")
+    return value
+
+
+def _reason_config(args: argparse.Namespace, radius: float | None):
+    from drarl_sumo.reasoning.reason import ReasonConfig
+
+    return ReasonConfig(samples=args.samples, e_o=args.e_o, radius_m=radius, seed=args.seed)
+
+
+def _plot_path(base: Path, case_id: str, many: bool) -> Path:
+    return base.with_name(f"{base.stem}-{case_id}{base.suffix or '.png'}") if many else base
+
+
+def cmd_reason(args: argparse.Namespace) -> int:
+    from drarl_sumo.cli import _limits
+    from drarl_sumo.reasoning.cvae import load_predictor
+    from drarl_sumo.reasoning.reason import reason_files
+
+    model = load_predictor(resolve_predictor(args.predictor))
+    config = _reason_config(args, args.radius)
+    failed = 0
+    many = len(args.files) > 1
+    for path, result, case in reason_files(
+        args.files, model, config, limits=_limits(args), keep_samples=args.plot is not None
+    ):
+        if case is None:
+            failed += 1
+            message = " ".join(str(result).split())
+            if args.json:
+                print(json.dumps({"file": str(path), "error": message}), flush=True)
+            else:
+                print(f"{path}: error: {message}", flush=True)
+            continue
+        if args.plot is not None:
+            from drarl_sumo.reasoning.plot import plot_reason
+
+            plot_reason(case, result, _plot_path(Path(args.plot), case.case_id, many))
+        if args.json:
+            print(json.dumps(result.to_json()), flush=True)
+            continue
+        what = ", ".join(
+            f"{o.id} ({o.kind}, b = {o.b_time:.1f} s, min e = {o.min_e:.1e}, {o.distance_m:.1f} m)"
+            for o in result.objects
+        )
+        print(
+            f"{path}: {result.case_id}: {result.verdict} (d = {result.d_time:.1f} s, "
+            f"{result.pairs_tested} pairs tested){': ' + what if what else ''}",
+            flush=True,
+        )
+    return 2 if failed else 0
+
+
+def cmd_eval_reasoning(args: argparse.Namespace) -> int:
+    from drarl_sumo.reasoning.cvae import load_predictor
+    from drarl_sumo.reasoning.evaluate import eval_reasoning, format_table, write_result
+
+    model = load_predictor(resolve_predictor(args.predictor))
+    radii = [None] + [r for r in args.radius if r is not None]
+    result = eval_reasoning(
+        args.dir,
+        model,
+        _reason_config(args, None),
+        radii=radii,
+        limit=args.limit,
+        progress=not args.quiet,
+    )
+    if args.out is not None:
+        write_result(result, args.out)
+    if args.json:
+        print(json.dumps({k: v for k, v in result.items() if k != "cases"}))
+    else:
+        print(format_table(result))
+    return 0
+
+
+def cmd_predictor_calibrate(args: argparse.Namespace) -> int:
+    from drarl_sumo.reasoning.calibrate import calibrate, format_calibration
+
+    result = calibrate(
+        args.history,
+        resolve_predictor(args.predictor),
+        samples=args.samples,
+        max_pairs=args.max_pairs,
+        seed=args.seed,
+        progress=not args.quiet,
+    )
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(format_calibration(result))
+    return 0
+
+
+def _add_reason_args(p: argparse.ArgumentParser, nonneg_int, positive_int) -> None:
+    p.add_argument("--predictor", default=None, help="predictor.pt or its folder (default: the shipped one)")
+    p.add_argument("--samples", type=positive_int, default=1000, help="predicted positions per pair")
+    p.add_argument("--e-o", dest="e_o", type=_probability, default=1e-4, help="OOD threshold (default 1e-4)")
+    p.add_argument("--seed", type=nonneg_int, default=0)
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    """Add ``predictor``, ``reason`` and ``eval-reasoning`` to the main parser's subcommands."""
+    from drarl_sumo.cli import _existing_dir as existing_dir
+    from drarl_sumo.cli import _nonneg_int as nonneg_int
+    from drarl_sumo.cli import _Parser
+    from drarl_sumo.cli import _positive_int as positive_int
+
+    pred = sub.add_parser(
+        "predictor", help="train and inspect the trajectory predictor (CVAE)"
+    ).add_subparsers(dest="predictor_command", required=True, parser_class=_Parser)
+    p = pred.add_parser("fit", help="train the CVAE on the policy's history (data D)")
+    p.add_argument(
+        "--history", action="append", required=True, type=existing_dir, help="history folder (repeatable)"
+    )
+    p.add_argument("--out", required=True, help="output folder (predictor.pt, loss_curve.png, eval.json)")
+    p.add_argument("--epochs", type=positive_int, default=None, help="passes over the samples (default 20)")
+    p.add_argument("--max-samples", type=positive_int, default=None, help="subsample the training set")
+    p.add_argument("--seed", type=nonneg_int, default=0)
+    p.add_argument("--threads", type=positive_int, default=None, help="torch threads (default 1)")
+    p.add_argument("--config", default=None, help="TOML with CVAEConfig fields (top level or [cvae])")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_predictor_fit)
+
+    p = pred.add_parser("calibrate", help="share of normal (object, frame) pairs flagged, per e_o")
+    p.add_argument(
+        "--history", action="append", required=True, type=existing_dir, help="history (repeatable)"
+    )
+    p.add_argument("--predictor", default=None, help="predictor.pt or its folder (default: the shipped one)")
+    p.add_argument("--samples", type=positive_int, default=1000)
+    p.add_argument("--max-pairs", type=positive_int, default=20000, help="validation pairs scored")
+    p.add_argument("--seed", type=nonneg_int, default=0)
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_predictor_calibrate)
+
+    from drarl_sumo.cli import _add_limit_args
+
+    p = sub.add_parser("reason", help="the disengagement reason of case files (OOD trace-back)")
+    p.add_argument("files", nargs="+", help="case .mcap files")
+    _add_reason_args(p, nonneg_int, positive_int)
+    p.add_argument(
+        "--radius", type=_radius, default=20.0, help="only objects within R m of the ego (default 20; 'none')"
+    )
+    p.add_argument("--json", action="store_true", help="one JSON line per case")
+    p.add_argument("--plot", default=None, help="PNG of the reason (with many files: one per case, suffixed)")
+    _add_limit_args(p)
+    p.set_defaults(func=cmd_reason)
+
+    p = sub.add_parser("eval-reasoning", help="reasons of a generated folder checked against labels.jsonl")
+    p.add_argument("dir", type=existing_dir, help="a `drarl generate` folder (labels.jsonl)")
+    _add_reason_args(p, nonneg_int, positive_int)
+    p.add_argument(
+        "--radius",
+        type=_radius,
+        action="append",
+        default=[20.0],
+        help="radius filters reported next to no filter (default 20; repeatable)",
+    )
+    p.add_argument("--limit", type=positive_int, default=None, help="only the first N cases")
+    p.add_argument("--out", default=None, help="write the full result (per-case rows too) as JSON")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_eval_reasoning)

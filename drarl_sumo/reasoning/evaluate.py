@@ -1,0 +1,199 @@
+"""How right the reasons are: the reasoning checked against the ground truth of ``labels.jsonl``.
+
+The paper reports one figure per family: the *identification rate* of casual and non-policy
+disengagements (the share the method calls ``casual``: no object of the case went OOD), with
+and without the 20 m radius filter. Our cases carry the true reason objects and onsets, so on
+the policy-failure families (pedestrian_rush, cut_in) we also measure, per case:
+
+* recall: the true reason object is among the flagged objects;
+* precision: the share of flagged objects that are true reason objects (pooled over cases);
+* onset error ``|b - onset_time|`` of each found object, and the share within 1 s.
+
+Every pair of a case is scored once (no radius); each radius then filters the scored pairs
+before the trace-back, so the rows of one run differ only in the filter.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drarl_sumo.errors import ConfigError
+from drarl_sumo.reasoning.cvae import TrajectoryCVAE
+from drarl_sumo.reasoning.reason import PairScores, ReasonConfig, score_pairs, trace_back
+
+POLICY_FAMILIES = ("pedestrian_rush", "cut_in", "pedestrian_rush_mild", "cut_in_mild")
+NOT_POLICY_FAMILIES = ("casual", "non_policy")
+ONSET_TOLERANCE_S = 1.0
+
+
+def filter_radius(scores: PairScores, radius_m: float | None) -> PairScores:
+    """The pairs of ``scores`` within ``radius_m`` of the ego (all for None)."""
+    if radius_m is None:
+        return scores
+    keep = scores.distance_m <= radius_m
+    return PairScores(
+        object_row=scores.object_row[keep],
+        time=scores.time[keep],
+        e=scores.e[keep],
+        distance_m=scores.distance_m[keep],
+        real=scores.real[keep],
+        origin=scores.origin[keep],
+        samples=None if scores.samples is None else scores.samples[keep],
+    )
+
+
+def _radius_key(radius_m: float | None) -> str:
+    return "all" if radius_m is None else f"{radius_m:g}m"
+
+
+def case_outcome(label, flagged: Sequence) -> dict[str, Any]:
+    """Per-case comparison of the flagged objects with the label's reason objects."""
+    truth = {r.id: r.onset_time for r in label.reason_objects}
+    ids = [o.id for o in flagged]
+    found = [o for o in flagged if o.id in truth]
+    return {
+        "case_id": label.case_id,
+        "family": label.family,
+        "verdict": "policy_failure" if flagged else "casual",
+        "flagged": ids,
+        "truth": sorted(truth),
+        "found": bool(found) if truth else None,
+        "true_flags": len(found),
+        "false_flags": len(ids) - len(found),
+        "onset_error_s": [abs(o.b_time - truth[o.id]) for o in found],
+    }
+
+
+def summarise(outcomes: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per family: identification rate (casual verdicts), recall, precision and onset errors."""
+    by: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for o in outcomes:
+        by[o["family"]].append(o)
+    out: dict[str, Any] = {}
+    for family, rows in sorted(by.items()):
+        n = len(rows)
+        s: dict[str, Any] = {
+            "cases": n,
+            "casual_verdicts": sum(r["verdict"] == "casual" for r in rows),
+        }
+        s["casual_rate"] = s["casual_verdicts"] / n
+        with_truth = [r for r in rows if r["truth"]]
+        if with_truth:
+            flags = sum(r["true_flags"] + r["false_flags"] for r in with_truth)
+            errors = [e for r in with_truth for e in r["onset_error_s"]]
+            s["recall"] = sum(bool(r["found"]) for r in with_truth) / len(with_truth)
+            s["precision"] = sum(r["true_flags"] for r in with_truth) / flags if flags else None
+            s["only_truth_flagged"] = sum(r["found"] and r["false_flags"] == 0 for r in with_truth) / len(
+                with_truth
+            )
+            s["mean_false_flags"] = float(np.mean([r["false_flags"] for r in with_truth]))
+            s["onset_within_1s"] = (
+                float(np.mean([e <= ONSET_TOLERANCE_S + 1e-9 for e in errors])) if errors else None
+            )
+            s["onset_error_median_s"] = float(np.median(errors)) if errors else None
+        out[family] = s
+    return out
+
+
+def eval_reasoning(
+    folder: Path | str,
+    model: TrajectoryCVAE,
+    config: ReasonConfig | None = None,
+    *,
+    radii: Sequence[float | None] = (None, 20.0),
+    limit: int | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Reason every labelled case of a ``drarl generate`` folder; compare with its labels.
+
+    Args:
+        folder: a folder holding ``labels.jsonl`` (case paths relative to it).
+        model: the predictor.
+        config: reasoning settings; its ``radius_m`` is ignored (``radii`` are evaluated).
+        radii: the radius filters to report (None: no filter).
+        limit: use only the first ``limit`` labelled cases.
+        progress: show a tqdm bar.
+
+    Returns:
+        ``{"folder", "settings", "by_radius": {"all"|"20m": {family: summary}}, "cases":
+        {"all"|"20m": [per-case outcomes]}, "pairs_tested", "seconds_per_case"}``.
+    """
+    import time
+
+    from tqdm import tqdm
+
+    from drarl_sumo.mcap_io import read_case
+    from drarl_sumo.scenarios.labels import LABELS_FILE, read_labels
+
+    folder = Path(folder)
+    labels_path = folder / LABELS_FILE
+    if not labels_path.is_file():
+        raise ConfigError(f"{folder}: no {LABELS_FILE} (expected a `drarl generate` folder)")
+    labels = read_labels(labels_path)
+    if limit is not None:
+        labels = labels[:limit]
+    if not labels:
+        raise ConfigError(f"{labels_path}: no labelled cases")
+    config = replace(ReasonConfig() if config is None else config, radius_m=None)
+    outcomes: dict[str, list[dict[str, Any]]] = {_radius_key(r): [] for r in radii}
+    pairs = 0
+    start = time.perf_counter()
+    for label in tqdm(labels, desc=f"reasoning {folder.name}", unit="case", disable=not progress):
+        case = read_case(folder / label.file)
+        if case.case_id != label.case_id:
+            raise ConfigError(f"{label.file}: case id {case.case_id!r} but labelled {label.case_id!r}")
+        scores = score_pairs(case, model, config)
+        pairs += scores.e.size
+        for r in radii:
+            flagged = trace_back(case, filter_radius(scores, r), config.e_o)
+            outcomes[_radius_key(r)].append(case_outcome(label, flagged))
+    seconds = time.perf_counter() - start
+    return {
+        "folder": str(folder),
+        "settings": {
+            "samples": config.samples,
+            "e_o": config.e_o,
+            "n_draws": config.n_draws,
+            "seed": config.seed,
+            "radii": [_radius_key(r) for r in radii],
+        },
+        "by_radius": {k: summarise(v) for k, v in outcomes.items()},
+        "cases": outcomes,
+        "pairs_tested": int(pairs),
+        "seconds_per_case": seconds / len(labels),
+    }
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """A plain-text table of :func:`eval_reasoning`'s summaries."""
+
+    def pct(v: Any) -> str:
+        return "-" if v is None else f"{100 * v:.1f}%"
+
+    lines = [
+        f"{'radius':<7} {'family':<22} {'cases':>5} {'casual':>8} {'recall':>8} {'precision':>9} "
+        f"{'onset<=1s':>9} {'onset med':>9}"
+    ]
+    for radius, fams in result["by_radius"].items():
+        for family, s in fams.items():
+            med = s.get("onset_error_median_s")
+            lines.append(
+                f"{radius:<7} {family:<22} {s['cases']:>5} {pct(s['casual_rate']):>8} "
+                f"{pct(s.get('recall')):>8} {pct(s.get('precision')):>9} {pct(s.get('onset_within_1s')):>9} "
+                f"{'-' if med is None else f'{med:.2f} s':>9}"
+            )
+    lines.append(f"{result['seconds_per_case']:.2f} s per case, {result['pairs_tested']} pairs scored")
+    return "\n".join(lines)
+
+
+def write_result(result: dict[str, Any], path: Path | str) -> Path:
+    from drarl_sumo.durable import write_text_atomic
+
+    return write_text_atomic(Path(path), json.dumps(result, indent=2))

@@ -1,0 +1,295 @@
+"""Disengagement reasoning: trace back from ``d`` to each object's first OOD state (paper §IV-D).
+
+For every object ``i`` and every reasoning frame ``t`` (every 0.5 s, aligned on the
+disengagement frame ``d``) whose real position ``gamma`` frames later is in the log, the
+predictor trained on the policy's history draws ``S`` positions at ``t + gamma``
+(:func:`~drarl_sumo.reasoning.cvae.sample_future`), and
+:func:`~drarl_sumo.reasoning.ood.tail_probability` scores the real one: ``e``. A pair with
+``e < e_o`` is an out-of-distribution state. Tracing back from ``d`` to the start of the log,
+an object's reason start ``b`` is the time of its first OOD state; the reason is
+``R = {q_i^{b:d}}`` over the flagged objects. No flagged object: a *casual* disengagement
+(or a non-policy one: the cause is nothing the policy could have seen move).
+
+Radius filter (optional, the paper's R = 20 m): only pairs whose object is within
+``radius_m`` of the ego at ``t`` (box centres) are tested, since only nearby objects can
+cause a disengagement.
+
+All pairs of a case go through the predictor and the KDE test in a few batched calls; the
+random draws are seeded, so a case always gets the same reason.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from drarl_sumo.cases import Case
+from drarl_sumo.errors import ConfigError
+from drarl_sumo.reasoning.cvae import TrajectoryCVAE, batch_from_samples, sample_future
+from drarl_sumo.reasoning.history import case_features, points_to_world
+from drarl_sumo.reasoning.ood import DEFAULT_E_O, DEFAULT_N_DRAWS, tail_probability
+
+VERDICTS = ("policy_failure", "casual")
+PAPER_RADIUS_M = 20.0
+
+
+@dataclass(frozen=True)
+class ReasonConfig:
+    """Settings of the reasoning.
+
+    Attributes:
+        samples: ``S``, predicted positions per (object, frame) pair (paper: 1000).
+        e_o: OOD threshold on ``e`` (paper: 1e-4).
+        radius_m: test only objects within this distance of the ego [m]; None tests all.
+        n_draws: importance-sampling draws of the tail probability per pair.
+        seed: seed of the predictor's and the KDE test's random draws.
+        chunk: pairs per predictor forward pass (bounds memory: ``chunk * samples`` paths).
+    """
+
+    samples: int = 1000
+    e_o: float = DEFAULT_E_O
+    radius_m: float | None = PAPER_RADIUS_M
+    n_draws: int = DEFAULT_N_DRAWS
+    seed: int = 0
+    chunk: int = 256
+
+    def __post_init__(self) -> None:
+        for name, minimum in (("samples", 2), ("n_draws", 8), ("chunk", 1), ("seed", 0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+                raise ConfigError(f"ReasonConfig.{name} = {value!r} (must be an integer >= {minimum})")
+        if not (isinstance(self.e_o, (int, float)) and 0.0 < self.e_o < 1.0):
+            raise ConfigError(f"ReasonConfig.e_o = {self.e_o!r} (must be in (0, 1))")
+        if self.radius_m is not None and not (
+            isinstance(self.radius_m, (int, float)) and math.isfinite(self.radius_m) and self.radius_m > 0
+        ):
+            raise ConfigError(
+                f"ReasonConfig.radius_m = {self.radius_m!r} (must be > 0, or None for no filter)"
+            )
+
+
+@dataclass(frozen=True)
+class ObjectReason:
+    """One flagged object: its reason runs from ``b_time`` to ``d_time``.
+
+    Attributes:
+        id, kind: the object's id and kind in the case.
+        b_time: time of its first OOD state [s] (the frame ``t`` whose prediction failed).
+        d_time: the disengagement time [s].
+        min_e: its smallest ``e`` over the tested frames.
+        distance_m: its distance to the ego at ``b_time`` [m].
+        ood_times: every frame time at which it was OOD [s].
+    """
+
+    id: str
+    kind: str
+    b_time: float
+    d_time: float
+    min_e: float
+    distance_m: float
+    ood_times: tuple[float, ...] = ()
+
+    def to_json(self) -> dict[str, Any]:
+        """The schema of ``drarl reason --json`` (``ood_times`` left out)."""
+        return {
+            "id": self.id,
+            "kind": self.kind,
+            "b_time": round(self.b_time, 3),
+            "d_time": round(self.d_time, 3),
+            "min_e": float(f"{self.min_e:.4g}"),
+            "distance_m": round(self.distance_m, 2),
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class PairScores:
+    """Every tested (object, frame) pair of a case, for plots and calibration.
+
+    Attributes:
+        object_row: (P,) object row in the case; ``time``: (P,) time of ``t`` [s];
+        e: (P,) the OOD scores; ``distance_m``: (P,) distance to the ego at ``t``;
+        real: (P, 2) real world position at ``t + gamma``; ``origin``: (P, 2) world position
+        at ``t``; ``samples``: (P, S, 2) predicted world positions at ``t + gamma`` (only
+        when kept, else None).
+    """
+
+    object_row: np.ndarray
+    time: np.ndarray
+    e: np.ndarray
+    distance_m: np.ndarray
+    real: np.ndarray
+    origin: np.ndarray
+    samples: np.ndarray | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class Reason:
+    """The reasoning result of one case.
+
+    Attributes:
+        case_id: the case's id; ``file``: where it was read from ("" when given in memory).
+        verdict: ``"policy_failure"`` (some object flagged) or ``"casual"``.
+        objects: the flagged objects, earliest ``b_time`` first.
+        d_time: the disengagement time [s].
+        pairs_tested: number of (object, frame) pairs scored.
+        config: the settings used.
+        scores: every scored pair (for plots and calibration).
+    """
+
+    case_id: str
+    file: str
+    verdict: str
+    objects: tuple[ObjectReason, ...]
+    d_time: float
+    pairs_tested: int
+    config: ReasonConfig
+    scores: PairScores = field(repr=False)
+
+    def to_json(self) -> dict[str, Any]:
+        """One line of ``drarl reason --json``."""
+        return {
+            "case_id": self.case_id,
+            "file": self.file,
+            "verdict": self.verdict,
+            "objects": [o.to_json() for o in self.objects],
+        }
+
+
+def _pair_distance(case: Case, feats: dict[str, np.ndarray]) -> np.ndarray:
+    frame = feats["frame"]
+    ego = np.stack([case.ego.x[frame], case.ego.y[frame]], axis=-1)
+    return np.hypot(*(feats["origin"] - ego).T)
+
+
+def score_pairs(
+    case: Case, model: TrajectoryCVAE, config: ReasonConfig | None = None, *, keep_samples: bool = False
+) -> PairScores:
+    """``e`` of every testable (object, frame) pair of a case (radius filter applied).
+
+    A pair is testable when the object has the predictor's required past at ``t`` and is
+    logged at ``t + gamma``; with ``radius_m`` it must also be within that distance of the
+    ego at ``t``.
+    """
+    config = ReasonConfig() if config is None else config
+    feats = case_features(case, model.features)
+    dist = _pair_distance(case, feats) if feats["object"].size else np.zeros(0)
+    keep = feats["target_valid"].copy()
+    if config.radius_m is not None:
+        keep &= dist <= config.radius_m
+    idx = np.nonzero(keep)[0]
+    feats = {k: v[idx] for k, v in feats.items()}
+    P = idx.size
+    e = np.zeros(P)
+    kept: list[np.ndarray] = []
+    gen = torch.Generator().manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    for lo in range(0, P, config.chunk):
+        part = {k: v[lo : lo + config.chunk] for k, v in feats.items()}
+        batch = batch_from_samples(part)
+        local = sample_future(model, batch, config.samples, gen).double().numpy()  # (b, S, 2)
+        e[lo : lo + local.shape[0]] = tail_probability(
+            local, part["target"].astype(np.float64), rng=rng, n_draws=config.n_draws
+        )
+        if keep_samples:
+            kept.append(points_to_world(local, part["origin"], part["frame_yaw"]).astype(np.float32))
+    real = points_to_world(feats["target"][:, None, :], feats["origin"], feats["frame_yaw"])[:, 0]
+    samples = None
+    if keep_samples:
+        samples = np.concatenate(kept) if kept else np.zeros((0, config.samples, 2), np.float32)
+    return PairScores(
+        object_row=feats["object"],
+        time=feats["time"],
+        e=e,
+        distance_m=dist[idx],
+        real=real,
+        origin=np.asarray(feats["origin"], dtype=np.float64),
+        samples=samples,
+    )
+
+
+def trace_back(case: Case, scores: PairScores, e_o: float) -> tuple[ObjectReason, ...]:
+    """The flagged objects of a case: per object, ``b`` = its first OOD frame at or before ``d``.
+
+    Frames after ``d`` (a log that runs on past the takeover) are not part of the reason.
+    """
+    d = case.disengagement_time
+    out = []
+    in_window = scores.time <= d + 1e-6
+    for row in np.unique(scores.object_row[in_window]):
+        mine = in_window & (scores.object_row == row)
+        ood = mine & (scores.e < e_o)
+        if not ood.any():
+            continue
+        times = scores.time[ood]
+        first = np.nonzero(ood)[0][np.argmin(times)]
+        out.append(
+            ObjectReason(
+                id=case.objects.ids[row],
+                kind=case.objects.kinds[row],
+                b_time=float(scores.time[first]),
+                d_time=float(d),
+                min_e=float(scores.e[mine].min()),
+                distance_m=float(scores.distance_m[first]),
+                ood_times=tuple(float(t) for t in np.sort(times)),
+            )
+        )
+    return tuple(sorted(out, key=lambda o: (o.b_time, o.id)))
+
+
+def reason_case(
+    case: Case,
+    model: TrajectoryCVAE,
+    config: ReasonConfig | None = None,
+    *,
+    file: str | Path = "",
+    keep_samples: bool = False,
+) -> Reason:
+    """The reason of one disengagement case (see the module docstring)."""
+    config = ReasonConfig() if config is None else config
+    if model.features is None:
+        raise ConfigError("the predictor has no feature settings (train it with `drarl predictor fit`)")
+    scores = score_pairs(case, model, config, keep_samples=keep_samples)
+    objects = trace_back(case, scores, config.e_o)
+    return Reason(
+        case_id=case.case_id,
+        file=str(file),
+        verdict=VERDICTS[0] if objects else VERDICTS[1],
+        objects=objects,
+        d_time=case.disengagement_time,
+        pairs_tested=int(scores.e.size),
+        config=config,
+        scores=scores,
+    )
+
+
+def reason_files(
+    paths: Sequence[str | Path],
+    model: TrajectoryCVAE,
+    config: ReasonConfig | None = None,
+    *,
+    limits=None,
+    keep_samples: bool = False,
+) -> Iterator[tuple[Path, Reason | Exception, Case | None]]:
+    """Reason many case files with one loaded predictor; a bad file yields its error, not a stop.
+
+    Yields:
+        ``(path, reason, case)``, or ``(path, error, None)`` for a file that cannot be read
+        (a :class:`~drarl_sumo.errors.DrarlError` or ``OSError``).
+    """
+    from drarl_sumo.errors import DrarlError
+    from drarl_sumo.mcap_io import read_case
+
+    for p in paths:
+        path = Path(p)
+        try:
+            case = read_case(path) if limits is None else read_case(path, limits=limits)
+        except (DrarlError, OSError) as exc:
+            yield path, exc, None
+            continue
+        yield path, reason_case(case, model, config, file=path, keep_samples=keep_samples), case

@@ -1,0 +1,319 @@
+"""Trace-back and the ``drarl reason`` / ``drarl eval-reasoning`` commands.
+
+A small CVAE trained on constant-velocity history must call constant-velocity objects normal
+and find a pedestrian that suddenly sprints, with its onset.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from test_cvae import SMALL, _cv
+
+from drarl_sumo import nets
+from drarl_sumo.cases import Case, EgoTrack, ObjectTracks
+from drarl_sumo.cli import main
+from drarl_sumo.errors import ConfigError
+from drarl_sumo.history import Episode
+from drarl_sumo.mcap_io import write_case
+from drarl_sumo.reasoning.cvae import fit, load_predictor
+from drarl_sumo.reasoning.evaluate import case_outcome, eval_reasoning, filter_radius, summarise
+from drarl_sumo.reasoning.history import sample_features
+from drarl_sumo.reasoning.reason import PairScores, ReasonConfig, reason_case, trace_back
+from drarl_sumo.scenarios.labels import CaseLabel, ReasonObject, write_labels
+
+torch.set_num_threads(1)
+
+STATE = ("x", "y", "yaw", "vx", "vy")
+DT = 0.1
+T = 81  # 8 s
+ONSET_S = 5.0
+FAST = ReasonConfig(samples=300, radius_m=None, n_draws=64)
+
+
+# ---------------------------------------------------------------------------------- helpers
+
+
+def _sprint(x0: float, y0: float, speed: float, heading: float, onset: float, sprint: float) -> dict:
+    """Walks at ``speed``; from ``onset`` on, runs at ``sprint`` m/s at right angles."""
+    track = _cv(T, x0, y0, speed, heading)
+    t = DT * np.arange(T)
+    after = t > onset
+    side = heading - math.pi / 2
+    dx, dy = sprint * math.cos(side), sprint * math.sin(side)
+    track["x"] = track["x"] + np.where(after, dx * (t - onset), 0.0)
+    track["y"] = track["y"] + np.where(after, dy * (t - onset), 0.0)
+    track["vx"] = np.where(after, track["vx"] + dx, track["vx"])
+    track["vy"] = np.where(after, track["vy"] + dy, track["vy"])
+    return track
+
+
+def _ego(x0: float = -30.0, speed: float = 5.0) -> EgoTrack:
+    t = DT * np.arange(T)
+    return EgoTrack(
+        x=x0 + speed * t,
+        y=np.full(T, -1.6),
+        yaw=np.zeros(T),
+        vx=np.full(T, speed),
+        vy=np.zeros(T),
+        length_m=4.5,
+        width_m=1.8,
+    )
+
+
+def _tracks(objects: list[tuple[str, str, dict]]) -> ObjectTracks:
+    N = len(objects)
+    return ObjectTracks(
+        ids=tuple(o[0] for o in objects),
+        kinds=tuple(o[1] for o in objects),
+        **{n: np.stack([o[2][n] for o in objects]) for n in STATE},
+        length_m=np.array([4.5 if o[1] == "vehicle" else 0.5 for o in objects]),
+        width_m=np.array([1.8 if o[1] == "vehicle" else 0.5 for o in objects]),
+        valid=np.ones((N, T), bool),
+    )
+
+
+def _history(seed: int, episodes: int) -> dict[str, np.ndarray]:
+    """Normal history: constant-velocity objects around an ego driving along +x."""
+    rng = np.random.default_rng(seed)
+    speeds = {"vehicle": (4.0, 10.0), "pedestrian": (0.8, 1.6)}
+    parts = []
+    for e in range(episodes):
+        objects = []
+        for i, kind in enumerate(("vehicle", "vehicle", "pedestrian", "pedestrian", "pedestrian")):
+            xy = rng.uniform(-25, 25, 2)
+            track = _cv(T, *xy, rng.uniform(*speeds[kind]), rng.uniform(-math.pi, math.pi))
+            objects.append((f"o{i}", kind, track))
+        ep = Episode(
+            episode=e,
+            net="intersection",
+            seed=1,
+            worker=0,
+            dt=DT,
+            t0=0.0,
+            ego=_ego(rng.uniform(-40.0, -20.0), rng.uniform(3.0, 7.0)),
+            objects=_tracks(objects),
+            outcome="passed",
+        )
+        f = sample_features(ep)
+        f["episode"] = np.full(f["object"].size, e)
+        f["worker"] = np.zeros(f["object"].size, np.int64)
+        parts.append(f)
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def _case(objects: list[tuple[str, str, dict]], case_id: str) -> Case:
+    """A case on the intersection net with the ego driving by the objects."""
+    t = DT * np.arange(T)
+    return Case(
+        case_id=case_id,
+        vehicle_id="av-1",
+        net="intersection",
+        net_sha256=nets.get_net("intersection").sha256,
+        dt=DT,
+        t=t,
+        ego_route=("W2C", "C2E"),
+        disengagement_time=float(t[-1]),
+        source="synthetic",
+        created_at="2025-03-01T12:00:00+00:00",
+        ego=_ego(),
+        objects=_tracks(objects),
+    ).validate()
+
+
+def _normal_objects() -> list[tuple[str, str, dict]]:
+    return [
+        ("car_a", "vehicle", _cv(T, -40.0, 1.6, 8.0, 0.0)),
+        ("car_b", "vehicle", _cv(T, 20.0, -10.0, 6.0, math.pi / 2)),
+        ("walker", "pedestrian", _cv(T, 5.0, 8.0, 1.2, math.pi)),
+    ]
+
+
+@pytest.fixture(scope="module")
+def predictor(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("predictor")
+    fit(_history(0, 16), _history(1, 3), SMALL, out, progress=False)
+    return out / "predictor.pt"
+
+
+@pytest.fixture(scope="module")
+def rush_case() -> Case:
+    objects = [*_normal_objects(), ("rusher", "pedestrian", _sprint(-5.0, 6.0, 1.0, 0.0, ONSET_S, 4.0))]
+    return _case(objects, "case-rush")
+
+
+# ------------------------------------------------------------------------------ trace-back
+
+
+def _scores(rows, times, e, dist=None) -> PairScores:
+    P = len(rows)
+    return PairScores(
+        object_row=np.asarray(rows),
+        time=np.asarray(times, float),
+        e=np.asarray(e, float),
+        distance_m=np.asarray(dist if dist is not None else [5.0] * P, float),
+        real=np.zeros((P, 2)),
+        origin=np.zeros((P, 2)),
+    )
+
+
+def test_trace_back_takes_each_objects_first_ood_frame_up_to_d(rush_case) -> None:
+    d = rush_case.disengagement_time
+    # object 0: OOD at 3.0 and 4.0 (b = 3.0); object 1 never; object 3 only after d (ignored).
+    s = _scores(
+        [0, 0, 0, 1, 1, 3, 3],
+        [2.0, 3.0, 4.0, 3.0, 4.0, d - 1.0, d + 0.5],
+        [0.5, 1e-6, 1e-9, 0.3, 2e-4, 0.2, 1e-12],
+    )
+    flagged = trace_back(rush_case, s, 1e-4)
+    assert [o.id for o in flagged] == [rush_case.objects.ids[0]]
+    only = flagged[0]
+    assert only.b_time == 3.0
+    assert only.d_time == d
+    assert only.min_e == pytest.approx(1e-9)
+    assert only.ood_times == (3.0, 4.0)
+    # the threshold is strict: e == e_o is not OOD
+    assert trace_back(rush_case, _scores([1], [3.0], [1e-4]), 1e-4) == ()
+
+
+def test_radius_filter_keeps_only_pairs_near_the_ego(rush_case) -> None:
+    s = _scores([0, 0, 1], [2.0, 3.0, 3.0], [1e-9, 1e-9, 1e-9], dist=[30.0, 15.0, 25.0])
+    near = filter_radius(s, 20.0)
+    assert near.object_row.tolist() == [0]
+    assert near.time.tolist() == [3.0]
+    assert [o.b_time for o in trace_back(rush_case, near, 1e-4)] == [3.0]
+    assert filter_radius(s, None) is s
+
+
+def test_reason_config_rejects_bad_values() -> None:
+    for bad in ({"samples": 1}, {"e_o": 0.0}, {"e_o": 1.5}, {"radius_m": -1.0}, {"n_draws": 2}, {"seed": -1}):
+        with pytest.raises(ConfigError, match=next(iter(bad))):
+            ReasonConfig(**bad)
+
+
+# ------------------------------------------------------------------------ with a predictor
+
+
+def test_a_sprinting_pedestrian_is_found_with_its_onset(predictor, rush_case) -> None:
+    model = load_predictor(predictor)
+    reason = reason_case(rush_case, model, FAST)
+    assert reason.verdict == "policy_failure"
+    assert [o.id for o in reason.objects] == ["rusher"], [(o.id, o.b_time, o.min_e) for o in reason.objects]
+    b = reason.objects[0].b_time
+    # the state at b predicts t + 1 s: the first frame whose future holds the sprint is onset - 1 s
+    assert ONSET_S - 1.0 <= b <= ONSET_S + 1e-6
+    assert reason.pairs_tested == reason.scores.e.size > 0
+    before = reason.scores.time < ONSET_S - 1.0 - 1e-6
+    assert (reason.scores.e[before] >= FAST.e_o).all()
+
+
+def test_constant_velocity_traffic_is_a_casual_disengagement(predictor) -> None:
+    model = load_predictor(predictor)
+    reason = reason_case(_case(_normal_objects(), "case-casual"), model, FAST)
+    assert reason.verdict == "casual"
+    assert reason.objects == ()
+    assert reason.scores.e.min() >= FAST.e_o
+
+
+def test_same_case_same_seed_same_reason(predictor, rush_case) -> None:
+    model = load_predictor(predictor)
+    a, b = (reason_case(rush_case, model, FAST).scores.e for _ in range(2))
+    np.testing.assert_array_equal(a, b)
+
+
+def test_radius_filter_drops_a_far_object(predictor, rush_case) -> None:
+    model = load_predictor(predictor)
+    far = [("far_rusher", "pedestrian", _sprint(60.0, 60.0, 1.0, 0.0, ONSET_S, 4.0))]
+    case = _case([*_normal_objects(), *far], "case-far")
+    assert [o.id for o in reason_case(case, model, FAST).objects] == ["far_rusher"]
+    near = reason_case(case, model, ReasonConfig(samples=300, radius_m=20.0, n_draws=64))
+    assert near.verdict == "casual"
+    assert (near.scores.distance_m <= 20.0).all()
+
+
+# ------------------------------------------------------------------------------ commands
+
+
+def test_reason_cli_json_one_line_per_case_and_errors_per_file(
+    predictor, rush_case, tmp_path, capsys
+) -> None:
+    good = write_case(rush_case, tmp_path / "rush.mcap")
+    casual = write_case(_case(_normal_objects(), "case-casual"), tmp_path / "casual.mcap")
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap file")
+    png = tmp_path / "reason.png"
+    argv = ["reason", str(good), str(casual), str(bad), "--predictor", str(predictor), "--json"]
+    rc = main([*argv, "--samples", "300", "--radius", "none", "--plot", str(png)])
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert rc == 2  # one file failed
+    assert [line.get("case_id") for line in lines] == ["case-rush", "case-casual", None]
+    rush, cas, err = lines
+    assert set(rush) == {"case_id", "file", "verdict", "objects"}
+    assert rush["file"] == str(good)
+    assert rush["verdict"] == "policy_failure"
+    assert cas["verdict"] == "casual"
+    assert cas["objects"] == []
+    (obj,) = rush["objects"]
+    assert set(obj) == {"id", "kind", "b_time", "d_time", "min_e", "distance_m"}
+    assert obj["id"] == "rusher"
+    assert obj["kind"] == "pedestrian"
+    assert obj["min_e"] < 1e-4
+    assert obj["d_time"] == pytest.approx(rush_case.disengagement_time)
+    assert err["file"] == str(bad)
+    assert err["error"]
+    for cid in ("case-rush", "case-casual"):
+        assert (tmp_path / f"reason-{cid}.png").stat().st_size > 10_000
+
+
+def test_reason_cli_names_a_missing_predictor(rush_case, tmp_path, capsys) -> None:
+    good = write_case(rush_case, tmp_path / "rush.mcap")
+    assert main(["reason", str(good), "--predictor", str(tmp_path / "none.pt")]) == 2
+    assert "none.pt" in capsys.readouterr().err
+
+
+def test_eval_reasoning_against_labels(predictor, rush_case, tmp_path, capsys) -> None:
+    casual = _case(_normal_objects(), "case-casual")
+    labels = [
+        CaseLabel("case-rush", "pedestrian_rush", "cases/rush.mcap", (ReasonObject("rusher", ONSET_S),)),
+        CaseLabel("case-casual", "casual", "cases/casual.mcap"),
+    ]
+    (tmp_path / "cases").mkdir()
+    write_case(rush_case, tmp_path / "cases/rush.mcap")
+    write_case(casual, tmp_path / "cases/casual.mcap")
+    write_labels(tmp_path / "labels.jsonl", labels)
+    result = eval_reasoning(tmp_path, load_predictor(predictor), FAST, progress=False)
+    rush = result["by_radius"]["all"]["pedestrian_rush"]
+    assert rush["recall"] == 1.0
+    assert rush["precision"] == 1.0
+    assert rush["onset_within_1s"] == 1.0
+    assert result["by_radius"]["all"]["casual"]["casual_rate"] == 1.0
+    # the ego passes within 20 m of the rusher: the filter keeps it
+    assert result["by_radius"]["20m"]["pedestrian_rush"]["recall"] == 1.0
+    rc = main(["eval-reasoning", str(tmp_path), "--predictor", str(predictor), "--samples", "300", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    assert set(out["by_radius"]) == {"all", "20m"}
+    assert out["by_radius"]["all"]["casual"]["cases"] == 1
+
+
+def test_summary_counts_false_flags_and_onset_errors() -> None:
+    from drarl_sumo.reasoning.reason import ObjectReason
+
+    label = CaseLabel("c1", "cut_in", "c1.mcap", (ReasonObject("v1", 10.0),))
+    flags = [
+        ObjectReason("v1", "vehicle", 8.5, 12.0, 1e-9, 4.0),
+        ObjectReason("v2", "vehicle", 11.0, 12.0, 1e-5, 9.0),
+    ]
+    missed = CaseLabel("c2", "cut_in", "c2.mcap", (ReasonObject("v7", 3.0),))
+    s = summarise([case_outcome(label, flags), case_outcome(missed, [])])["cut_in"]
+    assert s["recall"] == 0.5
+    assert s["precision"] == 0.5
+    assert s["onset_within_1s"] == 0.0
+    assert s["onset_error_median_s"] == pytest.approx(1.5)
+    assert s["casual_rate"] == 0.5
+    assert s["only_truth_flagged"] == 0.0
