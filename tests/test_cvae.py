@@ -365,6 +365,29 @@ def test_fit_is_deterministic(data, tmp_path: Path) -> None:
     assert m1 == m2
 
 
+def test_an_interrupted_fit_resumes_to_the_same_weights(data, tmp_path: Path) -> None:
+    cfg = dataclasses.replace(SMALL, epochs=3, eval_kde_samples=0)
+    small = {k: v[:200] for k, v in data["train"].items()}
+    fit(small, data["val"], cfg, tmp_path / "whole", progress=False)
+    # "interrupted" after 1 epoch, then resumed (and extended) to 3
+    fit(small, data["val"], dataclasses.replace(cfg, epochs=1), tmp_path / "parts", progress=False)
+    fit(small, data["val"], cfg, tmp_path / "parts", progress=False, resume=True)
+    w1 = torch.load(tmp_path / "whole" / "predictor.pt", weights_only=True)["state_dict"]
+    w2 = torch.load(tmp_path / "parts" / "predictor.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(w1[k], w2[k]) for k in w1)
+    rows = (tmp_path / "parts" / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(r)["epoch"] for r in rows] == [1, 2, 3]
+    with pytest.raises(ConfigError, match="other settings"):
+        fit(
+            small,
+            data["val"],
+            dataclasses.replace(cfg, lr=0.5),
+            tmp_path / "parts",
+            progress=False,
+            resume=True,
+        )
+
+
 # --------------------------------------------------------------------------------- errors
 
 

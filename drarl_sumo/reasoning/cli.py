@@ -108,7 +108,7 @@ def cmd_predictor_fit(args: argparse.Namespace) -> int:
         f"validating on {data['val_samples']} (of {n_val}) from {len(sources)} histor"
         f"{'y' if len(sources) == 1 else 'ies'}"
     )
-    metrics = fit(train, val, config, out, features=features, progress=not args.quiet)
+    metrics = fit(train, val, config, out, features=features, progress=not args.quiet, resume=args.resume)
     n = config.eval_best_of
 
     def fmt(key: str) -> str:
@@ -263,6 +263,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=nonneg_int, default=0)
     p.add_argument("--threads", type=positive_int, default=None, help="torch threads (default 1)")
     p.add_argument("--config", default=None, help="TOML with CVAEConfig fields (top level or [cvae])")
+    p.add_argument("--resume", action="store_true", help="continue from --out's checkpoint.pt (or extend it)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_predictor_fit)
 

@@ -1134,6 +1134,46 @@ def _train_epoch(
     return sums, step
 
 
+CHECKPOINT_FILE = "checkpoint.pt"
+
+
+def _save_checkpoint(path, config, model, opt, sched, gen, rows, step, elapsed_s) -> None:
+    buf = io.BytesIO()
+    torch.save(
+        {
+            "config": config.to_json(),
+            "model": model.state_dict(),
+            "opt": opt.state_dict(),
+            "sched": sched.state_dict(),
+            "gen": gen.get_state(),
+            "rows": json.dumps(rows),
+            "step": step,
+            "elapsed_s": elapsed_s,
+        },
+        buf,
+    )
+    write_bytes_atomic(path, buf.getvalue())
+
+
+def _load_checkpoint(path, config, model, opt, sched, gen) -> tuple[list[dict[str, Any]], int, float]:
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise ConfigError(f"checkpoint {path}: cannot be read ({exc}); delete it to start afresh") from None
+    saved = dict(ck["config"], epochs=config.epochs)
+    if saved != config.to_json():
+        diff = sorted(k for k, v in saved.items() if config.to_json().get(k) != v)
+        raise ConfigError(f"checkpoint {path} was trained with other settings ({diff}); use another --out")
+    rows = json.loads(ck["rows"])
+    if len(rows) > config.epochs:
+        raise ConfigError(f"checkpoint {path} has {len(rows)} epochs, more than epochs = {config.epochs}")
+    model.load_state_dict(ck["model"])
+    opt.load_state_dict(ck["opt"])
+    sched.load_state_dict(ck["sched"])
+    gen.set_state(ck["gen"])
+    return rows, int(ck["step"]), float(ck["elapsed_s"])
+
+
 def fit(
     train: Mapping[str, Any],
     val: Mapping[str, Any],
@@ -1142,6 +1182,7 @@ def fit(
     *,
     features: FeatureConfig | None = None,
     progress: bool = True,
+    resume: bool = False,
 ) -> dict[str, Any]:
     """Train the predictor with Adam on the ELBO (KL annealed), save it, evaluate it on ``val``.
 
@@ -1157,6 +1198,10 @@ def fit(
         features: the feature settings of the samples (default :class:`FeatureConfig`); its
             ``gamma`` and frame must match ``config``; saved with the predictor.
         progress: show tqdm bars.
+        resume: continue from ``out_dir/checkpoint.pt`` (written after every epoch: weights,
+            optimiser, schedule, shuffling state, the epoch rows) if it exists. Its config
+            may differ from ``config`` only in ``epochs`` (so a run can be extended); the
+            result is the same as an uninterrupted run of ``config.epochs``.
 
     Returns:
         The held-out metrics of :func:`evaluate` (plus ``train_seconds``).
@@ -1189,8 +1234,19 @@ def fit(
     gen = torch.Generator().manual_seed(config.seed)
     rows: list[dict[str, Any]] = []
     step = 0
-    start = time.perf_counter()
-    bar = tqdm(range(config.epochs), desc="cvae", unit="epoch", disable=not progress)
+    done_s = 0.0
+    ckpt_path = out / CHECKPOINT_FILE
+    if resume and ckpt_path.exists():
+        rows, step, done_s = _load_checkpoint(ckpt_path, config, model, opt, sched, gen)
+    start = time.perf_counter() - done_s
+    bar = tqdm(
+        range(len(rows), config.epochs),
+        desc="cvae",
+        unit="epoch",
+        disable=not progress,
+        initial=len(rows),
+        total=config.epochs,
+    )
     for epoch in bar:
         model.train()
         sums, step = _train_epoch(model, opt, tr, config, gen, step)
@@ -1209,6 +1265,7 @@ def fit(
         }
         rows.append(_nan_to_none(row))
         write_text_atomic(out / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
+        _save_checkpoint(ckpt_path, config, model, opt, sched, gen, rows, step, row["elapsed_s"])
         bar.set_postfix(
             loss=f"{row['train_loss']:.3f}",
             val=str(None if row["val_loss"] is None else round(row["val_loss"], 3)),
