@@ -77,7 +77,7 @@ def _cvae_config(args: argparse.Namespace):
 
 def cmd_predictor_fit(args: argparse.Namespace) -> int:
     from drarl_sumo.durable import write_text_atomic
-    from drarl_sumo.reasoning.cvae import fit
+    from drarl_sumo.reasoning.cvae import fit, future_from_samples
     from drarl_sumo.reasoning.history import FeatureConfig, build_history_dataset
 
     config = _cvae_config(args)
@@ -85,6 +85,10 @@ def cmd_predictor_fit(args: argparse.Namespace) -> int:
     trains, vals, sources = [], [], []
     for folder in args.history:
         ds = build_history_dataset(folder, features, seed=args.seed, progress=not args.quiet)
+        for side in (ds.train, ds.val):
+            # The intermediate future steps are looked up by (episode, worker, object), which
+            # repeat across histories: find them per history, before any subsampling drops them.
+            side["future_steps"] = future_from_samples(side, features.frame_step, config.gamma)
         trains.append(ds.train)
         vals.append(ds.val)
         sources.append({"history": str(folder), **ds.summary()})

@@ -485,7 +485,8 @@ def batch_from_samples(
             ``gamma``, also the supervision.
         gamma: prediction steps; needed for ``future``.
         frame_step: native frames per reasoning frame, to find the intermediate future steps
-            (:func:`future_from_samples`); None leaves them unknown.
+            (:func:`future_from_samples`); None leaves them unknown. A ``future_steps`` key
+            (S, gamma, 2) in ``samples`` (NaN where unknown) is used instead when present.
 
     Returns:
         ``past`` (B, R, 8), ``past_mask`` (B, R), ``kind`` (B, 5), ``neighbour_past``
@@ -512,7 +513,13 @@ def batch_from_samples(
     out["dynamics"] = torch.tensor(KIND_DYNAMICS, dtype=torch.int64)[kind.argmax(-1)]
     if "target" in samples and gamma is not None:
         np_samples = {k: (v.numpy() if isinstance(v, torch.Tensor) else v) for k, v in samples.items()}
-        if frame_step:
+        if "future_steps" in np_samples:  # precomputed (e.g. before the samples were subsampled)
+            fut = np.asarray(np_samples["future_steps"], dtype=np.float32)
+            if fut.shape != (kind.shape[0], gamma, 2):
+                raise ConfigError(
+                    f"batch['future_steps']: expected shape ({kind.shape[0]}, {gamma}, 2), got {fut.shape}"
+                )
+        elif frame_step:
             fut = future_from_samples(np_samples, frame_step, gamma)
         else:
             fut = np.full((kind.shape[0], gamma, 2), np.nan, np.float32)
