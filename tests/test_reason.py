@@ -78,11 +78,11 @@ def _tracks(objects: list[tuple[str, str, dict]]) -> ObjectTracks:
     )
 
 
-def _history(seed: int, episodes: int) -> dict[str, np.ndarray]:
+def _episodes(seed: int, episodes: int) -> list[Episode]:
     """Normal history: constant-velocity objects around an ego driving along +x."""
     rng = np.random.default_rng(seed)
     speeds = {"vehicle": (4.0, 10.0), "pedestrian": (0.8, 1.6)}
-    parts = []
+    out = []
     for e in range(episodes):
         objects = []
         for i, kind in enumerate(("vehicle", "vehicle", "pedestrian", "pedestrian", "pedestrian")):
@@ -100,8 +100,15 @@ def _history(seed: int, episodes: int) -> dict[str, np.ndarray]:
             objects=_tracks(objects),
             outcome="passed",
         )
+        out.append(ep)
+    return out
+
+
+def _history(seed: int, episodes: int) -> dict[str, np.ndarray]:
+    parts = []
+    for ep in _episodes(seed, episodes):
         f = sample_features(ep)
-        f["episode"] = np.full(f["object"].size, e)
+        f["episode"] = np.full(f["object"].size, ep.episode)
         f["worker"] = np.zeros(f["object"].size, np.int64)
         parts.append(f)
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -317,3 +324,40 @@ def test_summary_counts_false_flags_and_onset_errors() -> None:
     assert s["onset_error_median_s"] == pytest.approx(1.5)
     assert s["casual_rate"] == 0.5
     assert s["only_truth_flagged"] == 0.0
+
+
+def test_calibration_on_held_out_normal_history(predictor, tmp_path, capsys) -> None:
+    from drarl_sumo.history import HistoryWriter
+    from drarl_sumo.reasoning.calibrate import calibrate
+
+    with HistoryWriter(tmp_path / "history") as w:
+        for ep in _episodes(5, 20):
+            w.add(ep)
+    result = calibrate([tmp_path / "history"], predictor, samples=300, max_pairs=150, progress=False)
+    assert result["pairs"] == 150
+    assert result["pairs_available"] > 150
+    table = result["all"]["table"]
+    rates = [row["rate"] for row in table]
+    assert rates == sorted(rates)  # a larger threshold never flags fewer pairs
+    at_paper = next(row for row in table if row["e_o"] == 1e-4)
+    assert at_paper["rate"] < 0.01  # normal constant-velocity motion is in distribution
+    assert set(result["per_kind"]) == {"vehicle", "pedestrian"}
+    rc = main(
+        [
+            "predictor",
+            "calibrate",
+            "--history",
+            str(tmp_path / "history"),
+            "--predictor",
+            str(predictor),
+            "--samples",
+            "300",
+            "--max-pairs",
+            "100",
+            "--quiet",
+        ]
+    )
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "100 held-out normal pairs" in out
+    assert "1e-04" in out
