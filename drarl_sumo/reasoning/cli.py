@@ -151,8 +151,11 @@ def _probability(text: str) -> float:
 
 
 def _reason_config(args: argparse.Namespace, radius: float | None):
+    import torch
+
     from drarl_sumo.reasoning.reason import ReasonConfig
 
+    torch.set_num_threads(args.threads)  # the batches are small: more threads mostly contend
     return ReasonConfig(samples=args.samples, e_o=args.e_o, radius_m=radius, seed=args.seed)
 
 
@@ -223,8 +226,11 @@ def cmd_eval_reasoning(args: argparse.Namespace) -> int:
 
 
 def cmd_predictor_calibrate(args: argparse.Namespace) -> int:
+    import torch
+
     from drarl_sumo.reasoning.calibrate import calibrate, format_calibration
 
+    torch.set_num_threads(1)
     result = calibrate(
         args.history,
         resolve_predictor(args.predictor),
@@ -245,6 +251,7 @@ def _add_reason_args(p: argparse.ArgumentParser, nonneg_int, positive_int) -> No
     p.add_argument("--samples", type=positive_int, default=1000, help="predicted positions per pair")
     p.add_argument("--e-o", dest="e_o", type=_probability, default=1e-4, help="OOD threshold (default 1e-4)")
     p.add_argument("--seed", type=nonneg_int, default=0)
+    p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:

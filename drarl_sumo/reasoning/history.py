@@ -14,7 +14,9 @@ frame, 0.5 s at the defaults):
   last row is the current frame) and its kind;
 * the states of up to ``K`` neighbours over the same frames: the ego (always, whatever its
   distance) and the nearest other objects that are present at ``t`` within
-  ``neighbour_radius_m`` of the object, all nearest first;
+  ``neighbour_radius_m`` of the object, all nearest first. Tracks without an ego (a
+  :class:`TrackView` with ``ego=None``, e.g. a pedestrian benchmark) give all ``K`` slots to
+  other objects;
 * the target: the object's displacement ``gamma`` reasoning frames later.
 
 Per-frame features (:data:`FEATURES`), in the sample's *local frame*: origin at the object's
@@ -116,7 +118,8 @@ class FeatureConfig:
             human reaction time).
         neighbour_radius_m: other objects farther than this from the object at ``t`` are not
             neighbours [m]; the ego is a neighbour at any distance.
-        max_neighbours: ``K``, neighbour slots per sample (>= 1), one of them the ego's.
+        max_neighbours: ``K``, neighbour slots per sample (>= 1), one of them the ego's
+            (unless the tracks have no ego).
         min_past_frames: rows (of ``c + 1``, the current one included) in which the object
             must be present; ``None`` means all ``c + 1``.
         kinds: kinds of the objects that get samples (every kind is a neighbour).
@@ -227,7 +230,8 @@ class TrackView:
         name: what the tracks come from, for error messages (``"episode 7 (worker 0)"``).
         t: (T,) frame times [s], step ``dt``.
         dt: native frame step [s].
-        ego: the ego's track, T frames (always present).
+        ego: the ego's track, T frames (always present); None for tracks without an ego
+            (no neighbour slot is then kept for it).
         objects: the N surrounding objects over T frames.
 
     Raises:
@@ -237,7 +241,7 @@ class TrackView:
     name: str
     t: np.ndarray
     dt: float
-    ego: EgoTrack
+    ego: EgoTrack | None
     objects: ObjectTracks
 
     def __post_init__(self) -> None:
@@ -250,7 +254,8 @@ class TrackView:
             raise CaseFormatError(f"bad field: {self.name}: dt = {dt!r} (must be finite and > 0)")
         object.__setattr__(self, "dt", dt)
         T = t.shape[0]
-        validate_ego_track(self.ego, T)
+        if self.ego is not None:
+            validate_ego_track(self.ego, T)
         validate_object_tracks(self.objects, T, CaseLimits(max_objects=10**9), allow_never_valid=True)
 
     @property
@@ -406,15 +411,17 @@ def sample_features(
     if N == 0 or frames.size == 0:
         return _empty_features(config)
 
-    # Nodes: the objects, then the ego as row N.
+    # Nodes: the objects, then the ego as row N (without an ego: a row that is never present).
     obj, ego = view.objects, view.ego
+    ego_state = (
+        np.zeros((T, len(STATE_FIELDS)))
+        if ego is None
+        else np.stack([getattr(ego, n) for n in STATE_FIELDS], axis=-1)
+    )
     state = np.concatenate(
-        [
-            np.stack([getattr(obj, n) for n in STATE_FIELDS], axis=-1),
-            np.stack([getattr(ego, n) for n in STATE_FIELDS], axis=-1)[None],
-        ]
+        [np.stack([getattr(obj, n) for n in STATE_FIELDS], axis=-1), ego_state[None]]
     )  # (N+1, T, 5)
-    valid = np.concatenate([obj.valid, np.ones((1, T), dtype=bool)])  # (N+1, T)
+    valid = np.concatenate([obj.valid, np.full((1, T), ego is not None)])  # (N+1, T)
     kind_index = np.array([KINDS.index(k) for k in obj.kinds] + [EGO_KIND], dtype=np.int64)
 
     # Rows t - (c+1) .. t: the extra oldest row only feeds the oldest row's acceleration.
@@ -441,7 +448,7 @@ def sample_features(
         state[n_idx[:, None], cols[f_idx]], row_valid[n_idx, f_idx], x0, y0, rot, config.frame_s
     )
 
-    nbr = _neighbours(state, valid, n_idx, t_col, config)  # (S, K), N = ego, -1 = empty
+    nbr = _neighbours(state, valid, n_idx, t_col, config, ego=ego is not None)  # (S, K), N = ego, -1 = empty
     present = nbr >= 0
     nbr_rows = np.where(present, nbr, N)
     nbr_cols = cols[f_idx][:, None, :]  # (S, 1, R+1)
@@ -483,16 +490,23 @@ def sample_features(
 
 
 def _neighbours(
-    state: np.ndarray, valid: np.ndarray, n_idx: np.ndarray, t_col: np.ndarray, config: FeatureConfig
+    state: np.ndarray,
+    valid: np.ndarray,
+    n_idx: np.ndarray,
+    t_col: np.ndarray,
+    config: FeatureConfig,
+    *,
+    ego: bool = True,
 ) -> np.ndarray:
     """(S, K) node rows of each sample's neighbours, nearest first; the ego is row N; -1 empty.
 
     The ego always takes a slot; the other ``K - 1`` go to the nearest objects present at
-    ``t`` within the radius. Ties keep object order, objects before the ego.
+    ``t`` within the radius. Ties keep object order, objects before the ego. Without an ego
+    (``ego=False``: row N is a placeholder) all ``K`` slots go to the nearest objects.
     """
     N = state.shape[0] - 1
     K = config.max_neighbours
-    m = min(K - 1, N - 1)  # other objects that can take a slot
+    m = min(K - 1 if ego else K, N - 1)  # other objects that can take a slot
     out = np.full((n_idx.size, K), -1, dtype=np.int64)
     for lo in range(0, n_idx.size, _CHUNK):
         rows, cols = n_idx[lo : lo + _CHUNK], t_col[lo : lo + _CHUNK]
@@ -504,8 +518,8 @@ def _neighbours(
         other[:, N] = False
         d_other = np.where(other & (d <= config.neighbour_radius_m), d, np.inf)
         order = np.argsort(d_other[:, :N], axis=1, kind="stable")[:, :m]
-        cand = np.concatenate([order, np.full((B, 1), N)], axis=1)
-        cand_d = np.concatenate([np.take_along_axis(d_other, order, axis=1), d[:, N:]], axis=1)
+        cand = np.concatenate([order, np.full((B, int(ego)), N)], axis=1)
+        cand_d = np.concatenate([np.take_along_axis(d_other, order, axis=1), d[:, N : N + int(ego)]], axis=1)
         srt = np.argsort(cand_d, axis=1, kind="stable")
         cand, cand_d = np.take_along_axis(cand, srt, axis=1), np.take_along_axis(cand_d, srt, axis=1)
         out[lo : lo + B, : cand.shape[1]] = np.where(np.isfinite(cand_d), cand, -1)
