@@ -301,6 +301,8 @@ def test_eval_reasoning_against_labels(predictor, rush_case, tmp_path, capsys) -
     assert result["by_radius"]["all"]["casual"]["casual_rate"] == 1.0
     # the ego passes within 20 m of the rusher: the filter keeps it
     assert result["by_radius"]["20m"]["pedestrian_rush"]["recall"] == 1.0
+    two = eval_reasoning(tmp_path, None, FAST, progress=False, workers=2, predictor_path=predictor)
+    assert two["cases"] == result["cases"]  # the same outcomes from two worker processes
     rc = main(["eval-reasoning", str(tmp_path), "--predictor", str(predictor), "--samples", "300", "--json"])
     out = json.loads(capsys.readouterr().out)
     assert rc == 0

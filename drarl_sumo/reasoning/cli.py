@@ -206,7 +206,8 @@ def cmd_eval_reasoning(args: argparse.Namespace) -> int:
     from drarl_sumo.reasoning.cvae import load_predictor
     from drarl_sumo.reasoning.evaluate import eval_reasoning, format_table, write_result
 
-    model = load_predictor(resolve_predictor(args.predictor))
+    path = resolve_predictor(args.predictor)
+    model = load_predictor(path)
     radii = [None] + [r for r in args.radius if r is not None]
     result = eval_reasoning(
         args.dir,
@@ -215,6 +216,8 @@ def cmd_eval_reasoning(args: argparse.Namespace) -> int:
         radii=radii,
         limit=args.limit,
         progress=not args.quiet,
+        workers=args.workers,
+        predictor_path=path,
     )
     if args.out is not None:
         write_result(result, args.out)
@@ -314,6 +317,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         help="radius filters reported next to no filter (default 20; repeatable)",
     )
     p.add_argument("--limit", type=positive_int, default=None, help="only the first N cases")
+    p.add_argument("--workers", type=positive_int, default=1, help="processes (one torch thread each)")
     p.add_argument("--out", default=None, help="write the full result (per-case rows too) as JSON")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--quiet", action="store_true")

@@ -102,6 +102,39 @@ def summarise(outcomes: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def _case_rows(
+    folder: Path, label, model: TrajectoryCVAE, config: ReasonConfig, radii: Sequence[float | None]
+) -> tuple[dict[str, dict[str, Any]], int]:
+    from drarl_sumo.mcap_io import read_case
+
+    case = read_case(folder / label.file)
+    if case.case_id != label.case_id:
+        raise ConfigError(f"{label.file}: case id {case.case_id!r} but labelled {label.case_id!r}")
+    scores = score_pairs(case, model, config)
+    rows = {
+        _radius_key(r): case_outcome(label, trace_back(case, filter_radius(scores, r), config.e_o))
+        for r in radii
+    }
+    return rows, int(scores.e.size)
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(predictor_path: str, threads: int) -> None:
+    import torch
+
+    from drarl_sumo.reasoning.cvae import load_predictor
+
+    torch.set_num_threads(threads)
+    _WORKER["model"] = load_predictor(predictor_path)
+
+
+def _worker_case(job: tuple) -> tuple[dict[str, dict[str, Any]], int]:
+    folder, label, config, radii = job
+    return _case_rows(folder, label, _WORKER["model"], config, radii)
+
+
 def eval_reasoning(
     folder: Path | str,
     model: TrajectoryCVAE,
@@ -110,6 +143,8 @@ def eval_reasoning(
     radii: Sequence[float | None] = (None, 20.0),
     limit: int | None = None,
     progress: bool = True,
+    workers: int = 1,
+    predictor_path: Path | str | None = None,
 ) -> dict[str, Any]:
     """Reason every labelled case of a ``drarl generate`` folder; compare with its labels.
 
@@ -120,6 +155,8 @@ def eval_reasoning(
         radii: the radius filters to report (None: no filter).
         limit: use only the first ``limit`` labelled cases.
         progress: show a tqdm bar.
+        workers: processes (each loads ``predictor_path``, one torch thread); 1 runs here.
+        predictor_path: the file ``model`` was loaded from (needed when ``workers > 1``).
 
     Returns:
         ``{"folder", "settings", "by_radius": {"all"|"20m": {family: summary}}, "cases":
@@ -129,7 +166,6 @@ def eval_reasoning(
 
     from tqdm import tqdm
 
-    from drarl_sumo.mcap_io import read_case
     from drarl_sumo.scenarios.labels import LABELS_FILE, read_labels
 
     folder = Path(folder)
@@ -145,15 +181,29 @@ def eval_reasoning(
     outcomes: dict[str, list[dict[str, Any]]] = {_radius_key(r): [] for r in radii}
     pairs = 0
     start = time.perf_counter()
-    for label in tqdm(labels, desc=f"reasoning {folder.name}", unit="case", disable=not progress):
-        case = read_case(folder / label.file)
-        if case.case_id != label.case_id:
-            raise ConfigError(f"{label.file}: case id {case.case_id!r} but labelled {label.case_id!r}")
-        scores = score_pairs(case, model, config)
-        pairs += scores.e.size
-        for r in radii:
-            flagged = trace_back(case, filter_radius(scores, r), config.e_o)
-            outcomes[_radius_key(r)].append(case_outcome(label, flagged))
+    bar = tqdm(total=len(labels), desc=f"reasoning {folder.name}", unit="case", disable=not progress)
+    if workers > 1:
+        if predictor_path is None:
+            raise ConfigError("eval_reasoning: workers > 1 needs predictor_path")
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        jobs = [(folder, label, config, tuple(radii)) for label in labels]
+        with ctx.Pool(workers, initializer=_worker_init, initargs=(str(predictor_path), 1)) as pool:
+            results = []
+            for res in pool.imap(_worker_case, jobs, chunksize=4):
+                results.append(res)
+                bar.update()
+    else:
+        results = []
+        for label in labels:
+            results.append(_case_rows(folder, label, model, config, radii))
+            bar.update()
+    bar.close()
+    for rows, n in results:
+        pairs += n
+        for key, row in rows.items():
+            outcomes[key].append(row)
     seconds = time.perf_counter() - start
     return {
         "folder": str(folder),
@@ -168,6 +218,7 @@ def eval_reasoning(
         "cases": outcomes,
         "pairs_tested": int(pairs),
         "seconds_per_case": seconds / len(labels),
+        "workers": workers,
     }
 
 

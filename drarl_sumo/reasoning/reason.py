@@ -33,7 +33,7 @@ from drarl_sumo.cases import Case
 from drarl_sumo.errors import ConfigError
 from drarl_sumo.reasoning.cvae import TrajectoryCVAE, batch_from_samples, sample_future
 from drarl_sumo.reasoning.history import case_features, points_to_world
-from drarl_sumo.reasoning.ood import DEFAULT_E_O, DEFAULT_N_DRAWS, tail_probability
+from drarl_sumo.reasoning.ood import DEFAULT_E_O, DEFAULT_N_DRAWS, MIN_KERNEL_VAR_M2, tail_probability
 
 VERDICTS = ("policy_failure", "casual")
 PAPER_RADIUS_M = 20.0
@@ -50,6 +50,8 @@ class ReasonConfig:
         n_draws: importance-sampling draws of the tail probability per pair.
         seed: seed of the predictor's and the KDE test's random draws.
         chunk: pairs per predictor forward pass (bounds memory: ``chunk * samples`` paths).
+        min_kernel_std_m: smallest standard deviation of the KDE's kernel [m]: the position
+            resolution of the test (a prediction sharper than this is widened to it).
     """
 
     samples: int = 1000
@@ -58,6 +60,7 @@ class ReasonConfig:
     n_draws: int = DEFAULT_N_DRAWS
     seed: int = 0
     chunk: int = 256
+    min_kernel_std_m: float = math.sqrt(MIN_KERNEL_VAR_M2)
 
     def __post_init__(self) -> None:
         for name, minimum in (("samples", 2), ("n_draws", 8), ("chunk", 1), ("seed", 0)):
@@ -66,6 +69,10 @@ class ReasonConfig:
                 raise ConfigError(f"ReasonConfig.{name} = {value!r} (must be an integer >= {minimum})")
         if not (isinstance(self.e_o, (int, float)) and 0.0 < self.e_o < 1.0):
             raise ConfigError(f"ReasonConfig.e_o = {self.e_o!r} (must be in (0, 1))")
+        if not (isinstance(self.min_kernel_std_m, (int, float)) and 0 < self.min_kernel_std_m < 100):
+            raise ConfigError(
+                f"ReasonConfig.min_kernel_std_m = {self.min_kernel_std_m!r} (must be in (0, 100) m)"
+            )
         if self.radius_m is not None and not (
             isinstance(self.radius_m, (int, float)) and math.isfinite(self.radius_m) and self.radius_m > 0
         ):
@@ -194,7 +201,11 @@ def score_pairs(
         batch = batch_from_samples(part)
         local = sample_future(model, batch, config.samples, gen).double().numpy()  # (b, S, 2)
         e[lo : lo + local.shape[0]] = tail_probability(
-            local, part["target"].astype(np.float64), rng=rng, n_draws=config.n_draws
+            local,
+            part["target"].astype(np.float64),
+            rng=rng,
+            n_draws=config.n_draws,
+            min_kernel_var_m2=config.min_kernel_std_m**2,
         )
         if keep_samples:
             kept.append(points_to_world(local, part["origin"], part["frame_yaw"]).astype(np.float32))
