@@ -6,6 +6,7 @@ and find a pedestrian that suddenly sprints, with its onset.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -363,3 +364,22 @@ def test_calibration_on_held_out_normal_history(predictor, tmp_path, capsys) -> 
     assert rc == 0
     assert "100 held-out normal pairs" in out
     assert "1e-04" in out
+
+
+def test_the_last_second_is_tested_at_the_logged_step(predictor, rush_case) -> None:
+    model = load_predictor(predictor)
+    gamma = model.config.gamma
+    short = reason_case(rush_case, model, FAST).scores
+    paper = reason_case(rush_case, model, dataclasses.replace(FAST, short_horizon=False)).scores
+    d = rush_case.disengagement_time
+    last = np.isclose(short.time, d - 0.5)
+    assert last.any()
+    assert (short.horizon_steps[last] == 1).all()
+    assert (short.horizon_steps[~last] == gamma).all()
+    assert not np.isclose(paper.time, d - 0.5).any()
+    assert (paper.horizon_steps == gamma).all()
+    # the step-1 target is the real displacement 0.5 s ahead: the real point is where the object is at d
+    row = rush_case.objects.ids.index("rusher")
+    k = np.flatnonzero(last & (short.object_row == row))[0]
+    kd = rush_case.disengagement_frame
+    assert short.real[k] == pytest.approx([rush_case.objects.x[row, kd], rush_case.objects.y[row, kd]])

@@ -146,6 +146,8 @@ class CVAEConfig:
         torch_threads: intra-op threads used by :func:`fit`.
         eval_best_of: samples of the best-of-N ADE/FDE.
         eval_kde_samples: samples of the KDE NLL (0 skips it).
+        marginal_weight: weight of the exact mixture NLL ``-log sum_z p(z|x) p(y|x,z)`` added
+            to the negative ELBO (0: the plain ELBO).
     """
 
     history_hidden: int = 32
@@ -174,6 +176,7 @@ class CVAEConfig:
     torch_threads: int = 1
     eval_best_of: int = 20
     eval_kde_samples: int = 1000
+    marginal_weight: float = 0.0
 
     def __post_init__(self) -> None:
         minimum = {"seed": 0, "eval_kde_samples": 0, "kl_crossover_steps": 0, "latent_values": 2}
@@ -190,7 +193,7 @@ class CVAEConfig:
         for name in positive:
             if getattr(self, name) <= 0:
                 raise ConfigError(f"CVAEConfig.{name} = {getattr(self, name)!r} (must be > 0)")
-        for name in ("kl_start", "kl_end", "grad_clip"):
+        for name in ("kl_start", "kl_end", "grad_clip", "marginal_weight"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"CVAEConfig.{name} = {getattr(self, name)!r} (must be >= 0)")
         if self.log_std_min >= self.log_std_max:
@@ -778,7 +781,12 @@ def elbo_loss(
     kl = (q * (log_q - log_p)).sum(-1)
     rows = ((enc.dynamics != STATIC) & fmask[:, -1]).float()
     n = rows.sum().clamp(min=1.0)
-    loss = (-(recon - kl_weight * kl) * rows).sum() / n
+    per_row = -(recon - kl_weight * kl)
+    if model.config.marginal_weight > 0:
+        # the exact mixture NLL -log sum_z p(z|x) p(y|x,z) (z is discrete): it rewards modes for
+        # rare outcomes directly, where the ELBO alone lets the latent collapse onto one mode
+        per_row = per_row + model.config.marginal_weight * -torch.logsumexp(log_p + ll, -1)
+    loss = (per_row * rows).sum() / n
     with torch.no_grad():
         nll_gamma = -torch.logsumexp(log_p + ll_step[..., -1], -1)
         parts = {

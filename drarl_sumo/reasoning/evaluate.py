@@ -46,6 +46,7 @@ def filter_radius(scores: PairScores, radius_m: float | None) -> PairScores:
         real=scores.real[keep],
         origin=scores.origin[keep],
         samples=None if scores.samples is None else scores.samples[keep],
+        horizon_steps=None if scores.horizon_steps is None else scores.horizon_steps[keep],
     )
 
 

@@ -31,7 +31,7 @@ import torch
 
 from drarl_sumo.cases import Case
 from drarl_sumo.errors import ConfigError
-from drarl_sumo.reasoning.cvae import TrajectoryCVAE, batch_from_samples, sample_future
+from drarl_sumo.reasoning.cvae import TrajectoryCVAE, batch_from_samples, sample_paths
 from drarl_sumo.reasoning.history import case_features, points_to_world
 from drarl_sumo.reasoning.ood import DEFAULT_E_O, DEFAULT_N_DRAWS, MIN_KERNEL_VAR_M2, tail_probability
 
@@ -52,6 +52,9 @@ class ReasonConfig:
         chunk: pairs per predictor forward pass (bounds memory: ``chunk * samples`` paths).
         min_kernel_std_m: smallest standard deviation of the KDE's kernel [m]: the position
             resolution of the test (a prediction sharper than this is widened to it).
+        short_horizon: also test the frames whose ``t + gamma`` lies beyond the log (the last
+            second before ``d``, as a log ends at the takeover), at the furthest prediction
+            step that is logged (0.5 s). False is the paper's test (``gamma`` only).
     """
 
     samples: int = 1000
@@ -61,6 +64,7 @@ class ReasonConfig:
     seed: int = 0
     chunk: int = 256
     min_kernel_std_m: float = math.sqrt(MIN_KERNEL_VAR_M2)
+    short_horizon: bool = True
 
     def __post_init__(self) -> None:
         for name, minimum in (("samples", 2), ("n_draws", 8), ("chunk", 1), ("seed", 0)):
@@ -123,7 +127,8 @@ class PairScores:
         e: (P,) the OOD scores; ``distance_m``: (P,) distance to the ego at ``t``;
         real: (P, 2) real world position at ``t + gamma``; ``origin``: (P, 2) world position
         at ``t``; ``samples``: (P, S, 2) predicted world positions at ``t + gamma`` (only
-        when kept, else None).
+        when kept, else None); ``horizon_steps``: (P,) the prediction step tested (``gamma``,
+        or fewer for the last frames before ``d`` with ``short_horizon``).
     """
 
     object_row: np.ndarray
@@ -133,6 +138,7 @@ class PairScores:
     real: np.ndarray
     origin: np.ndarray
     samples: np.ndarray | None = None
+    horizon_steps: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -186,11 +192,13 @@ def score_pairs(
     config = ReasonConfig() if config is None else config
     feats = case_features(case, model.features)
     dist = _pair_distance(case, feats) if feats["object"].size else np.zeros(0)
-    keep = feats["target_valid"].copy()
+    step, target = _horizons(case, feats, model.config.gamma, model.features.frame_step, config)
+    keep = step > 0
     if config.radius_m is not None:
         keep &= dist <= config.radius_m
     idx = np.nonzero(keep)[0]
     feats = {k: v[idx] for k, v in feats.items()}
+    step, target = step[idx], target[idx]
     P = idx.size
     e = np.zeros(P)
     kept: list[np.ndarray] = []
@@ -198,18 +206,20 @@ def score_pairs(
     rng = np.random.default_rng(config.seed)
     for lo in range(0, P, config.chunk):
         part = {k: v[lo : lo + config.chunk] for k, v in feats.items()}
-        batch = batch_from_samples(part)
-        local = sample_future(model, batch, config.samples, gen).double().numpy()  # (b, S, 2)
-        e[lo : lo + local.shape[0]] = tail_probability(
+        paths = sample_paths(model, batch_from_samples(part), config.samples, gen)  # (b, S, G, 2)
+        b = paths.shape[0]
+        pick = torch.from_numpy(step[lo : lo + b] - 1)[:, None, None, None].expand(-1, paths.shape[1], 1, 2)
+        local = torch.gather(paths, 2, pick)[:, :, 0].double().numpy()  # (b, S, 2)
+        e[lo : lo + b] = tail_probability(
             local,
-            part["target"].astype(np.float64),
+            target[lo : lo + b],
             rng=rng,
             n_draws=config.n_draws,
             min_kernel_var_m2=config.min_kernel_std_m**2,
         )
         if keep_samples:
             kept.append(points_to_world(local, part["origin"], part["frame_yaw"]).astype(np.float32))
-    real = points_to_world(feats["target"][:, None, :], feats["origin"], feats["frame_yaw"])[:, 0]
+    real = points_to_world(target[:, None, :], feats["origin"], feats["frame_yaw"])[:, 0]
     samples = None
     if keep_samples:
         samples = np.concatenate(kept) if kept else np.zeros((0, config.samples, 2), np.float32)
@@ -221,7 +231,38 @@ def score_pairs(
         real=real,
         origin=np.asarray(feats["origin"], dtype=np.float64),
         samples=samples,
+        horizon_steps=step,
     )
+
+
+def _horizons(
+    case: Case, feats: dict[str, np.ndarray], gamma: int, frame_step: int, config: ReasonConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample: the prediction step tested (0: none) and the real displacement there.
+
+    ``gamma`` where the log holds the object at ``t + gamma``; with ``short_horizon`` the
+    furthest earlier step otherwise (the last second before ``d``, where the log ends).
+    """
+    S = feats["object"].size
+    step = np.where(feats["target_valid"], gamma, 0).astype(np.int64)
+    target = np.where(feats["target_valid"][:, None], feats["target"], 0.0).astype(np.float64)
+    if not config.short_horizon or S == 0:
+        return step, target
+    obj, T = case.objects, case.num_frames
+    c, s_ = np.cos(feats["frame_yaw"]), np.sin(feats["frame_yaw"])
+    for k in range(gamma - 1, 0, -1):
+        f = feats["frame"] + k * frame_step
+        inside = f < T
+        fc = np.minimum(f, T - 1)
+        ok = (step == 0) & inside & obj.valid[feats["object"], fc]
+        if not ok.any():
+            continue
+        dx = obj.x[feats["object"], fc] - feats["origin"][:, 0]
+        dy = obj.y[feats["object"], fc] - feats["origin"][:, 1]
+        local = np.stack([c * dx + s_ * dy, -s_ * dx + c * dy], axis=-1)
+        target = np.where(ok[:, None], local, target)
+        step = np.where(ok, k, step)
+    return step, target
 
 
 def trace_back(case: Case, scores: PairScores, e_o: float) -> tuple[ObjectReason, ...]:
