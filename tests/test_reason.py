@@ -383,3 +383,12 @@ def test_the_last_second_is_tested_at_the_logged_step(predictor, rush_case) -> N
     k = np.flatnonzero(last & (short.object_row == row))[0]
     kd = rush_case.disengagement_frame
     assert short.real[k] == pytest.approx([rush_case.objects.x[row, kd], rush_case.objects.y[row, kd]])
+
+
+def test_the_shipped_predictor_loads_with_the_paper_settings() -> None:
+    from drarl_sumo.reasoning.cli import resolve_predictor
+
+    model = load_predictor(resolve_predictor("original"))
+    assert model.config.gamma == 2
+    assert model.features.frame_s == pytest.approx(0.5)
+    assert model.metrics["fde_best_of_20"] < model.metrics["fde_constant_velocity"]

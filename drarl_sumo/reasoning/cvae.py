@@ -1094,7 +1094,8 @@ def plot_loss_curve(rows: list[dict[str, Any]], out_png: Path) -> Path:
     for key, style in (("train_loss", "-"), ("val_loss", "--"), ("val_nll_gamma", ":")):
         ys = [np.nan if r.get(key) is None else r[key] for r in rows]
         a1.plot(ep, ys, style, label=key)
-    a1.set_ylabel("nats per sample")
+    a1.set_ylabel("nats per sample (symlog)")
+    a1.set_yscale("symlog", linthresh=1.0)  # the first epochs can be 1000x the last ones
     a1.legend(fontsize=8)
     a1.grid(alpha=0.3)
     a2.plot(ep, [r["train_kl"] for r in rows], label="train KL(q||p)")
