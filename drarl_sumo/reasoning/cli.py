@@ -281,6 +281,10 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_predictor_fit)
 
+    from drarl_sumo.reasoning.ethucy import add_ethucy_parser
+
+    add_ethucy_parser(pred)
+
     p = pred.add_parser("calibrate", help="share of normal (object, frame) pairs flagged, per e_o")
     p.add_argument(
         "--history", action="append", required=True, type=existing_dir, help="history (repeatable)"
