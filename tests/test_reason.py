@@ -189,6 +189,23 @@ def test_trace_back_takes_each_objects_first_ood_frame_up_to_d(rush_case) -> Non
     assert trace_back(rush_case, _scores([1], [3.0], [1e-4]), 1e-4) == ()
 
 
+def test_persistence_drops_a_transient_and_keeps_a_run_or_the_last_frame(rush_case) -> None:
+    d = rush_case.disengagement_time
+    # object 0: one OOD frame at 3.0, then back in distribution; object 1: OOD at 4.0 and 4.5;
+    # object 2: OOD only at its last tested frame (the log ends before it could persist)
+    s = _scores(
+        [0, 0, 0, 1, 1, 1, 1, 2, 2],
+        [2.5, 3.0, 3.5, 3.5, 4.0, 4.5, 5.0, d - 1.5, d - 1.0],
+        [0.5, 1e-9, 0.4, 0.3, 1e-6, 1e-7, 0.3, 0.2, 1e-8],
+    )
+    ids = rush_case.objects.ids
+    paper = {o.id: o.b_time for o in trace_back(rush_case, s, 1e-4, persistence=1)}
+    assert paper == {ids[0]: 3.0, ids[1]: 4.0, ids[2]: d - 1.0}
+    two = {o.id: o.b_time for o in trace_back(rush_case, s, 1e-4, persistence=2)}
+    assert two == {ids[1]: 4.0, ids[2]: d - 1.0}
+    assert {o.id for o in trace_back(rush_case, s, 1e-4, persistence=3)} == {ids[2]}
+
+
 def test_radius_filter_keeps_only_pairs_near_the_ego(rush_case) -> None:
     s = _scores([0, 0, 1], [2.0, 3.0, 3.0], [1e-9, 1e-9, 1e-9], dist=[30.0, 15.0, 25.0])
     near = filter_radius(s, 20.0)
@@ -199,7 +216,15 @@ def test_radius_filter_keeps_only_pairs_near_the_ego(rush_case) -> None:
 
 
 def test_reason_config_rejects_bad_values() -> None:
-    for bad in ({"samples": 1}, {"e_o": 0.0}, {"e_o": 1.5}, {"radius_m": -1.0}, {"n_draws": 2}, {"seed": -1}):
+    bad_values = (
+        {"samples": 1},
+        {"e_o": 0.0},
+        {"e_o": 1.5},
+        {"radius_m": -1.0},
+        {"n_draws": 2},
+        {"seed": -1},
+    )
+    for bad in (*bad_values, {"persistence": 0}, {"min_kernel_std_m": 0.0}):
         with pytest.raises(ConfigError, match=next(iter(bad))):
             ReasonConfig(**bad)
 
@@ -307,7 +332,7 @@ def test_eval_reasoning_against_labels(predictor, rush_case, tmp_path, capsys) -
     rc = main(["eval-reasoning", str(tmp_path), "--predictor", str(predictor), "--samples", "300", "--json"])
     out = json.loads(capsys.readouterr().out)
     assert rc == 0
-    assert set(out["by_radius"]) == {"all", "20m"}
+    assert set(out["by_radius"]) == {"all", "20m", "all paper-rule", "20m paper-rule"}
     assert out["by_radius"]["all"]["casual"]["cases"] == 1
 
 

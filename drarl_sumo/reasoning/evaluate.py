@@ -10,7 +10,9 @@ the policy-failure families (pedestrian_rush, cut_in) we also measure, per case:
 * onset error ``|b - onset_time|`` of each found object, and the share within 1 s.
 
 Every pair of a case is scored once (no radius); each radius then filters the scored pairs
-before the trace-back, so the rows of one run differ only in the filter.
+before the trace-back, so the rows of one run differ only in the filter. With the default
+persistence rule (2 consecutive OOD frames) the paper's rule (any OOD frame) is reported too,
+on the same scores (rows ``"<radius> paper-rule"``).
 """
 
 from __future__ import annotations
@@ -112,10 +114,12 @@ def _case_rows(
     if case.case_id != label.case_id:
         raise ConfigError(f"{label.file}: case id {case.case_id!r} but labelled {label.case_id!r}")
     scores = score_pairs(case, model, config)
-    rows = {
-        _radius_key(r): case_outcome(label, trace_back(case, filter_radius(scores, r), config.e_o))
-        for r in radii
-    }
+    rows = {}
+    for r in radii:
+        near = filter_radius(scores, r)
+        rows[_radius_key(r)] = case_outcome(label, trace_back(case, near, config.e_o, config.persistence))
+        if config.persistence != 1:  # the paper's rule on the same scores, for comparison
+            rows[f"{_radius_key(r)} paper-rule"] = case_outcome(label, trace_back(case, near, config.e_o, 1))
     return rows, int(scores.e.size)
 
 
@@ -179,7 +183,7 @@ def eval_reasoning(
     if not labels:
         raise ConfigError(f"{labels_path}: no labelled cases")
     config = replace(ReasonConfig() if config is None else config, radius_m=None)
-    outcomes: dict[str, list[dict[str, Any]]] = {_radius_key(r): [] for r in radii}
+    outcomes: dict[str, list[dict[str, Any]]] = defaultdict(list)
     pairs = 0
     start = time.perf_counter()
     bar = tqdm(total=len(labels), desc=f"reasoning {folder.name}", unit="case", disable=not progress)
@@ -214,9 +218,12 @@ def eval_reasoning(
             "n_draws": config.n_draws,
             "seed": config.seed,
             "radii": [_radius_key(r) for r in radii],
+            "persistence": config.persistence,
+            "short_horizon": config.short_horizon,
+            "min_kernel_std_m": config.min_kernel_std_m,
         },
         "by_radius": {k: summarise(v) for k, v in outcomes.items()},
-        "cases": outcomes,
+        "cases": dict(outcomes),
         "pairs_tested": int(pairs),
         "seconds_per_case": seconds / len(labels),
         "workers": workers,
@@ -230,14 +237,14 @@ def format_table(result: dict[str, Any]) -> str:
         return "-" if v is None else f"{100 * v:.1f}%"
 
     lines = [
-        f"{'radius':<7} {'family':<22} {'cases':>5} {'casual':>8} {'recall':>8} {'precision':>9} "
+        f"{'radius':<17} {'family':<22} {'cases':>5} {'casual':>8} {'recall':>8} {'precision':>9} "
         f"{'onset<=1s':>9} {'onset med':>9}"
     ]
     for radius, fams in result["by_radius"].items():
         for family, s in fams.items():
             med = s.get("onset_error_median_s")
             lines.append(
-                f"{radius:<7} {family:<22} {s['cases']:>5} {pct(s['casual_rate']):>8} "
+                f"{radius:<17} {family:<22} {s['cases']:>5} {pct(s['casual_rate']):>8} "
                 f"{pct(s.get('recall')):>8} {pct(s.get('precision')):>9} {pct(s.get('onset_within_1s')):>9} "
                 f"{'-' if med is None else f'{med:.2f} s':>9}"
             )

@@ -55,6 +55,8 @@ class ReasonConfig:
         short_horizon: also test the frames whose ``t + gamma`` lies beyond the log (the last
             second before ``d``, as a log ends at the takeover), at the furthest prediction
             step that is logged (0.5 s). False is the paper's test (``gamma`` only).
+        persistence: consecutive OOD frames that make an object a reason (see
+            :func:`trace_back`; 1 is the paper's rule).
     """
 
     samples: int = 1000
@@ -65,9 +67,10 @@ class ReasonConfig:
     chunk: int = 256
     min_kernel_std_m: float = math.sqrt(MIN_KERNEL_VAR_M2)
     short_horizon: bool = True
+    persistence: int = 2
 
     def __post_init__(self) -> None:
-        for name, minimum in (("samples", 2), ("n_draws", 8), ("chunk", 1), ("seed", 0)):
+        for name, minimum in (("samples", 2), ("n_draws", 8), ("chunk", 1), ("seed", 0), ("persistence", 1)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
                 raise ConfigError(f"ReasonConfig.{name} = {value!r} (must be an integer >= {minimum})")
@@ -265,21 +268,27 @@ def _horizons(
     return step, target
 
 
-def trace_back(case: Case, scores: PairScores, e_o: float) -> tuple[ObjectReason, ...]:
-    """The flagged objects of a case: per object, ``b`` = its first OOD frame at or before ``d``.
+def trace_back(case: Case, scores: PairScores, e_o: float, persistence: int = 1) -> tuple[ObjectReason, ...]:
+    """The flagged objects of a case, traced back from ``d`` over each object's tested frames.
 
-    Frames after ``d`` (a log that runs on past the takeover) are not part of the reason.
+    ``persistence = 1`` is the paper's rule: an object with any OOD frame at or before ``d`` is
+    flagged and ``b`` is its first OOD frame. With ``persistence = n > 1`` an object is flagged
+    only by a run of ``n`` consecutive OOD frames, or a shorter run that reaches its last
+    tested frame (the log ends before it could go on); ``b`` is the start of the first such
+    run. A single OOD frame the object then leaves (it returned to the distribution) is no
+    reason. Frames after ``d`` (a log that runs on past the takeover) are not part of it.
     """
     d = case.disengagement_time
     out = []
     in_window = scores.time <= d + 1e-6
     for row in np.unique(scores.object_row[in_window]):
-        mine = in_window & (scores.object_row == row)
-        ood = mine & (scores.e < e_o)
-        if not ood.any():
+        mine = np.nonzero(in_window & (scores.object_row == row))[0]
+        mine = mine[np.argsort(scores.time[mine], kind="stable")]
+        ood = scores.e[mine] < e_o
+        start = _first_run(ood, persistence)
+        if start is None:
             continue
-        times = scores.time[ood]
-        first = np.nonzero(ood)[0][np.argmin(times)]
+        first = mine[start]
         out.append(
             ObjectReason(
                 id=case.objects.ids[row],
@@ -288,10 +297,20 @@ def trace_back(case: Case, scores: PairScores, e_o: float) -> tuple[ObjectReason
                 d_time=float(d),
                 min_e=float(scores.e[mine].min()),
                 distance_m=float(scores.distance_m[first]),
-                ood_times=tuple(float(t) for t in np.sort(times)),
+                ood_times=tuple(float(t) for t in scores.time[mine[ood]]),
             )
         )
     return tuple(sorted(out, key=lambda o: (o.b_time, o.id)))
+
+
+def _first_run(ood: np.ndarray, persistence: int) -> int | None:
+    """Index where the first run of ``persistence`` True values (or one reaching the end) starts."""
+    run = 0
+    for i, flag in enumerate(ood.tolist()):
+        run = run + 1 if flag else 0
+        if run >= persistence or (flag and i == ood.size - 1):
+            return i - run + 1
+    return None
 
 
 def reason_case(
@@ -307,7 +326,7 @@ def reason_case(
     if model.features is None:
         raise ConfigError("the predictor has no feature settings (train it with `drarl predictor fit`)")
     scores = score_pairs(case, model, config, keep_samples=keep_samples)
-    objects = trace_back(case, scores, config.e_o)
+    objects = trace_back(case, scores, config.e_o, config.persistence)
     return Reason(
         case_id=case.case_id,
         file=str(file),
