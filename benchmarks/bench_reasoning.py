@@ -1,8 +1,9 @@
 """Reasoning speed: one 10 s, 20-object case at 1000 samples, batched vs a per-object scipy loop.
 
 The case is a real generated one (``scenarios/samples/casual``, committed): its last 10 s and
-the 20 objects seen longest in them. Every (object, frame) pair with a known future is scored
-(no radius filter), as ``drarl reason`` does.
+the 20 objects seen longest in them. Every (object, frame) pair whose position ``gamma`` frames
+later is logged is scored (no radius filter, no short-horizon frames: the pairs the scipy loop
+scores too).
 
 * ``reason_batched``: :func:`~drarl_sumo.reasoning.reason.reason_case` (pairs batched through
   the predictor, the KDE and the tail-probability estimator), seconds per case and cases/s,
@@ -84,7 +85,8 @@ def main() -> int:
     torch.set_num_threads(1)
     model = load_predictor(resolve_predictor(args.predictor))
     path, case = bench_case()
-    config = ReasonConfig(samples=args.samples, radius_m=None)
+    # the paper's pairs (t + gamma logged), the same ones the scipy loop scores
+    config = ReasonConfig(samples=args.samples, radius_m=None, short_horizon=False)
     reason_case(case, model, config)  # warm-up
     times = []
     for _ in range(args.repeats):
