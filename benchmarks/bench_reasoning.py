@@ -73,9 +73,9 @@ def scipy_loop(case, model, samples: int, seed: int) -> tuple[float, int]:
 
 
 def main() -> int:
-    from drarl_sumo.reasoning.cli import resolve_predictor
     from drarl_sumo.reasoning.cvae import load_predictor
     from drarl_sumo.reasoning.reason import ReasonConfig, reason_case
+    from drarl_sumo.reasoning.shipped import resolve_predictor
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--predictor", default=None, help="predictor.pt (default: the shipped one)")

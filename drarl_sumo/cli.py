@@ -510,7 +510,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_sim_replay)
 
     _add_policy_parsers(sub, nets)
-    from drarl_sumo.reasoning.cli import add_parsers as add_reasoning_parsers
+    from drarl_sumo.cli_reasoning import add_parsers as add_reasoning_parsers
 
     add_reasoning_parsers(sub)
 

@@ -5,12 +5,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from drarl_sumo.cases import EgoTrack, ObjectTracks
+from drarl_sumo.cli_reasoning import add_ethucy_parser
 from drarl_sumo.errors import CaseFormatError, ConfigError
 from drarl_sumo.reasoning.cvae import batch_from_samples
 from drarl_sumo.reasoning.ethucy import (
@@ -19,7 +21,6 @@ from drarl_sumo.reasoning.ethucy import (
     FRAME_ID_STEP,
     PREDICTED_FRAMES,
     SCENES,
-    add_ethucy_parser,
     draw_targets,
     read_recording,
     run_ethucy,
@@ -37,7 +38,12 @@ from drarl_sumo.reasoning.history import (
 )
 
 F = {name: k for k, name in enumerate(FEATURES)}
-REAL_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "ethucy" / "raw"
+_CANDIDATES = [  # next to the checkout (as the CLI's default), or the machine's shared folder
+    Path(os.environ.get("DRARL_ETHUCY", "/nonexistent")) / "raw",
+    Path(__file__).resolve().parents[2] / "shared" / "data" / "ethucy" / "raw",
+    Path("/work/shared/data/ethucy/raw"),
+]
+REAL_DATA = next((p for p in _CANDIDATES if p.is_dir()), _CANDIDATES[1])
 INPUTS = (
     "past",
     "past_mask",

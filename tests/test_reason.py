@@ -20,12 +20,12 @@ from drarl_sumo import nets
 from drarl_sumo.cases import Case, EgoTrack, ObjectTracks
 from drarl_sumo.cli import main
 from drarl_sumo.errors import ConfigError
+from drarl_sumo.experiments.reasoning_eval import case_outcome, eval_reasoning, summarise
 from drarl_sumo.history import Episode
 from drarl_sumo.mcap_io import write_case
 from drarl_sumo.reasoning.cvae import fit, load_predictor
-from drarl_sumo.reasoning.evaluate import case_outcome, eval_reasoning, filter_radius, summarise
 from drarl_sumo.reasoning.history import sample_features
-from drarl_sumo.reasoning.reason import PairScores, ReasonConfig, reason_case, trace_back
+from drarl_sumo.reasoning.reason import PairScores, ReasonConfig, filter_radius, reason_case, trace_back
 from drarl_sumo.scenarios.labels import CaseLabel, ReasonObject, write_labels
 
 torch.set_num_threads(1)
@@ -411,7 +411,7 @@ def test_the_last_second_is_tested_at_the_logged_step(predictor, rush_case) -> N
 
 
 def test_the_shipped_predictor_loads_with_the_paper_settings() -> None:
-    from drarl_sumo.reasoning.cli import resolve_predictor
+    from drarl_sumo.reasoning.shipped import resolve_predictor
 
     model = load_predictor(resolve_predictor("original"))
     assert model.config.gamma == 2

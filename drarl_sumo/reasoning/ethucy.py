@@ -42,7 +42,6 @@ and a re-run without it (:data:`TRAJECTRON_NO_LEAK`).
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import time
@@ -691,63 +690,3 @@ def run_ethucy(
 
 
 # ======================================================================================= CLI
-
-
-def _scene_list(text: str) -> tuple[str, ...]:
-    scenes = tuple(s.strip() for s in text.split(",") if s.strip())
-    try:
-        return _check_scenes(scenes)
-    except ConfigError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def cmd_predictor_ethucy(args: argparse.Namespace) -> int:
-    """``drarl predictor ethucy``: run the benchmark and print the table."""
-    table = run_ethucy(
-        args.data,
-        args.out,
-        scenes=args.scenes,
-        epochs=args.epochs,
-        max_train_samples=args.max_samples or None,
-        seed=args.seed,
-        progress=not args.quiet,
-        threads=args.threads,
-    )
-    print(table_markdown(table), end="")
-    print(f"-> {Path(args.out) / 'table.json'}")
-    return 0
-
-
-def add_ethucy_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add the ``ethucy`` command to the ``drarl predictor`` subcommands; returns its parser."""
-    from drarl_sumo.cli import _nonneg_int as nonneg_int
-    from drarl_sumo.cli import _positive_int as positive_int
-
-    p = sub.add_parser(
-        "ethucy", help="train and score the CVAE on the ETH/UCY pedestrian benchmark (leave-one-scene-out)"
-    )
-    p.add_argument("--data", default="../shared/data/ethucy", help="ETH/UCY folder (holding raw/<scene>/...)")
-    p.add_argument("--out", default="runs/ethucy", help="output folder (one sub-folder per scene, table.md)")
-    p.add_argument(
-        "--scenes",
-        type=_scene_list,
-        default=SCENES,
-        help=f"comma-separated held-out scenes (default {','.join(SCENES)})",
-    )
-    p.add_argument(
-        "--epochs",
-        type=positive_int,
-        default=DEFAULT_EPOCHS,
-        help=f"epochs per fold (default {DEFAULT_EPOCHS})",
-    )
-    p.add_argument(
-        "--max-samples",
-        type=nonneg_int,
-        default=DEFAULT_MAX_TRAIN_SAMPLES or 0,
-        help=f"scored training samples per fold, 0 = all (default {DEFAULT_MAX_TRAIN_SAMPLES or 0})",
-    )
-    p.add_argument("--seed", type=nonneg_int, default=0)
-    p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.set_defaults(func=cmd_predictor_ethucy)
-    return p

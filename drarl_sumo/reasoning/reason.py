@@ -313,6 +313,23 @@ def _first_run(ood: np.ndarray, persistence: int) -> int | None:
     return None
 
 
+def filter_radius(scores: PairScores, radius_m: float | None) -> PairScores:
+    """The pairs of ``scores`` within ``radius_m`` of the ego (all for None)."""
+    if radius_m is None:
+        return scores
+    keep = scores.distance_m <= radius_m
+    return PairScores(
+        object_row=scores.object_row[keep],
+        time=scores.time[keep],
+        e=scores.e[keep],
+        distance_m=scores.distance_m[keep],
+        real=scores.real[keep],
+        origin=scores.origin[keep],
+        samples=None if scores.samples is None else scores.samples[keep],
+        horizon_steps=None if scores.horizon_steps is None else scores.horizon_steps[keep],
+    )
+
+
 def reason_case(
     case: Case,
     model: TrajectoryCVAE,

@@ -28,28 +28,11 @@ import numpy as np
 
 from drarl_sumo.errors import ConfigError
 from drarl_sumo.reasoning.cvae import TrajectoryCVAE
-from drarl_sumo.reasoning.reason import PairScores, ReasonConfig, score_pairs, trace_back
+from drarl_sumo.reasoning.reason import ReasonConfig, filter_radius, score_pairs, trace_back
 
 POLICY_FAMILIES = ("pedestrian_rush", "cut_in", "pedestrian_rush_mild", "cut_in_mild")
 NOT_POLICY_FAMILIES = ("casual", "non_policy")
 ONSET_TOLERANCE_S = 1.0
-
-
-def filter_radius(scores: PairScores, radius_m: float | None) -> PairScores:
-    """The pairs of ``scores`` within ``radius_m`` of the ego (all for None)."""
-    if radius_m is None:
-        return scores
-    keep = scores.distance_m <= radius_m
-    return PairScores(
-        object_row=scores.object_row[keep],
-        time=scores.time[keep],
-        e=scores.e[keep],
-        distance_m=scores.distance_m[keep],
-        real=scores.real[keep],
-        origin=scores.origin[keep],
-        samples=None if scores.samples is None else scores.samples[keep],
-        horizon_steps=None if scores.horizon_steps is None else scores.horizon_steps[keep],
-    )
 
 
 def _radius_key(radius_m: float | None) -> str:

@@ -1,8 +1,10 @@
-"""The reasoning commands of ``drarl``: ``predictor fit``, ``reason``, ``eval-reasoning``.
+"""The reasoning commands of ``drarl``: ``predictor fit|calibrate|ethucy``, ``reason``,
+``eval-reasoning``.
 
-They live here (not in :mod:`drarl_sumo.cli`) so the top-level CLI stays a table of contents;
-:func:`add_parsers` hangs them on the main parser. Errors follow the main CLI's rule: a
-:class:`~drarl_sumo.errors.DrarlError` with one line naming the problem.
+Part of the CLI layer (next to :mod:`drarl_sumo.cli`, which hangs them on the main parser with
+:func:`add_parsers`), so the imports still flow one way: reasoning and experiments never import
+the CLI. Errors follow the main CLI's rule: a :class:`~drarl_sumo.errors.DrarlError` with one
+line naming the problem.
 """
 
 from __future__ import annotations
@@ -16,36 +18,7 @@ from typing import Any
 import numpy as np
 
 from drarl_sumo.errors import ConfigError
-
-ASSETS_PREDICTOR = Path(__file__).resolve().parent.parent / "assets" / "predictor"
-"""Folder of the shipped predictor (``predictor.pt`` + its training report)."""
-
-SHIPPED_PREDICTOR_COMMAND = (
-    "drarl predictor fit --history data/history/intersection --history data/history/two_lane_road "
-    "--max-samples 200000 --epochs 12 --seed 0 --out drarl_sumo/assets/predictor"
-)
-"""The command that made the shipped predictor (histories from ``drarl history ... --seed 0``)."""
-
-
-def resolve_predictor(spec: str | Path | None) -> Path:
-    """``None`` / ``"original"`` → the shipped predictor; a folder → its ``predictor.pt``; else the file.
-
-    Raises:
-        ConfigError: the path does not exist (named).
-    """
-    if spec is None or str(spec) == "original":
-        path = ASSETS_PREDICTOR / "predictor.pt"
-        if not path.is_file():
-            raise ConfigError(
-                f"the shipped predictor {path} is missing (make it with: {SHIPPED_PREDICTOR_COMMAND})"
-            )
-        return path
-    path = Path(spec)
-    if path.is_dir():
-        path = path / "predictor.pt"
-    if not path.is_file():
-        raise ConfigError(f"--predictor {spec}: no such predictor file")
-    return path
+from drarl_sumo.reasoning.shipped import resolve_predictor
 
 
 def _subsample(arrays: dict[str, np.ndarray], n: int, seed: int) -> dict[str, np.ndarray]:
@@ -203,8 +176,8 @@ def cmd_reason(args: argparse.Namespace) -> int:
 
 
 def cmd_eval_reasoning(args: argparse.Namespace) -> int:
+    from drarl_sumo.experiments.reasoning_eval import eval_reasoning, format_table, write_result
     from drarl_sumo.reasoning.cvae import load_predictor
-    from drarl_sumo.reasoning.evaluate import eval_reasoning, format_table, write_result
 
     path = resolve_predictor(args.predictor)
     model = load_predictor(path)
@@ -281,8 +254,6 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_predictor_fit)
 
-    from drarl_sumo.reasoning.ethucy import add_ethucy_parser
-
     add_ethucy_parser(pred)
 
     p = pred.add_parser("calibrate", help="share of normal (object, frame) pairs flagged, per e_o")
@@ -326,3 +297,69 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval_reasoning)
+
+
+# ------------------------------------------------------------------- ETH/UCY benchmark
+def _scene_list(text: str) -> tuple[str, ...]:
+    from drarl_sumo.reasoning.ethucy import _check_scenes
+
+    scenes = tuple(s.strip() for s in text.split(",") if s.strip())
+    try:
+        return _check_scenes(scenes)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def cmd_predictor_ethucy(args: argparse.Namespace) -> int:
+    """``drarl predictor ethucy``: run the benchmark and print the table."""
+    from drarl_sumo.reasoning.ethucy import run_ethucy, table_markdown
+
+    table = run_ethucy(
+        args.data,
+        args.out,
+        scenes=args.scenes,
+        epochs=args.epochs,
+        max_train_samples=args.max_samples or None,
+        seed=args.seed,
+        progress=not args.quiet,
+        threads=args.threads,
+    )
+    print(table_markdown(table), end="")
+    print(f"-> {Path(args.out) / 'table.json'}")
+    return 0
+
+
+def add_ethucy_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``ethucy`` command to the ``drarl predictor`` subcommands; returns its parser."""
+    from drarl_sumo.cli import _nonneg_int as nonneg_int
+    from drarl_sumo.cli import _positive_int as positive_int
+    from drarl_sumo.reasoning.ethucy import DEFAULT_EPOCHS, DEFAULT_MAX_TRAIN_SAMPLES, SCENES
+
+    p = sub.add_parser(
+        "ethucy", help="train and score the CVAE on the ETH/UCY pedestrian benchmark (leave-one-scene-out)"
+    )
+    p.add_argument("--data", default="../shared/data/ethucy", help="ETH/UCY folder (holding raw/<scene>/...)")
+    p.add_argument("--out", default="runs/ethucy", help="output folder (one sub-folder per scene, table.md)")
+    p.add_argument(
+        "--scenes",
+        type=_scene_list,
+        default=SCENES,
+        help=f"comma-separated held-out scenes (default {','.join(SCENES)})",
+    )
+    p.add_argument(
+        "--epochs",
+        type=positive_int,
+        default=DEFAULT_EPOCHS,
+        help=f"epochs per fold (default {DEFAULT_EPOCHS})",
+    )
+    p.add_argument(
+        "--max-samples",
+        type=nonneg_int,
+        default=DEFAULT_MAX_TRAIN_SAMPLES or 0,
+        help=f"scored training samples per fold, 0 = all (default {DEFAULT_MAX_TRAIN_SAMPLES or 0})",
+    )
+    p.add_argument("--seed", type=nonneg_int, default=0)
+    p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_predictor_ethucy)
+    return p
