@@ -1176,7 +1176,8 @@ def _load_checkpoint(path, config, model, opt, sched, gen) -> tuple[list[dict[st
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
         raise ConfigError(f"checkpoint {path}: cannot be read ({exc}); delete it to start afresh") from None
-    saved = dict(ck["config"], epochs=config.epochs)
+    # the run length and the thread count may change between the parts of a run
+    saved = dict(ck["config"], epochs=config.epochs, torch_threads=config.torch_threads)
     if saved != config.to_json():
         diff = sorted(k for k, v in saved.items() if config.to_json().get(k) != v)
         raise ConfigError(f"checkpoint {path} was trained with other settings ({diff}); use another --out")
@@ -1216,8 +1217,9 @@ def fit(
         progress: show tqdm bars.
         resume: continue from ``out_dir/checkpoint.pt`` (written after every epoch: weights,
             optimiser, schedule, shuffling state, the epoch rows) if it exists. Its config
-            may differ from ``config`` only in ``epochs`` (so a run can be extended); the
-            result is the same as an uninterrupted run of ``config.epochs``.
+            may differ from ``config`` only in ``epochs`` (so a run can be extended) and
+            ``torch_threads``; the result is the same as an uninterrupted run of
+            ``config.epochs`` (with the same threads).
 
     Returns:
         The held-out metrics of :func:`evaluate` (plus ``train_seconds``).
