@@ -377,6 +377,20 @@ def test_an_interrupted_fit_resumes_to_the_same_weights(data, tmp_path: Path) ->
     assert all(torch.equal(w1[k], w2[k]) for k in w1)
     rows = (tmp_path / "parts" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(r)["epoch"] for r in rows] == [1, 2, 3]
+    # a checkpoint written before a setting existed resumes (the setting at its default)
+    ck_path = tmp_path / "parts" / "checkpoint.pt"
+    ck = torch.load(ck_path, weights_only=True)
+    del ck["config"]["marginal_weight"]
+    torch.save(ck, ck_path)
+    fit(
+        small,
+        data["val"],
+        dataclasses.replace(cfg, epochs=4),
+        tmp_path / "parts",
+        progress=False,
+        resume=True,
+    )
+    assert len((tmp_path / "parts" / "metrics.jsonl").read_text().splitlines()) == 4
     with pytest.raises(ConfigError, match="other settings"):
         fit(
             small,

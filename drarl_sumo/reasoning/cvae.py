@@ -1177,9 +1177,12 @@ def _load_checkpoint(path, config, model, opt, sched, gen) -> tuple[list[dict[st
     except Exception as exc:
         raise ConfigError(f"checkpoint {path}: cannot be read ({exc}); delete it to start afresh") from None
     # the run length and the thread count may change between the parts of a run
-    saved = dict(ck["config"], epochs=config.epochs, torch_threads=config.torch_threads)
-    if saved != config.to_json():
-        diff = sorted(k for k, v in saved.items() if config.to_json().get(k) != v)
+    # settings added to the code after the checkpoint was written count at their defaults
+    saved = CVAEConfig().to_json() | ck["config"]
+    saved.update(epochs=config.epochs, torch_threads=config.torch_threads)
+    now = config.to_json()
+    if saved != now:
+        diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
         raise ConfigError(f"checkpoint {path} was trained with other settings ({diff}); use another --out")
     rows = json.loads(ck["rows"])
     if len(rows) > config.epochs:
