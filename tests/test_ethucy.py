@@ -314,7 +314,13 @@ def test_a_training_subsample_keeps_all_future_steps(tmp_path: Path) -> None:
     assert draw_targets(s, 10**6, seed=1) is s
 
 
-@pytest.mark.skipif(not (REAL_DATA / "eth" / "test" / "biwi_eth.txt").is_file(), reason="no ETH/UCY data")
+@pytest.mark.skipif(
+    not (REAL_DATA / "eth" / "test" / "biwi_eth.txt").is_file(),
+    reason=(
+        "the ETH/UCY files (biwi_eth.txt) are not on this machine: set DRARL_ETHUCY to the folder "
+        "holding raw/ (the synthetic-file tests above still cover the reader)"
+    ),
+)
 def test_real_eth_test_file() -> None:
     rec = read_recording(REAL_DATA / "eth" / "test" / "biwi_eth.txt")
     assert rec.num_tracks == 360

@@ -14,30 +14,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
-from drarl_sumo.reasoning.cvae import batch_from_samples, load_predictor, sample_future
+from drarl_sumo.reasoning.cvae import load_predictor
 from drarl_sumo.reasoning.history import KINDS, build_history_dataset
-from drarl_sumo.reasoning.ood import DEFAULT_N_DRAWS, DEFAULT_THRESHOLDS, flag_rates, tail_probability
-
-
-def score_samples(
-    model, samples: dict[str, np.ndarray], n_samples: int, seed: int, *, chunk: int = 256, progress=False
-) -> np.ndarray:
-    """``e`` of every sample with a known target (samples of :func:`sample_features`)."""
-    from tqdm import tqdm
-
-    gen = torch.Generator().manual_seed(seed)
-    rng = np.random.default_rng(seed)
-    P = samples["object"].size
-    e = np.zeros(P)
-    for lo in tqdm(range(0, P, chunk), desc="calibration pairs", unit="chunk", disable=not progress):
-        part = {k: v[lo : lo + chunk] for k, v in samples.items()}
-        local = sample_future(model, batch_from_samples(part), n_samples, gen).double().numpy()
-        e[lo : lo + local.shape[0]] = tail_probability(
-            local, part["target"].astype(np.float64), rng=rng, n_draws=DEFAULT_N_DRAWS
-        )
-    return e
+from drarl_sumo.reasoning.ood import DEFAULT_THRESHOLDS, flag_rates
+from drarl_sumo.reasoning.reason import ReasonConfig, score_samples
 
 
 def calibrate(
@@ -65,7 +46,10 @@ def calibrate(
     if size > max_pairs:
         idx = np.sort(np.random.default_rng(seed).choice(size, size=max_pairs, replace=False))
         val = {k: v[idx] for k, v in val.items()}
-    e = score_samples(model, val, samples, seed, progress=progress)
+    gamma = model.config.gamma
+    config = ReasonConfig(samples=samples, seed=seed, radius_m=None)
+    step = np.full(val["object"].size, gamma, dtype=np.int64)
+    e, _ = score_samples(model, val, step, val["target"].astype(np.float64), config, progress=progress)
     kind = val["kind_index"]
     return {
         "predictor": str(predictor),

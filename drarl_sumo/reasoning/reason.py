@@ -202,12 +202,44 @@ def score_pairs(
     idx = np.nonzero(keep)[0]
     feats = {k: v[idx] for k, v in feats.items()}
     step, target = step[idx], target[idx]
-    P = idx.size
+    e, samples = score_samples(model, feats, step, target, config, keep_samples=keep_samples)
+    real = points_to_world(target[:, None, :], feats["origin"], feats["frame_yaw"])[:, 0]
+    return PairScores(
+        object_row=feats["object"],
+        time=feats["time"],
+        e=e,
+        distance_m=dist[idx],
+        real=real,
+        origin=np.asarray(feats["origin"], dtype=np.float64),
+        samples=samples,
+        horizon_steps=step,
+    )
+
+
+def score_samples(
+    model: TrajectoryCVAE,
+    feats: dict[str, np.ndarray],
+    step: np.ndarray,
+    target: np.ndarray,
+    config: ReasonConfig,
+    *,
+    keep_samples: bool = False,
+    progress: bool = False,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """``e`` of P samples, in chunks: ``config.samples`` predicted positions at prediction
+    step ``step`` (P,) (1 .. gamma) against the real local displacements ``target`` (P, 2).
+
+    Returns:
+        ``e`` (P,) and, with ``keep_samples``, the predicted world positions (P, S, 2).
+    """
+    from tqdm import tqdm
+
+    P = step.size
     e = np.zeros(P)
     kept: list[np.ndarray] = []
     gen = torch.Generator().manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
-    for lo in range(0, P, config.chunk):
+    for lo in tqdm(range(0, P, config.chunk), desc="pairs", unit="chunk", disable=not progress):
         part = {k: v[lo : lo + config.chunk] for k, v in feats.items()}
         paths = sample_paths(model, batch_from_samples(part), config.samples, gen)  # (b, S, G, 2)
         b = paths.shape[0]
@@ -222,20 +254,9 @@ def score_pairs(
         )
         if keep_samples:
             kept.append(points_to_world(local, part["origin"], part["frame_yaw"]).astype(np.float32))
-    real = points_to_world(target[:, None, :], feats["origin"], feats["frame_yaw"])[:, 0]
-    samples = None
-    if keep_samples:
-        samples = np.concatenate(kept) if kept else np.zeros((0, config.samples, 2), np.float32)
-    return PairScores(
-        object_row=feats["object"],
-        time=feats["time"],
-        e=e,
-        distance_m=dist[idx],
-        real=real,
-        origin=np.asarray(feats["origin"], dtype=np.float64),
-        samples=samples,
-        horizon_steps=step,
-    )
+    if not keep_samples:
+        return e, None
+    return e, np.concatenate(kept) if kept else np.zeros((0, config.samples, 2), np.float32)
 
 
 def _horizons(
