@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import tomllib
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +20,10 @@ import numpy as np
 
 from drarl_sumo.errors import ConfigError
 from drarl_sumo.reasoning.shipped import resolve_predictor
+
+#: ``predictor fit --map``: side of the map patch [cells of 2 m] and size of its encoding.
+MAP_CELLS = 12
+MAP_HIDDEN = 32
 
 
 def _subsample(arrays: dict[str, np.ndarray], n: int, seed: int) -> dict[str, np.ndarray]:
@@ -55,6 +60,10 @@ def cmd_predictor_fit(args: argparse.Namespace) -> int:
 
     config = _cvae_config(args)
     features = FeatureConfig(gamma=config.gamma)
+    if args.map:
+        features = replace(features, map_cells=MAP_CELLS)
+        if not config.map_hidden:
+            config = replace(config, map_hidden=MAP_HIDDEN)
     trains, vals, sources = [], [], []
     for folder in args.history:
         ds = build_history_dataset(folder, features, seed=args.seed, progress=not args.quiet)
@@ -251,6 +260,11 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=positive_int, default=None, help="torch threads (default 1)")
     p.add_argument("--config", default=None, help="TOML with CVAEConfig fields (top level or [cvae])")
     p.add_argument("--resume", action="store_true", help="continue from --out's checkpoint.pt (or extend it)")
+    p.add_argument(
+        "--map",
+        action="store_true",
+        help=f"give the predictor the map around each object ({MAP_CELLS}x{MAP_CELLS} cells of 2 m)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_predictor_fit)
 

@@ -88,7 +88,7 @@ from torch import nn
 
 from drarl_sumo.durable import write_bytes_atomic, write_text_atomic
 from drarl_sumo.errors import ConfigError
-from drarl_sumo.reasoning.history import EGO_KIND, FEATURES, KINDS, FeatureConfig
+from drarl_sumo.reasoning.history import EGO_KIND, FEATURES, KINDS, MAP_KEY, FeatureConfig
 
 #: File format tag of ``predictor.pt``.
 PREDICTOR_FORMAT = "drarl.cvae/1"
@@ -148,6 +148,8 @@ class CVAEConfig:
         eval_kde_samples: samples of the KDE NLL (0 skips it).
         marginal_weight: weight of the exact mixture NLL ``-log sum_z p(z|x) p(y|x,z)`` added
             to the negative ELBO (0: the plain ELBO).
+        map_hidden: size of the map encoding (a small CNN over the sample's map patch, see
+            ``FeatureConfig.map_cells``) joined to ``x``; 0: no map input.
     """
 
     history_hidden: int = 32
@@ -177,9 +179,11 @@ class CVAEConfig:
     eval_best_of: int = 20
     eval_kde_samples: int = 1000
     marginal_weight: float = 0.0
+    map_hidden: int = 0
 
     def __post_init__(self) -> None:
         minimum = {"seed": 0, "eval_kde_samples": 0, "kl_crossover_steps": 0, "latent_values": 2}
+        minimum["map_hidden"] = 0
         for f in fields(self):
             value = getattr(self, f.name)
             if f.type == "int":
@@ -508,6 +512,10 @@ def batch_from_samples(
         v = samples[k]
         t = v.detach().cpu() if isinstance(v, torch.Tensor) else torch.from_numpy(np.asarray(v))
         out[k] = t.bool() if k.endswith("_mask") else t.float()
+    if MAP_KEY in samples:
+        v = samples[MAP_KEY]
+        m = v.detach().cpu() if isinstance(v, torch.Tensor) else torch.from_numpy(np.asarray(v))
+        out[MAP_KEY] = m.float() / 255.0 if m.dtype == torch.uint8 else m.float()
     _check_shapes(out)
     kind = out["kind"]
     if kind.shape[0] and not torch.all(kind.sum(-1) == 1):
@@ -551,8 +559,11 @@ def _check_shapes(t: dict[str, torch.Tensor]) -> None:
     for k, shape in want.items():
         if tuple(t[k].shape) != shape or K < 1:
             raise ConfigError(f"batch[{k!r}]: expected shape {shape}, got {tuple(t[k].shape)}")
-    for k in ("past", "kind", "neighbour_past", "neighbour_kind"):
-        if not torch.isfinite(t[k]).all():
+    if MAP_KEY in t and (t[MAP_KEY].dim() != 4 or t[MAP_KEY].shape[0] != B):
+        got = tuple(t[MAP_KEY].shape)
+        raise ConfigError(f"batch[{MAP_KEY!r}]: expected shape (B={B}, C, G, G), got {got}")
+    for k in ("past", "kind", "neighbour_past", "neighbour_kind", MAP_KEY):
+        if k in t and not torch.isfinite(t[k]).all():
             idx = tuple(torch.nonzero(~torch.isfinite(t[k]))[0].tolist())
             raise ConfigError(f"batch[{k!r}]{list(idx)} = {t[k][idx].item()} (must be finite)")
 
@@ -635,7 +646,29 @@ class TrajectoryCVAE(nn.Module):
             self.edge = nn.Sequential(nn.Linear(Hn + C + 1, Hn), nn.ReLU(), nn.Linear(Hn, Hn))
             self.query = nn.Linear(Hh + E, Hn)
             self.key = nn.Linear(Hn, Hn)
-            dx = Hh + E + Hn
+            self.map_enc = None
+            if cfg.map_hidden:
+                if features is None or not features.map_cells:
+                    raise ConfigError(
+                        f"CVAEConfig.map_hidden = {cfg.map_hidden} needs features with map patches "
+                        "(FeatureConfig.map_cells > 0)"
+                    )
+                C_map, G, _ = features.map_shape
+                g = (G // 2) // 2  # side after two 2x2 poolings
+                if g < 1:
+                    raise ConfigError(f"FeatureConfig.map_cells = {G} (the map encoder needs >= 4)")
+                self.map_enc = nn.Sequential(
+                    nn.Conv2d(C_map, 8, 3, padding=1),
+                    nn.ReLU(),
+                    nn.MaxPool2d(2),
+                    nn.Conv2d(8, 16, 3, padding=1),
+                    nn.ReLU(),
+                    nn.MaxPool2d(2),
+                    nn.Flatten(),
+                    nn.Linear(16 * g * g, cfg.map_hidden),
+                    nn.ReLU(),
+                )
+            dx = Hh + E + Hn + cfg.map_hidden
             self.p_z = nn.Sequential(nn.Linear(dx, Hl), nn.ReLU(), nn.Linear(Hl, Z))
             self.future_enc = nn.Sequential(nn.Linear(3 * cfg.gamma, Hl), nn.ReLU())
             self.q_z = nn.Sequential(nn.Linear(dx + Hl, Hl), nn.ReLU(), nn.Linear(Hl, Z))
@@ -680,7 +713,21 @@ class TrajectoryCVAE(nn.Module):
         vel0 = last[:, _F["vx"] : _F["vy"] + 1]
         v0 = vel0[:, 0] * torch.cos(phi0) + vel0[:, 1] * torch.sin(phi0)
         dyn = batch["dynamics"] if "dynamics" in batch else _dynamics_of(batch["kind"])
-        return _Encoded(torch.cat([h, e, nb], -1), dyn, phi0, v0, vel0)
+        parts = [h, e, nb]
+        if self.map_enc is not None:
+            if MAP_KEY not in batch:
+                raise ConfigError(
+                    f"batch: no {MAP_KEY!r} (this predictor reads map patches: make the samples with "
+                    "its FeatureConfig, on tracks that name their net)"
+                )
+            want = self.features.map_shape
+            if tuple(batch[MAP_KEY].shape[1:]) != want:
+                raise ConfigError(
+                    f"batch[{MAP_KEY!r}]: expected shape (B, {', '.join(map(str, want))}), "
+                    f"got {tuple(batch[MAP_KEY].shape)}"
+                )
+            parts.append(self.map_enc(batch[MAP_KEY]))
+        return _Encoded(torch.cat(parts, -1), dyn, phi0, v0, vel0)
 
     def p_z_x(self, enc: _Encoded) -> torch.Tensor:
         """(B, Z) logits of the prior ``p(z | x)``."""

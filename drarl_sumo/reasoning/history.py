@@ -78,6 +78,7 @@ from drarl_sumo.cases import (
 )
 from drarl_sumo.errors import CaseFormatError, ConfigError
 from drarl_sumo.history import STATE_FIELDS, Episode, HistoryReader, _to_frame
+from drarl_sumo.sim.netgeom import MAP_LAYERS
 
 #: Per-frame feature layout of ``past`` and ``neighbour_past`` (last axis).
 FEATURES = ("x", "y", "vx", "vy", "ax", "ay", "sin_yaw", "cos_yaw")
@@ -88,6 +89,9 @@ EGO_KIND = KINDS.index("ego")
 EGO_NEIGHBOUR = -1
 #: ``neighbour_object`` value of an empty slot.
 NO_NEIGHBOUR = -2
+#: The map patch array of a sample (only with ``FeatureConfig.map_cells > 0``): (S, C, G, G) uint8,
+#: the covered share of each cell in 255ths.
+MAP_KEY = "map"
 #: The arrays a predictor trains on (all float32 or bool), in a fixed order for TensorDataset.
 MODEL_KEYS = (
     "past",
@@ -125,6 +129,12 @@ class FeatureConfig:
         kinds: kinds of the objects that get samples (every kind is a neighbour).
         align_to_heading: rotate the local frame so that +x is the object's heading at ``t``
             (default False: world-parallel axes).
+        map_cells: side ``G`` of the map patch around the object at ``t`` (0: no map). The
+            patch is a ``G x G`` grid of ``map_cell_m`` cells centred on the object, in the
+            local frame, holding the share of each cell covered by each layer of
+            :data:`~drarl_sumo.sim.netgeom.MAP_LAYERS` (lanes, junctions, walkable areas,
+            crossings) of the tracks' net.
+        map_cell_m: side of a map cell [m].
     """
 
     dt: float = 0.1
@@ -136,13 +146,16 @@ class FeatureConfig:
     min_past_frames: int | None = None
     kinds: tuple[str, ...] = OBJECT_KINDS
     align_to_heading: bool = False
+    map_cells: int = 0
+    map_cell_m: float = 2.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "frame_step", _int_field("frame_step", self.frame_step, 1))
         object.__setattr__(self, "past_frames", _int_field("past_frames", self.past_frames, 0))
         object.__setattr__(self, "gamma", _int_field("gamma", self.gamma, 1))
         object.__setattr__(self, "max_neighbours", _int_field("max_neighbours", self.max_neighbours, 1))
-        for name in ("dt", "neighbour_radius_m"):
+        object.__setattr__(self, "map_cells", _int_field("map_cells", self.map_cells, 0))
+        for name in ("dt", "neighbour_radius_m", "map_cell_m"):
             value = getattr(self, name)
             ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
             if not ok or not math.isfinite(value) or value <= 0:
@@ -174,6 +187,11 @@ class FeatureConfig:
     def frame_s(self) -> float:
         """Duration of one reasoning frame [s]."""
         return self.frame_step * self.dt
+
+    @property
+    def map_shape(self) -> tuple[int, int, int]:
+        """``(layers, G, G)`` of a sample's ``"map"`` (no map: ``map_cells`` is 0)."""
+        return (len(MAP_LAYERS), self.map_cells, self.map_cells)
 
     @property
     def rows(self) -> int:
@@ -233,6 +251,7 @@ class TrackView:
         ego: the ego's track, T frames (always present); None for tracks without an ego
             (no neighbour slot is then kept for it).
         objects: the N surrounding objects over T frames.
+        net: the SUMO network the tracks are on (needed for map patches); None if unknown.
 
     Raises:
         CaseFormatError: shapes or values are inconsistent (the message names the field).
@@ -243,6 +262,7 @@ class TrackView:
     dt: float
     ego: EgoTrack | None
     objects: ObjectTracks
+    net: str | None = None
 
     def __post_init__(self) -> None:
         t = np.asarray(self.t, dtype=np.float64)
@@ -266,12 +286,12 @@ class TrackView:
     @classmethod
     def from_episode(cls, ep: Episode) -> TrackView:
         """The tracks of a history episode."""
-        return cls(f"episode {ep.episode} (worker {ep.worker})", ep.t, ep.dt, ep.ego, ep.objects)
+        return cls(f"episode {ep.episode} (worker {ep.worker})", ep.t, ep.dt, ep.ego, ep.objects, ep.net)
 
     @classmethod
     def from_case(cls, case: Case) -> TrackView:
         """The tracks of a disengagement case."""
-        return cls(f"case {case.case_id!r}", case.t, case.dt, case.ego, case.objects)
+        return cls(f"case {case.case_id!r}", case.t, case.dt, case.ego, case.objects, case.net)
 
 
 def track_view(source: Episode | Case | TrackView) -> TrackView:
@@ -324,7 +344,8 @@ def _local_features(
 
 def _empty_features(config: FeatureConfig) -> dict[str, np.ndarray]:
     R, K, F, C = config.rows, config.max_neighbours, len(FEATURES), len(KINDS)
-    return {
+    extra = {MAP_KEY: np.zeros((0, *config.map_shape), np.uint8)} if config.map_cells else {}
+    return extra | {
         "past": np.zeros((0, R, F), np.float32),
         "past_mask": np.zeros((0, R), bool),
         "kind": np.zeros((0, C), np.float32),
@@ -470,7 +491,8 @@ def sample_features(
     target = _to_frame(ahead[:, None, :], x0, y0, rot)[:, 0, :2]
     target = np.where(target_valid[:, None], target, np.nan)
 
-    return {
+    extra = {MAP_KEY: map_patches(view, x0, y0, rot, config)} if config.map_cells else {}
+    return extra | {
         "past": past.astype(np.float32),
         "past_mask": past_mask,
         "kind": np.eye(len(KINDS), dtype=np.float32)[kind_index[n_idx]],
@@ -524,6 +546,37 @@ def _neighbours(
         cand, cand_d = np.take_along_axis(cand, srt, axis=1), np.take_along_axis(cand_d, srt, axis=1)
         out[lo : lo + B, : cand.shape[1]] = np.where(np.isfinite(cand_d), cand, -1)
     return out
+
+
+def map_patches(
+    view: TrackView, x0: np.ndarray, y0: np.ndarray, rot: np.ndarray, config: FeatureConfig
+) -> np.ndarray:
+    """(S, C, G, G) uint8 map patches of the tracks' net around ``(x0, y0)``, in the local frame.
+
+    Cell ``[j, i]`` is centred at local ``((i - (G-1)/2) * map_cell_m, (j - (G-1)/2) *
+    map_cell_m)``; its value is the share of the cell (255 = all of it) each layer covers.
+
+    Raises:
+        ConfigError: the tracks name no net, or a net that is not shipped.
+    """
+    from drarl_sumo.nets import get_net
+    from drarl_sumo.sim.netgeom import net_raster
+
+    if view.net is None:
+        raise ConfigError(
+            f"{view.name}: the predictor uses map patches (FeatureConfig.map_cells = {config.map_cells}) "
+            "but the tracks name no SUMO network"
+        )
+    get_net(view.net)  # a clear error for an unknown net
+    raster = net_raster(view.net, config.map_cell_m)
+    G = config.map_cells
+    off = (np.arange(G) - (G - 1) / 2.0) * config.map_cell_m
+    lx, ly = np.meshgrid(off, off)  # (G, G): [j, i] -> (x_i, y_j)
+    c, s = np.cos(rot)[:, None, None], np.sin(rot)[:, None, None]
+    wx = x0[:, None, None] + c * lx - s * ly
+    wy = y0[:, None, None] + s * lx + c * ly
+    vals = raster.sample(wx, wy)  # (S, G, G, C)
+    return np.rint(np.moveaxis(vals, -1, 1) * 255.0).astype(np.uint8)
 
 
 def points_to_world(points: np.ndarray, origin: np.ndarray, frame_yaw: np.ndarray) -> np.ndarray:

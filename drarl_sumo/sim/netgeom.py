@@ -518,3 +518,126 @@ def edge_nodes(name: str, edge_id: str) -> tuple[str, str]:
     except KeyError as err:
         raise SimError(f"net {name!r} has no edge {edge_id!r}") from err
     return edge.getFromNode().getID(), edge.getToNode().getID()
+
+
+# ------------------------------------------------------------------------------- map rasters
+#: Layers of :func:`net_raster`, in order.
+MAP_LAYERS = ("drivable", "junction", "walkable", "crossing")
+
+
+@dataclass(frozen=True)
+class NetRaster:
+    """A net's map layers on a world-parallel grid, box-averaged (values in [0, 1]).
+
+    Attributes:
+        name: the net.
+        layers: (C, H, W) float32, :data:`MAP_LAYERS`; row ``j`` is ``y = y0 + j * cell_m``,
+            column ``i`` is ``x = x0 + i * cell_m`` (cell centres).
+        x0, y0: world position of cell (0, 0)'s centre [m].
+        cell_m: grid spacing [m].
+        box_m: side of the box the layers are averaged over [m].
+    """
+
+    name: str
+    layers: np.ndarray
+    x0: float
+    y0: float
+    cell_m: float
+    box_m: float
+
+    def sample(self, x: ArrayLike, y: ArrayLike) -> np.ndarray:
+        """The layers at world points ``(...)`` (nearest cell; 0 off the grid) -> ``(..., C)``."""
+        xs, ys = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+        _, H, W = self.layers.shape
+        i = np.rint((xs - self.x0) / self.cell_m)
+        j = np.rint((ys - self.y0) / self.cell_m)
+        inside = (i >= 0) & (i < W) & (j >= 0) & (j < H)
+        ii = np.where(inside, i, 0).astype(np.int64)
+        jj = np.where(inside, j, 0).astype(np.int64)
+        vals = self.layers[:, jj, ii]  # (C, ...)
+        return np.moveaxis(np.where(inside[None], vals, 0.0), 0, -1)
+
+
+def _paint_band(layer: np.ndarray, gx: FloatArray, gy: FloatArray, points: FloatArray, half_w: float) -> None:
+    """Set the cells of ``layer`` within ``half_w`` of a polyline (bbox-limited)."""
+    if len(points) < 2:
+        return
+    lo, hi = points.min(axis=0) - half_w, points.max(axis=0) + half_w
+    ci = np.nonzero((gx >= lo[0]) & (gx <= hi[0]))[0]
+    rj = np.nonzero((gy >= lo[1]) & (gy <= hi[1]))[0]
+    if ci.size == 0 or rj.size == 0:
+        return
+    X, Y = np.meshgrid(gx[ci], gy[rj])
+    d = _seg_distance(points, X.ravel(), Y.ravel()).reshape(X.shape)
+    sub = layer[rj[0] : rj[-1] + 1, ci[0] : ci[-1] + 1]
+    sub[d <= half_w] = 1.0
+
+
+def _paint_polygon(layer: np.ndarray, gx: FloatArray, gy: FloatArray, poly: FloatArray) -> None:
+    if len(poly) < 3:
+        return
+    lo, hi = poly.min(axis=0), poly.max(axis=0)
+    ci = np.nonzero((gx >= lo[0]) & (gx <= hi[0]))[0]
+    rj = np.nonzero((gy >= lo[1]) & (gy <= hi[1]))[0]
+    if ci.size == 0 or rj.size == 0:
+        return
+    X, Y = np.meshgrid(gx[ci], gy[rj])
+    hit = _inside(poly, X.ravel(), Y.ravel()).reshape(X.shape)
+    sub = layer[rj[0] : rj[-1] + 1, ci[0] : ci[-1] + 1]
+    sub[hit] = 1.0
+
+
+def _box_average(layer: np.ndarray, k: int) -> np.ndarray:
+    """Mean over a ``k x k`` box centred on each cell (zero padding), by an integral image."""
+    if k <= 1:
+        return layer
+    lo, hi = (k - 1) // 2, k // 2
+    padded = np.pad(layer, ((lo + 1, hi), (lo + 1, hi)))
+    ii = padded.cumsum(0).cumsum(1)
+    H, W = layer.shape
+    total = ii[k:, k:] - ii[:-k, k:] - ii[k:, :-k] + ii[:-k, :-k]
+    return (total[:H, :W] / (k * k)).astype(np.float32)
+
+
+@cache
+def net_raster(name: str, box_m: float = 2.0, cell_m: float = 0.5, margin_m: float = 40.0) -> NetRaster:
+    """The map layers of a shipped net (:data:`MAP_LAYERS`) on a ``cell_m`` grid.
+
+    ``drivable``: lanes that passenger cars may use (junction lanes included), each as a band
+    of its width; ``junction``: the junctions' polygons; ``walkable``: sidewalks and walking
+    areas; ``crossing``: pedestrian crossings. Each layer is then averaged over a ``box_m``
+    box, so one sample of it tells how much of a ``box_m`` cell the layer covers.
+    """
+    net = load_net(name)
+    shapes = lane_shapes(name)
+    pts = np.concatenate([s.points for s in shapes])
+    lo = pts.min(axis=0) - margin_m
+    hi = pts.max(axis=0) + margin_m
+    gx = np.arange(lo[0], hi[0] + cell_m, cell_m)
+    gy = np.arange(lo[1], hi[1] + cell_m, cell_m)
+    layers = np.zeros((len(MAP_LAYERS), gy.size, gx.size), dtype=np.float32)
+    drivable, junction, walkable, crossing = (MAP_LAYERS.index(n) for n in MAP_LAYERS)
+    for edge in net.getEdges(withInternal=True):
+        func = edge.getFunction()
+        for lane in edge.getLanes():
+            shape = np.asarray(lane.getShape(), dtype=np.float64)
+            half = 0.5 * float(lane.getWidth())
+            if func == "walkingarea":
+                if len(shape) >= 3:
+                    _paint_polygon(layers[walkable], gx, gy, shape)
+                else:
+                    _paint_band(layers[walkable], gx, gy, shape, half)
+            elif func == "crossing":
+                _paint_band(layers[crossing], gx, gy, shape, half)
+            elif lane.allows("passenger"):
+                _paint_band(layers[drivable], gx, gy, shape, half)
+            elif lane.allows("pedestrian"):
+                _paint_band(layers[walkable], gx, gy, shape, half)
+    for node in net.getNodes():
+        shape = np.asarray(node.getShape(), dtype=np.float64)
+        if len(shape) >= 3:
+            _paint_polygon(layers[junction], gx, gy, shape)
+    k = max(round(box_m / cell_m), 1)
+    out = np.stack([_box_average(layer, k) for layer in layers])
+    out.setflags(write=False)
+    return NetRaster(name, out, float(gx[0]), float(gy[0]), float(cell_m), float(box_m))
