@@ -1,0 +1,1 @@
+"""Case store, zenoh bus (key expressions, config), ingest/reasoner/trainer services."""

@@ -1,0 +1,527 @@
+"""The durable case store: content-addressed files, SQLite index, work queue, crash repair."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing
+import random
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from drarl_sumo.errors import CaseFormatError, ConfigError, DrarlError
+from drarl_sumo.service.store import (
+    FILE_MISSING,
+    STATUSES,
+    CaseMeta,
+    CaseRecord,
+    CaseStore,
+    ReconcileReport,
+    StoreConflict,
+    StoreError,
+    check_id,
+    meta_from_bytes,
+)
+
+REASON = json.dumps({"reasons": [{"object": "ped1", "b": 12.5, "d": 14.0}]})
+
+
+def blob(seed: int, size: int = 256) -> bytes:
+    """Fake case bytes, different for every seed."""
+    return random.Random(seed).randbytes(size)
+
+
+def meta(case_id: str, vehicle_id: str = "av-1", d_time: float = 14.0) -> CaseMeta:
+    return CaseMeta(
+        case_id=case_id,
+        vehicle_id=vehicle_id,
+        net="intersection",
+        t_start=10.0,
+        t_end=16.0,
+        d_time=d_time,
+        created_at="2025-03-01T12:00:00+00:00",
+    )
+
+
+def sha(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> Iterator[CaseStore]:
+    with CaseStore(tmp_path / "store") as s:
+        yield s
+
+
+def fill(store: CaseStore, n: int) -> list[str]:
+    """Store ``n`` fake cases ``case-000``, ``case-001``, ... in that order; returns their ids."""
+    ids = [f"case-{i:03d}" for i in range(n)]
+    for i, case_id in enumerate(ids):
+        assert store.put(blob(10_000 + i), meta(case_id)).status == "stored"
+    return ids
+
+
+# ================================================================================== put
+
+
+def test_put_stores_the_bytes_under_their_hash(store: CaseStore) -> None:
+    data = blob(1)
+    result = store.put(data, meta("case-1", vehicle_id="av-7"))
+    assert result.status == "stored"
+    assert result.case_id == "case-1"
+    assert result.sha256 == sha(data)
+    path = store.root / "cases" / sha(data)[:2] / f"{sha(data)}.mcap"
+    assert store.path_of(sha(data)) == path
+    assert path.read_bytes() == data
+    assert store.read_bytes("case-1") == data
+    assert list(store.tmp_dir.iterdir()) == []
+    record = store.get("case-1")
+    assert isinstance(record, CaseRecord)
+    assert (record.vehicle_id, record.net, record.t_start, record.t_end, record.d_time) == (
+        "av-7",
+        "intersection",
+        10.0,
+        16.0,
+        14.0,
+    )
+    assert record.size_bytes == len(data)
+    assert record.status == "queued"
+    assert record.attempts == 0
+    assert record.verdict is None
+    assert record.reason_json is None
+    assert abs(record.received_at - time.time()) < 60
+    assert store.get("nope") is None
+
+
+def test_same_bytes_again_are_a_duplicate_and_nothing_is_written(store: CaseStore) -> None:
+    data = blob(2)
+    first = store.put(data, meta("case-2"))
+    before = store.path_of(first.sha256).stat()
+    again = store.put(data, meta("case-2"))
+    assert again.status == "duplicate"
+    assert again.sha256 == first.sha256
+    after = store.path_of(first.sha256).stat()
+    assert (after.st_ino, after.st_mtime_ns) == (before.st_ino, before.st_mtime_ns)
+    # identical bytes under another id are the same case: the reply names the stored id
+    other = store.put(data, meta("other-id"))
+    assert (other.status, other.case_id) == ("duplicate", "case-2")
+    assert store.get("other-id") is None
+    assert store.counts()["queued"] == 1
+
+
+def test_a_case_id_with_other_bytes_is_a_conflict(store: CaseStore) -> None:
+    old, new = blob(3), blob(4)
+    store.put(old, meta("case-3"))
+    with pytest.raises(StoreConflict) as info:
+        store.put(new, meta("case-3"))
+    message = str(info.value)
+    assert "case-3" in message
+    assert sha(old) in message
+    assert sha(new) in message
+    assert isinstance(info.value, DrarlError)
+    assert not store.path_of(sha(new)).exists()
+    assert store.read_bytes("case-3") == old
+    assert sum(store.counts().values()) == 1
+
+
+def test_put_after_a_crash_between_rename_and_commit_keeps_the_file(store: CaseStore) -> None:
+    data = blob(5)
+    path = store.path_of(sha(data))
+    path.parent.mkdir(parents=True)
+    path.write_bytes(data)  # what a crash after os.replace but before the commit leaves
+    inode = path.stat().st_ino
+    assert store.put(data, meta("case-5")).status == "stored"
+    assert path.stat().st_ino == inode
+    assert store.get("case-5").status == "queued"
+
+
+def test_put_replaces_a_corrupt_file_at_the_final_path(store: CaseStore) -> None:
+    data = blob(6)
+    path = store.path_of(sha(data))
+    path.parent.mkdir(parents=True)
+    path.write_bytes(data[:10])
+    assert store.put(data, meta("case-6")).status == "stored"
+    assert path.read_bytes() == data
+
+
+def test_a_stored_reply_survives_a_crash_right_after_put(tmp_path: Path) -> None:
+    root = tmp_path / "store"
+    data = blob(7)
+    script = textwrap.dedent(
+        """
+        import os, sys
+        from drarl_sumo.service.store import CaseMeta, CaseStore
+        store = CaseStore(sys.argv[1])
+        meta = CaseMeta("crash-1", "av-1", "intersection", 10.0, 16.0, 14.0, "2025-03-01T12:00:00+00:00")
+        result = store.put(bytes.fromhex(sys.argv[2]), meta)
+        sys.stdout.write(f"{result.status} {result.sha256}\\n")
+        sys.stdout.flush()
+        os._exit(0)  # no close(), no checkpoint, no interpreter shutdown
+        """
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script, str(root), data.hex()],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["stored", sha(data)]
+    with CaseStore(root) as store:
+        record = store.get("crash-1")
+        assert record is not None
+        assert record.status == "queued"
+        assert record.sha256 == sha(data)
+        assert store.read_bytes("crash-1") == data
+
+
+def test_reopening_keeps_everything_and_uses_wal(tmp_path: Path) -> None:
+    root = tmp_path / "store"
+    with CaseStore(root) as store:
+        store.put(blob(8), meta("case-8"))
+        claim = store.claim("w1")
+        assert claim is not None
+    with CaseStore(root) as store:
+        record = store.get("case-8")
+        assert (record.status, record.worker, record.attempts) == ("claimed", "w1", 1)
+        assert store._query("PRAGMA journal_mode")[0][0] == "wal"
+        assert store._query("PRAGMA synchronous")[0][0] == 2  # FULL
+        assert store._query("PRAGMA busy_timeout")[0][0] > 0
+
+
+def test_a_store_of_another_schema_version_is_refused(tmp_path: Path) -> None:
+    root = tmp_path / "store"
+    with CaseStore(root) as store, store._tx() as conn:
+        conn.execute("UPDATE meta SET value = '99' WHERE key = 'schema_version'")
+    with pytest.raises(StoreError, match="schema_version = '99'"):
+        CaseStore(root)
+
+
+def test_a_closed_store_refuses_calls(tmp_path: Path) -> None:
+    store = CaseStore(tmp_path / "store")
+    store.close()
+    store.close()  # idempotent
+    with pytest.raises(StoreError, match="closed"):
+        store.queue_length()
+
+
+# ================================================================================= ids
+
+
+@pytest.mark.parametrize("bad", ["../x", "a/b", "", "a" * 200, "..", ".hidden", "a b", "a*", "x\n", "-x"])
+@pytest.mark.parametrize("field", ["case_id", "vehicle_id"])
+def test_bad_ids_are_rejected_naming_the_field(field: str, bad: str) -> None:
+    fields = {"case_id": "case-1", "vehicle_id": "av-1", field: bad}
+    with pytest.raises(CaseFormatError, match=field):
+        CaseMeta(fields["case_id"], fields["vehicle_id"], "intersection", 10.0, 16.0, 14.0, "2025")
+    with pytest.raises(CaseFormatError, match=field):
+        check_id(field, bad)
+
+
+def test_bad_id_message_shows_the_value_and_non_strings_are_rejected() -> None:
+    with pytest.raises(CaseFormatError, match=r"case_id = '\.\./x'"):
+        check_id("case_id", "../x")
+    with pytest.raises(CaseFormatError, match="200 chars"):
+        check_id("case_id", "a" * 200)
+    with pytest.raises(CaseFormatError, match="not a string"):
+        check_id("vehicle_id", 7)
+
+
+@pytest.mark.parametrize("good", ["case-0001", "av_7.x", "A", "9", "a" * 128, "a..b"])
+def test_good_ids_are_accepted(good: str) -> None:
+    assert check_id("case_id", good) == good
+
+
+def test_meta_numbers_must_be_finite() -> None:
+    with pytest.raises(CaseFormatError, match="d_time"):
+        meta("case-1", d_time=float("nan"))
+
+
+def test_meta_of_a_real_mcap_case() -> None:
+    from badcases import make_case
+
+    from drarl_sumo.mcap_io import case_to_bytes
+
+    case = make_case(num_objects=2, num_frames=10)
+    got = meta_from_bytes(case_to_bytes(case), check_net=False)
+    assert got == CaseMeta.from_case(case)
+    assert (got.case_id, got.vehicle_id, got.net) == ("case-0000", "av-7", "intersection")
+    assert got.t_start == float(case.t[0])
+    assert got.t_end == float(case.t[-1])
+    assert got.d_time == case.disengagement_time
+    with pytest.raises(CaseFormatError):
+        meta_from_bytes(b"not an mcap file", check_net=False)
+
+
+def test_path_of_refuses_anything_but_a_hash(store: CaseStore) -> None:
+    with pytest.raises(StoreError, match="sha256"):
+        store.path_of("../../etc/passwd")
+    with pytest.raises(StoreError, match="unknown case"):
+        store.read_bytes("nope")
+
+
+# =============================================================================== queue
+
+
+def test_claims_hand_out_the_oldest_queued_case_once(store: CaseStore) -> None:
+    ids = fill(store, 3)
+    start = time.time()
+    claims = [store.claim("w1", lease_s=60.0) for _ in ids]
+    assert [c.case_id for c in claims] == ids
+    assert store.claim("w1") is None
+    first = claims[0]
+    assert first.attempts == 1
+    assert first.path == store.path_of(first.sha256)
+    assert first.path.read_bytes() == store.read_bytes(first.case_id)
+    record = store.get(first.case_id)
+    assert (record.status, record.worker) == ("claimed", "w1")
+    assert start - 1 <= record.claimed_at <= time.time() + 1
+    assert record.lease_until == pytest.approx(record.claimed_at + 60.0)
+    assert store.queue_length() == 0
+    with pytest.raises(ConfigError, match="lease_s"):
+        store.claim("w1", lease_s=0)
+
+
+def test_complete_records_the_reason(store: CaseStore) -> None:
+    (case_id,) = fill(store, 1)
+    store.claim("w1")
+    assert store.complete(case_id, "w1", "ood", REASON, "cvae-v3")
+    record = store.get(case_id)
+    assert record.status == "reasoned"
+    assert (record.verdict, record.reason_worker, record.predictor) == ("ood", "w1", "cvae-v3")
+    assert record.reason_json == REASON
+    assert record.lease_until is None
+    assert store.reason_json(case_id) == REASON
+    assert json.loads(json.dumps(record.to_dict()))["verdict"] == "ood"
+    assert store.complete(case_id, "w1", "ood", REASON, "cvae-v3") is False  # no longer claimed
+
+
+def test_complete_by_a_stale_worker_changes_nothing(store: CaseStore) -> None:
+    (case_id,) = fill(store, 1)
+    store.claim("w1")
+    assert store.requeue_worker("w1") == 1
+    assert store.claim("w2").case_id == case_id
+    assert store.complete(case_id, "w1", "casual", REASON, "p") is False
+    assert store.reason_json(case_id) is None
+    record = store.get(case_id)
+    assert (record.status, record.worker, record.attempts) == ("claimed", "w2", 2)
+    assert store.complete(case_id, "w2", "casual", "{}", "p")
+    assert store.get(case_id).verdict == "casual"
+
+
+def test_complete_rejects_a_reason_that_is_not_json(store: CaseStore) -> None:
+    (case_id,) = fill(store, 1)
+    store.claim("w1")
+    with pytest.raises(StoreError, match="reason_json"):
+        store.complete(case_id, "w1", "ood", "{not json", "p")
+    assert store.get(case_id).status == "claimed"
+    assert store.reason_json(case_id) is None
+
+
+def test_fail_requeues_until_max_attempts_then_fails(store: CaseStore) -> None:
+    (case_id,) = fill(store, 1)
+    for attempt in (1, 2):
+        assert store.claim("w1").attempts == attempt
+        assert store.fail(case_id, "w1", f"boom {attempt}", max_attempts=3) == "queued"
+        record = store.get(case_id)
+        assert (record.status, record.worker, record.error) == ("queued", None, f"boom {attempt}")
+    assert store.claim("w1").attempts == 3
+    assert store.fail(case_id, "w2", "not mine") is None
+    assert store.get(case_id).status == "claimed"
+    assert store.fail(case_id, "w1", "boom 3", max_attempts=3) == "failed"
+    record = store.get(case_id)
+    assert (record.status, record.error, record.attempts) == ("failed", "boom 3", 3)
+    assert store.claim("w1") is None
+
+
+def test_requeue_worker_only_touches_that_workers_claims(store: CaseStore) -> None:
+    fill(store, 4)
+    a1, a2, b1 = store.claim("a"), store.claim("a"), store.claim("b")
+    assert store.requeue_worker("a") == 2
+    assert store.requeue_worker("a") == 0
+    assert store.get(a1.case_id).status == "queued"
+    assert store.get(a2.case_id).worker is None
+    assert store.get(b1.case_id).worker == "b"
+    assert store.counts() == {"queued": 3, "claimed": 1, "reasoned": 0, "failed": 0}
+    # the requeued cases keep their place: the oldest goes out first again
+    assert store.claim("c").case_id == a1.case_id
+
+
+def test_leases_expire_and_renew_extends_them(store: CaseStore) -> None:
+    fill(store, 2)
+    short, renewed = store.claim("w1", lease_s=5.0), store.claim("w2", lease_s=5.0)
+    assert store.renew(renewed.case_id, "w2", lease_s=100.0)
+    assert store.renew(renewed.case_id, "w1", lease_s=100.0) is False
+    assert store.requeue_expired(now=time.time()) == 0
+    assert store.requeue_expired(now=time.time() + 50.0) == 1
+    assert store.get(short.case_id).status == "queued"
+    assert store.get(renewed.case_id).status == "claimed"
+    assert store.renew(short.case_id, "w1") is False
+
+
+def _claim_until_empty(root: str, worker: str, barrier: object, out: object) -> None:
+    """Child process of the two-process test: claim from its own CaseStore until nothing is left."""
+    got = []
+    with CaseStore(root) as store:
+        barrier.wait()
+        while (claim := store.claim(worker)) is not None:
+            got.append(claim.case_id)
+            time.sleep(0.001)  # let the other process in between claims
+    out.put((worker, got))
+
+
+def test_two_processes_never_claim_the_same_case(tmp_path: Path) -> None:
+    root = tmp_path / "store"
+    with CaseStore(root) as store:
+        ids = fill(store, 60)
+    ctx = multiprocessing.get_context("spawn")
+    barrier, out = ctx.Barrier(2), ctx.Queue()
+    procs = [ctx.Process(target=_claim_until_empty, args=(str(root), f"w{i}", barrier, out)) for i in (1, 2)]
+    for p in procs:
+        p.start()
+    results = dict(out.get(timeout=60) for _ in procs)
+    for p in procs:
+        p.join(timeout=30)
+        assert p.exitcode == 0
+    first, second = results["w1"], results["w2"]
+    assert set(first).isdisjoint(second)
+    assert sorted(first + second) == ids
+    assert len(first) + len(second) == 60
+    assert min(len(first), len(second)) > 0  # both really competed for the queue
+    with CaseStore(root) as store:
+        assert store.counts()["claimed"] == 60
+        assert {r.worker for r in store.list_cases(status="claimed")} == {"w1", "w2"}
+
+
+def test_threads_sharing_one_store_never_claim_the_same_case(store: CaseStore) -> None:
+    ids = fill(store, 40)
+    got: dict[str, list[str]] = {f"t{i}": [] for i in range(4)}
+
+    def run(worker: str) -> None:
+        while (claim := store.claim(worker)) is not None:
+            got[worker].append(claim.case_id)
+
+    threads = [threading.Thread(target=run, args=(w,)) for w in got]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=30)
+    claimed = [case_id for ids_ in got.values() for case_id in ids_]
+    assert sorted(claimed) == ids
+
+
+# ============================================================================= queries
+
+
+def test_list_and_count_filters(store: CaseStore) -> None:
+    assert store.counts() == dict.fromkeys(STATUSES, 0)
+    for i in range(3):
+        store.put(blob(100 + i), meta(f"a-{i}", vehicle_id="av-a"))
+    for i in range(2):
+        store.put(blob(200 + i), meta(f"b-{i}", vehicle_id="av-b"))
+    store.claim("w")  # a-0
+    store.complete("a-0", "w", "ood", REASON, "p")
+    store.claim("w")  # a-1
+    store.complete("a-1", "w", "casual", "{}", "p")
+    store.claim("w")  # a-2
+    store.fail("a-2", "w", "bad", max_attempts=1)
+    store.claim("w")  # b-0 stays claimed
+    assert store.counts() == {"queued": 1, "claimed": 1, "reasoned": 2, "failed": 1}
+    assert store.queue_length() == 1
+    assert [r.case_id for r in store.list_cases()] == ["a-0", "a-1", "a-2", "b-0", "b-1"]
+    assert [r.case_id for r in store.list_cases(status="reasoned")] == ["a-0", "a-1"]
+    assert [r.case_id for r in store.list_cases(verdict="ood")] == ["a-0"]
+    assert [r.case_id for r in store.list_cases(vehicle_id="av-b")] == ["b-0", "b-1"]
+    assert [r.case_id for r in store.list_cases(status="claimed", vehicle_id="av-b")] == ["b-0"]
+    assert store.list_cases(status="queued", vehicle_id="av-a") == []
+    assert [r.case_id for r in store.list_cases(limit=2)] == ["a-0", "a-1"]
+    assert store.list_cases(verdict="casual")[0].reason_json == "{}"
+    with pytest.raises(ConfigError, match="status = 'done'"):
+        store.list_cases(status="done")
+    with pytest.raises(ConfigError, match="limit"):
+        store.list_cases(limit=0)
+
+
+# =========================================================================== reconcile
+
+
+def test_reconcile_repairs_what_a_crash_leaves(store: CaseStore) -> None:
+    store.put(blob(10), meta("dead-claim"))
+    store.put(blob(11), meta("alive-claim"))
+    store.put(blob(12), meta("lost-file"))
+    assert store.claim("dead-worker").case_id == "dead-claim"
+    assert store.claim("alive-worker").case_id == "alive-claim"
+    store.path_of(sha(blob(12))).unlink()
+    # a temp file of a write that never finished
+    (store.tmp_dir / f"{sha(blob(13))}.abc123.tmp").write_bytes(blob(13)[:7])
+    # a good file renamed into place, crash before the commit
+    orphan = blob(14)
+    store.path_of(sha(orphan)).parent.mkdir(parents=True, exist_ok=True)
+    store.path_of(sha(orphan)).write_bytes(orphan)
+    # a file whose name is not the hash of its content
+    misnamed = store.path_of(sha(blob(15)))
+    misnamed.parent.mkdir(parents=True, exist_ok=True)
+    misnamed.write_bytes(blob(16))
+    # a file with the right name that read_meta cannot parse
+    unreadable = blob(17)
+    store.path_of(sha(unreadable)).parent.mkdir(parents=True, exist_ok=True)
+    store.path_of(sha(unreadable)).write_bytes(unreadable)
+
+    def read_meta(data: bytes) -> CaseMeta:
+        if data == orphan:
+            return meta("orphan", vehicle_id="av-9")
+        raise CaseFormatError("truncated MCAP: test")
+
+    report = store.reconcile(read_meta, alive_workers=["alive-worker"])
+    assert report == ReconcileReport(tmp_removed=1, indexed=1, quarantined=2, missing=1, requeued=1)
+    assert list(store.tmp_dir.iterdir()) == []
+    record = store.get("orphan")
+    assert (record.status, record.vehicle_id, record.sha256) == ("queued", "av-9", sha(orphan))
+    assert store.read_bytes("orphan") == orphan
+    quarantined = sorted(p.name for p in store.quarantine_dir.iterdir())
+    assert quarantined == sorted([misnamed.name, f"{sha(unreadable)}.mcap"])
+    assert (store.quarantine_dir / misnamed.name).read_bytes() == blob(16)
+    assert not misnamed.exists()
+    lost = store.get("lost-file")
+    assert (lost.status, lost.error) == ("failed", FILE_MISSING)
+    dead = store.get("dead-claim")
+    assert (dead.status, dead.worker) == ("queued", None)
+    alive = store.get("alive-claim")
+    assert (alive.status, alive.worker) == ("claimed", "alive-worker")
+    # a second run finds nothing left to do
+    assert store.reconcile(read_meta, alive_workers=["alive-worker"]) == ReconcileReport()
+
+
+def test_reconcile_quarantines_a_file_whose_case_id_is_taken(store: CaseStore) -> None:
+    store.put(blob(20), meta("taken"))
+    stray = blob(21)
+    path = store.path_of(sha(stray))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(stray)
+    report = store.reconcile(lambda data: meta("taken"))
+    assert (report.indexed, report.quarantined) == (0, 1)
+    assert store.get("taken").sha256 == sha(blob(20))
+    assert not path.exists()
+
+
+def test_a_case_that_kills_its_workers_fails_after_max_attempts(store: CaseStore) -> None:
+    from drarl_sumo.service.store import MAX_ATTEMPTS
+
+    store.put(blob(77), meta("poison"))
+    for attempt in range(1, MAX_ATTEMPTS + 1):
+        claim = store.claim(f"w{attempt}")
+        assert claim is not None
+        assert claim.attempts == attempt
+        assert store.requeue_worker(f"w{attempt}") == 1
+    record = store.get("poison")
+    assert record.status == "failed"
+    assert "3 attempts" in record.error
+    assert store.claim("w9") is None
