@@ -138,7 +138,8 @@ def _reason_config(args: argparse.Namespace, radius: float | None):
     from drarl_sumo.reasoning.reason import ReasonConfig
 
     torch.set_num_threads(args.threads)  # the batches are small: more threads mostly contend
-    return ReasonConfig(samples=args.samples, e_o=args.e_o, radius_m=radius, seed=args.seed)
+    extra = {} if args.vehicle_kernel_std is None else {"vehicle_min_kernel_std_m": args.vehicle_kernel_std}
+    return ReasonConfig(samples=args.samples, e_o=args.e_o, radius_m=radius, seed=args.seed, **extra)
 
 
 def _plot_path(base: Path, case_id: str, many: bool) -> Path:
@@ -222,6 +223,7 @@ def cmd_predictor_calibrate(args: argparse.Namespace) -> int:
         samples=args.samples,
         max_pairs=args.max_pairs,
         seed=args.seed,
+        vehicle_min_kernel_std_m=args.vehicle_kernel_std,
         progress=not args.quiet,
     )
     if args.json:
@@ -237,6 +239,27 @@ def _add_reason_args(p: argparse.ArgumentParser, nonneg_int, positive_int) -> No
     p.add_argument("--e-o", dest="e_o", type=_probability, default=1e-4, help="OOD threshold (default 1e-4)")
     p.add_argument("--seed", type=nonneg_int, default=0)
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
+    _add_kernel_arg(p)
+
+
+def _add_kernel_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--vehicle-kernel-std",
+        dest="vehicle_kernel_std",
+        type=_metres,
+        default=None,
+        help="smallest KDE kernel std for vehicles and cyclists [m] (default: the ReasonConfig default)",
+    )
+
+
+def _metres(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected metres, got {text!r}") from None
+    if not 0.0 < value < 100.0:
+        raise argparse.ArgumentTypeError(f"expected metres in (0, 100), got {text!r}")
+    return value
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -278,6 +301,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--samples", type=positive_int, default=1000)
     p.add_argument("--max-pairs", type=positive_int, default=20000, help="validation pairs scored")
     p.add_argument("--seed", type=nonneg_int, default=0)
+    _add_kernel_arg(p)
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_predictor_calibrate)

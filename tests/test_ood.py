@@ -330,3 +330,19 @@ def test_flag_rates_rejects_non_finite_and_empty_thresholds() -> None:
         "n_pairs": 0,
         "table": [{"e_o": 0.1, "n_flagged": 0, "rate": 0.0}],
     }
+
+
+def test_a_kernel_floor_per_pair_equals_one_floor_at_a_time() -> None:
+    rng = np.random.default_rng(3)
+    samples = rng.normal(scale=0.01, size=(3, 200, 2))  # centimetre-tight clouds
+    real = np.array([[0.1, 0.0], [0.1, 0.0], [0.1, 0.0]])
+    floors = np.array([0.01, 0.1, 0.3]) ** 2
+    together = tail_probability(samples, real, rng=5, min_kernel_var_m2=floors)
+    for b in range(3):
+        alone = tail_probability(samples[b : b + 1], real[b : b + 1], rng=5, min_kernel_var_m2=floors[b])
+        assert together[b] == pytest.approx(alone[0], rel=0.3, abs=1e-12)
+    assert together[0] < 1e-6 < together[1] < together[2]  # 10 cm off: OOD only at the 1 cm floor
+    with pytest.raises(ConfigError, match="min_kernel_var_m2"):
+        tail_probability(samples, real, min_kernel_var_m2=np.array([0.01, 0.0, 0.01]))
+    with pytest.raises(ConfigError, match="min_kernel_var_m2"):
+        tail_probability(samples, real, min_kernel_var_m2=np.array([0.01, 0.01]))

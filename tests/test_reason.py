@@ -224,7 +224,12 @@ def test_reason_config_rejects_bad_values() -> None:
         {"n_draws": 2},
         {"seed": -1},
     )
-    for bad in (*bad_values, {"persistence": 0}, {"min_kernel_std_m": 0.0}):
+    kernels = (
+        {"min_kernel_std_m": 0.0},
+        {"vehicle_min_kernel_std_m": -0.1},
+        {"vehicle_min_kernel_std_m": True},
+    )
+    for bad in (*bad_values, {"persistence": 0}, *kernels):
         with pytest.raises(ConfigError, match=next(iter(bad))):
             ReasonConfig(**bad)
 
@@ -417,3 +422,12 @@ def test_the_shipped_predictor_loads_with_the_paper_settings() -> None:
     assert model.config.gamma == 2
     assert model.features.frame_s == pytest.approx(0.5)
     assert model.metrics["fde_best_of_20"] < model.metrics["fde_constant_velocity"]
+
+
+def test_vehicles_get_their_own_kernel_floor() -> None:
+    from drarl_sumo.reasoning.history import KINDS
+
+    kinds = np.array([KINDS.index(k) for k in ("vehicle", "pedestrian", "cyclist", "static")])
+    np.testing.assert_array_equal(ReasonConfig().kernel_floor_m(kinds), np.full(4, 0.01))
+    floors = ReasonConfig(vehicle_min_kernel_std_m=0.2).kernel_floor_m(kinds)
+    np.testing.assert_array_equal(floors, [0.2, 0.01, 0.2, 0.01])

@@ -551,3 +551,45 @@ def test_no_objects_gives_empty_arrays_of_the_right_shape() -> None:
     # an ego-only crowd: one object, its only neighbour the ego
     one = sample_features(_episode(30, [("car", "vehicle", _track(30, _parked(1, 2)), None)]), cfg)
     assert one["neighbour_object"][:, 0].tolist() == [EGO_NEIGHBOUR] * one["object"].size
+
+
+# ------------------------------------------------------------------------------------ jumps
+
+
+def test_a_jump_splits_a_track_into_pieces() -> None:
+    from drarl_sumo.reasoning.history import track_pieces
+
+    T = 10
+    x = np.arange(T, dtype=float)  # 1 m per frame
+    x[6:] += 600.0  # a teleport between frames 5 and 6
+    xy = np.stack([x, np.zeros(T)], axis=-1)[None]
+    valid = np.ones((1, T), bool)
+    np.testing.assert_array_equal(track_pieces(xy, valid, 7.0)[0], [0] * 6 + [1] * 4)
+    # a gap of 3 frames allows 3 frames' worth of motion: 15 m over 3 frames is no jump at 7 m/frame
+    xy2 = np.stack([np.array([0.0, 1.0, 0.0, 0.0, 16.0, 17.0]), np.zeros(6)], axis=-1)[None]
+    valid2 = np.array([[True, True, False, False, True, True]])
+    np.testing.assert_array_equal(track_pieces(xy2, valid2, 7.0)[0], [0] * 6)
+    np.testing.assert_array_equal(track_pieces(xy2, valid2, 4.0)[0], [0, 0, 0, 0, 1, 1])
+
+
+def test_no_sample_spans_a_jump() -> None:
+    T = 61
+
+    def teleporting(t):
+        x = 1.0 * t + np.where(t >= 3.0, 600.0, 0.0)  # walks at 1 m/s, then jumps 600 m at 3 s
+        return x, np.zeros_like(t), 0.0, 1.0, 0.0
+
+    ep = _episode(T, [("p", "pedestrian", _track(T, teleporting), None)])
+    feats = sample_features(ep, FeatureConfig())
+    jump_t = 3.0
+    t = feats["time"]
+    assert t.size > 0
+    assert not np.any((t < jump_t) & (t + 1.0 >= jump_t))  # no target across the jump
+    assert not np.any((t >= jump_t) & (t - 2.0 < jump_t))  # no past row across it
+    assert np.all(np.abs(feats["target"][:, 0]) < 2.0)  # 1 s at 1 m/s, never 600 m
+    # after the jump the object starts afresh: its first full-history sample is 2 s later
+    after = feats["time"][feats["time"] >= jump_t]
+    assert after.min() == pytest.approx(jump_t + 2.0)
+    # a faster limit than the jump keeps the track whole
+    whole = sample_features(ep, FeatureConfig(max_speed_mps=1e4))
+    assert (np.abs(whole["target"][:, 0]) > 500).any()

@@ -204,6 +204,7 @@ def eval_reasoning(
             "persistence": config.persistence,
             "short_horizon": config.short_horizon,
             "min_kernel_std_m": config.min_kernel_std_m,
+            "vehicle_min_kernel_std_m": config.vehicle_min_kernel_std_m,
         },
         "by_radius": {k: summarise(v) for k, v in outcomes.items()},
         "cases": dict(outcomes),

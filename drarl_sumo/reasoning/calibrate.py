@@ -29,9 +29,12 @@ def calibrate(
     max_pairs: int = 20000,
     seed: int = 0,
     thresholds: Sequence[float] = DEFAULT_THRESHOLDS,
+    vehicle_min_kernel_std_m: float | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Flag rates of the predictor on the validation episodes of ``histories``.
+
+    ``vehicle_min_kernel_std_m`` is the :class:`ReasonConfig` setting (None: its default).
 
     Returns:
         ``{"predictor", "pairs", "samples", "all": flag_rates table, "per_kind": {kind: table}}``.
@@ -47,7 +50,8 @@ def calibrate(
         idx = np.sort(np.random.default_rng(seed).choice(size, size=max_pairs, replace=False))
         val = {k: v[idx] for k, v in val.items()}
     gamma = model.config.gamma
-    config = ReasonConfig(samples=samples, seed=seed, radius_m=None)
+    extra = {} if vehicle_min_kernel_std_m is None else {"vehicle_min_kernel_std_m": vehicle_min_kernel_std_m}
+    config = ReasonConfig(samples=samples, seed=seed, radius_m=None, **extra)
     step = np.full(val["object"].size, gamma, dtype=np.int64)
     e, _ = score_samples(model, val, step, val["target"].astype(np.float64), config, progress=progress)
     kind = val["kind_index"]
@@ -56,6 +60,8 @@ def calibrate(
         "pairs": int(e.size),
         "pairs_available": int(size),
         "samples": samples,
+        "min_kernel_std_m": config.min_kernel_std_m,
+        "vehicle_min_kernel_std_m": config.vehicle_min_kernel_std_m,
         "all": flag_rates(e, thresholds),
         "per_kind": {KINDS[k]: flag_rates(e[kind == k], thresholds) for k in np.unique(kind).tolist()},
     }

@@ -135,6 +135,9 @@ class FeatureConfig:
             :data:`~drarl_sumo.sim.netgeom.MAP_LAYERS` (lanes, junctions, walkable areas,
             crossings) of the tracks' net.
         map_cell_m: side of a map cell [m].
+        max_speed_mps: a track that moves faster than this between two logged frames has
+            jumped (a tracker id switch, a SUMO teleport): its frames before and after the jump
+            are treated as two objects, so no sample spans it [m/s].
     """
 
     dt: float = 0.1
@@ -148,6 +151,7 @@ class FeatureConfig:
     align_to_heading: bool = False
     map_cells: int = 0
     map_cell_m: float = 2.0
+    max_speed_mps: float = 70.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "frame_step", _int_field("frame_step", self.frame_step, 1))
@@ -155,7 +159,7 @@ class FeatureConfig:
         object.__setattr__(self, "gamma", _int_field("gamma", self.gamma, 1))
         object.__setattr__(self, "max_neighbours", _int_field("max_neighbours", self.max_neighbours, 1))
         object.__setattr__(self, "map_cells", _int_field("map_cells", self.map_cells, 0))
-        for name in ("dt", "neighbour_radius_m", "map_cell_m"):
+        for name in ("dt", "neighbour_radius_m", "map_cell_m", "max_speed_mps"):
             value = getattr(self, name)
             ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
             if not ok or not math.isfinite(value) or value <= 0:
@@ -449,11 +453,15 @@ def sample_features(
     cols = frames[:, None] - fs * np.arange(R, -1, -1)[None, :]  # (Fr, R+1)
     in_log = cols >= 0
     cols = np.maximum(cols, 0)
-    row_valid = valid[:N][:, cols] & in_log  # (N, Fr, R+1)
+    piece = track_pieces(state[:N, :, :2], valid[:N], config.max_speed_mps * view.dt)  # (N, T)
+    same = piece[:, cols] == piece[:, frames][:, :, None]  # (N, Fr, R+1): no jump since the row
+    row_valid = valid[:N][:, cols] & in_log & same  # (N, Fr, R+1)
     eligible = np.array([k in config.kinds for k in obj.kinds], dtype=bool)
     ok = eligible[:, None] & row_valid[:, :, -1] & (row_valid[:, :, 1:].sum(-1) >= config.required_past)
     target_col = frames + config.gamma * fs
-    target_ok = valid[:N][:, np.minimum(target_col, T - 1)] & (target_col < T)[None, :]  # (N, Fr)
+    target_at = np.minimum(target_col, T - 1)
+    target_ok = valid[:N][:, target_at] & (target_col < T)[None, :]  # (N, Fr)
+    target_ok &= piece[:, target_at] == piece[:, frames]
     if require_target:
         ok &= target_ok
     n_idx, f_idx = np.nonzero(ok)
@@ -509,6 +517,31 @@ def sample_features(
         "frame": t_col.astype(np.int64),
         "time": view.t[t_col],
     }
+
+
+def track_pieces(xy: np.ndarray, valid: np.ndarray, max_step_m: float) -> np.ndarray:
+    """(N, T) int: which piece of its track each frame of each object belongs to.
+
+    A new piece starts where an object is logged farther than ``max_step_m`` per frame from
+    where it was last logged (gaps count their frames), so a jump splits the track.
+
+    Args:
+        xy: (N, T, 2) positions (anything where absent).
+        valid: (N, T) presence.
+        max_step_m: the largest plausible motion per native frame [m].
+    """
+    N, T = valid.shape
+    pieces = np.zeros((N, T), dtype=np.int64)
+    for n in range(N):
+        frames = np.nonzero(valid[n])[0]
+        if frames.size < 2:
+            continue
+        step = np.hypot(*np.diff(xy[n, frames], axis=0).T)
+        jump = step > max_step_m * np.diff(frames)
+        if jump.any():
+            piece_of_valid = np.concatenate([[0], np.cumsum(jump)])
+            pieces[n] = piece_of_valid[np.maximum(np.searchsorted(frames, np.arange(T), side="right") - 1, 0)]
+    return pieces
 
 
 def _neighbours(

@@ -139,14 +139,15 @@ def kernel_covariance(
     return _kernel_covariance(x, bandwidth_factor(bw_method, x.shape[1]), min_kernel_var_m2)
 
 
-def _kernel_covariance(x: np.ndarray, factor: float, floor: float) -> np.ndarray:
+def _kernel_covariance(x: np.ndarray, factor: float, floor: float | np.ndarray) -> np.ndarray:
     n = x.shape[1]
     centred = x - x.mean(axis=1, keepdims=True)
     cov = np.matmul(centred.transpose(0, 2, 1), centred) / (n - 1) * factor**2
     evals, evecs = np.linalg.eigh(cov)
+    floor = np.broadcast_to(np.asarray(floor, dtype=np.float64), (x.shape[0],))
     low = evals[:, 0] < floor
     if low.any():
-        clipped = np.maximum(evals[low], floor)
+        clipped = np.maximum(evals[low], floor[low][:, None])
         cov[low] = np.einsum("bij,bj,bkj->bik", evecs[low], clipped, evecs[low])
     return cov
 
@@ -159,8 +160,8 @@ class _Whitening:
     tail probability ``e`` is invariant, so :func:`tail_probability` works in ``y``.
     """
 
-    def __init__(self, x: np.ndarray, bw_method: str | float, floor: float) -> None:
-        if not (math.isfinite(floor) and floor >= 0):
+    def __init__(self, x: np.ndarray, bw_method: str | float, floor: float | np.ndarray) -> None:
+        if not np.all(np.isfinite(floor) & (np.asarray(floor) >= 0)):
             raise ConfigError(f"min_kernel_var_m2: expected a finite value >= 0, got {floor!r}")
         cov = _kernel_covariance(x, bandwidth_factor(bw_method, x.shape[1]), floor)
         a = cov[:, 0, 0]
@@ -453,7 +454,8 @@ def tail_probability(
         real: ``(B, 2)`` real positions at ``t + gamma`` [m].
         rng: numpy Generator or integer seed of the draws.
         bw_method: see :func:`bandwidth_factor`.
-        min_kernel_var_m2: eigenvalue floor [m^2] of the kernel covariance (must be > 0).
+        min_kernel_var_m2: eigenvalue floor [m^2] of the kernel covariance (must be > 0): one
+            value, or ``(B,)`` values (one per pair, e.g. per object kind).
         n_draws: density evaluations per pair (>= 8); cost is ``n_draws * S`` kernels.
 
     Returns:
@@ -465,8 +467,11 @@ def tail_probability(
     x = _check_samples(samples)
     b, s, _ = x.shape
     q = _check_points(real, "real", b, ndim=2)
-    if not (math.isfinite(min_kernel_var_m2) and min_kernel_var_m2 > 0):
-        raise ConfigError(f"min_kernel_var_m2: expected a finite value > 0, got {min_kernel_var_m2!r}")
+    floor = np.asarray(min_kernel_var_m2, dtype=np.float64)
+    if floor.shape not in ((), (b,)) or not np.all(np.isfinite(floor) & (floor > 0)):
+        raise ConfigError(
+            f"min_kernel_var_m2: expected a finite value > 0 (or one per pair), got {min_kernel_var_m2!r}"
+        )
     if isinstance(n_draws, bool) or not isinstance(n_draws, (int, np.integer)) or n_draws < 8:
         raise ConfigError(f"n_draws: expected an integer >= 8, got {n_draws!r}")
     gen = _generator(rng)

@@ -32,7 +32,7 @@ import torch
 from drarl_sumo.cases import Case
 from drarl_sumo.errors import ConfigError
 from drarl_sumo.reasoning.cvae import TrajectoryCVAE, batch_from_samples, sample_paths
-from drarl_sumo.reasoning.history import case_features, points_to_world
+from drarl_sumo.reasoning.history import KINDS, case_features, points_to_world
 from drarl_sumo.reasoning.ood import DEFAULT_E_O, DEFAULT_N_DRAWS, MIN_KERNEL_VAR_M2, tail_probability
 
 VERDICTS = ("policy_failure", "casual")
@@ -52,6 +52,9 @@ class ReasonConfig:
         chunk: pairs per predictor forward pass (bounds memory: ``chunk * samples`` paths).
         min_kernel_std_m: smallest standard deviation of the KDE's kernel [m]: the position
             resolution of the test (a prediction sharper than this is widened to it).
+        vehicle_min_kernel_std_m: the same for vehicles and cyclists (the kinds that drive);
+            None: ``min_kernel_std_m``. SUMO drives them so smoothly that the predictor learns
+            centimetre-wide futures; a normal, gentle change of speed then lies far in its tail.
         short_horizon: also test the frames whose ``t + gamma`` lies beyond the log (the last
             second before ``d``, as a log ends at the takeover), at the furthest prediction
             step that is logged (0.5 s). False is the paper's test (``gamma`` only).
@@ -66,6 +69,7 @@ class ReasonConfig:
     seed: int = 0
     chunk: int = 256
     min_kernel_std_m: float = math.sqrt(MIN_KERNEL_VAR_M2)
+    vehicle_min_kernel_std_m: float | None = None
     short_horizon: bool = True
     persistence: int = 2
 
@@ -76,16 +80,26 @@ class ReasonConfig:
                 raise ConfigError(f"ReasonConfig.{name} = {value!r} (must be an integer >= {minimum})")
         if not (isinstance(self.e_o, (int, float)) and 0.0 < self.e_o < 1.0):
             raise ConfigError(f"ReasonConfig.e_o = {self.e_o!r} (must be in (0, 1))")
-        if not (isinstance(self.min_kernel_std_m, (int, float)) and 0 < self.min_kernel_std_m < 100):
-            raise ConfigError(
-                f"ReasonConfig.min_kernel_std_m = {self.min_kernel_std_m!r} (must be in (0, 100) m)"
-            )
+        for name in ("min_kernel_std_m", "vehicle_min_kernel_std_m"):
+            value = getattr(self, name)
+            if value is None and name != "min_kernel_std_m":
+                continue
+            if isinstance(value, bool) or not (isinstance(value, (int, float)) and 0 < value < 100):
+                raise ConfigError(f"ReasonConfig.{name} = {value!r} (must be in (0, 100) m)")
         if self.radius_m is not None and not (
             isinstance(self.radius_m, (int, float)) and math.isfinite(self.radius_m) and self.radius_m > 0
         ):
             raise ConfigError(
                 f"ReasonConfig.radius_m = {self.radius_m!r} (must be > 0, or None for no filter)"
             )
+
+    def kernel_floor_m(self, kind_index: np.ndarray) -> np.ndarray:
+        """The smallest kernel standard deviation [m] of each pair, by its kind (:data:`KINDS`)."""
+        floor = np.full(np.shape(kind_index), float(self.min_kernel_std_m))
+        if self.vehicle_min_kernel_std_m is not None:
+            drives = np.isin(kind_index, [KINDS.index("vehicle"), KINDS.index("cyclist")])
+            floor[drives] = self.vehicle_min_kernel_std_m
+        return floor
 
 
 @dataclass(frozen=True)
@@ -250,7 +264,7 @@ def score_samples(
             target[lo : lo + b],
             rng=rng,
             n_draws=config.n_draws,
-            min_kernel_var_m2=config.min_kernel_std_m**2,
+            min_kernel_var_m2=config.kernel_floor_m(part["kind_index"]) ** 2,
         )
         if keep_samples:
             kept.append(points_to_world(local, part["origin"], part["frame_yaw"]).astype(np.float32))
