@@ -510,9 +510,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_sim_replay)
 
     _add_policy_parsers(sub, nets)
-    from drarl_sumo.cli_reasoning import add_parsers as add_reasoning_parsers
+    from drarl_sumo import cli_reasoning, cli_service
 
-    add_reasoning_parsers(sub)
+    for module in (cli_reasoning, cli_service):
+        module.add_parsers(sub)
 
     nets_p = sub.add_parser("nets", help="the shipped SUMO networks").add_subparsers(
         dest="nets_command", required=True, parser_class=_Parser

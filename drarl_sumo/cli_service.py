@@ -1,0 +1,232 @@
+"""The service commands of ``drarl``: ``serve``, ``upload``, ``query reasons|status``.
+
+Part of the CLI layer (hung on :mod:`drarl_sumo.cli` by :func:`add_parsers`). ``serve`` reads
+``services/drarl.toml``-style settings (see :func:`serve_config`); the command line overrides
+them. Zenoh credentials come from ``DRARL_ZENOH_USER`` / ``DRARL_ZENOH_PASSWORD``, never from
+a file in the repository.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from drarl_sumo.errors import ConfigError
+
+#: Default zenoh mode of each ``serve`` role: ``all`` and ``router`` are the router; the others
+#: join one as clients.
+ROLE_MODES = {"all": "router", "router": "router", "ingest": "client", "reasoner": "client"}
+_SERVE_KEYS = {"role", "data", "max_upload_mb", "lease_s"}
+_ZENOH_KEYS = {"config", "mode", "listen", "connect", "multicast_scouting"}
+
+
+def _table(data: dict[str, Any], name: str, allowed: set[str], where: str) -> dict[str, Any]:
+    table = data.get(name, {})
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: [{name}] must be a table")
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise ConfigError(f"{where}: unknown keys in [{name}]: {unknown} (known: {sorted(allowed)})")
+    return table
+
+
+def serve_config(args: argparse.Namespace):
+    """The :class:`~drarl_sumo.service.server.ServeConfig` of ``drarl serve``'s arguments.
+
+    TOML layout (every key optional)::
+
+        [serve]     role, data, max_upload_mb, lease_s
+        [zenoh]     config (a zenoh JSON5 file), mode, listen, connect, multicast_scouting
+        [zenoh.ROLE]  the same keys, for one role (router, ingest, reasoner, all)
+        [reasoner]  predictor, and a [reasoner.reason] table of ReasonConfig fields
+
+    Relative paths in the file are relative to the folder the command runs in.
+    """
+    from drarl_sumo.service.bus import DEFAULT_ENDPOINT, BusConfig
+    from drarl_sumo.service.server import DEFAULT_LEASE_S, ServeConfig
+
+    data: dict[str, Any] = {}
+    where = "no config"
+    if args.config is not None:
+        where = str(args.config)
+        try:
+            data = tomllib.loads(Path(args.config).read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"--config {args.config}: not TOML ({exc})") from None
+        unknown = sorted(set(data) - {"serve", "zenoh", "reasoner"})
+        if unknown:
+            raise ConfigError(f"{where}: unknown tables {unknown} (serve, zenoh, reasoner)")
+    serve = _table(data, "serve", _SERVE_KEYS, where)
+    role = args.role or serve.get("role", "all")
+    if role not in ROLE_MODES:
+        raise ConfigError(f"role = {role!r} (one of {', '.join(ROLE_MODES)})")
+    zenoh_all = _table(data, "zenoh", _ZENOH_KEYS | set(ROLE_MODES), where)
+    zenoh = {k: v for k, v in zenoh_all.items() if k in _ZENOH_KEYS}
+    zenoh.update(_table(zenoh_all, role, _ZENOH_KEYS, f"{where} [zenoh]"))
+    if args.zenoh_config is not None:
+        zenoh["config"] = args.zenoh_config
+    if args.listen:
+        zenoh["listen"] = args.listen
+    if args.connect:
+        zenoh["connect"] = args.connect
+    if ROLE_MODES[role] == "router" and "listen" not in zenoh and "config" not in zenoh:
+        zenoh["listen"] = [DEFAULT_ENDPOINT]
+    if ROLE_MODES[role] == "client" and "connect" not in zenoh and "config" not in zenoh:
+        zenoh["connect"] = [DEFAULT_ENDPOINT]
+    bus = BusConfig(
+        config_file=zenoh.get("config"),
+        mode=zenoh.get("mode", ROLE_MODES[role]),
+        listen=zenoh.get("listen"),
+        connect=zenoh.get("connect"),
+        multicast_scouting=bool(zenoh.get("multicast_scouting", False)),
+    )
+    reasoner = _table(data, "reasoner", {"predictor", "reason"}, where)
+    max_mb = serve.get("max_upload_mb", 64) if args.max_upload_mb is None else args.max_upload_mb
+    if not isinstance(max_mb, (int, float)) or isinstance(max_mb, bool) or max_mb <= 0:
+        raise ConfigError(f"{where}: max_upload_mb = {max_mb!r} (must be a number > 0)")
+    return ServeConfig(
+        role=role,
+        data=Path(args.data or serve.get("data", "data/service")),
+        bus=bus,
+        max_upload_bytes=int(max_mb * 2**20),
+        predictor=args.predictor or reasoner.get("predictor"),
+        reason=dict(reasoner.get("reason", {})),
+        lease_s=float(serve.get("lease_s", DEFAULT_LEASE_S)),
+    )
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from drarl_sumo.service.server import serve
+
+    config = serve_config(args)
+    return serve(config, ready=lambda line: print(line, flush=True))
+
+
+def _client_session(args: argparse.Namespace):
+    from drarl_sumo.service.bus import DEFAULT_ENDPOINT, BusConfig
+
+    connect = args.connect or ([] if args.zenoh_config else [DEFAULT_ENDPOINT])
+    return BusConfig(
+        config_file=args.zenoh_config, mode="client", connect=tuple(connect) if connect else None
+    ).open()
+
+
+def cmd_upload(args: argparse.Namespace) -> int:
+    from drarl_sumo.service.client import upload_file
+
+    session = _client_session(args)
+    failed = 0
+    try:
+        for path in args.files:
+            result = upload_file(session, path, args.vehicle, timeout=args.timeout)
+            failed += result.status == "error"
+            if args.json:
+                print(json.dumps({"file": str(path), **vars(result)}), flush=True)
+            elif result.status == "error":
+                print(f"{path}: error: {result.detail}", flush=True)
+            else:
+                print(f"{path}: {result.status} {result.case_id}", flush=True)
+    finally:
+        session.close()
+    if failed:
+        print(f"drarl upload: {failed} of {len(args.files)} uploads failed", file=sys.stderr)
+    return 2 if failed else 0
+
+
+def _reason_row(answer: dict[str, Any]) -> str:
+    if "verdict" not in answer:
+        return f"{answer.get('case_id', '?'):<28} {answer.get('state', '?')}"
+    objects = answer.get("objects") or []
+    first = objects[0] if objects else None
+    flagged = "-" if first is None else f"{first['id']} ({first['kind']}) b={first['b_time']:.1f}s"
+    more = f" +{len(objects) - 1}" if len(objects) > 1 else ""
+    return f"{answer['case_id']:<28} {answer['verdict']:<15} {flagged}{more}"
+
+
+def cmd_query_reasons(args: argparse.Namespace) -> int:
+    from drarl_sumo.service import client
+
+    session = _client_session(args)
+    try:
+        if args.case_id is not None:
+            answers = [client.reason(session, args.case_id)]
+        else:
+            answers = client.reasons(session, verdict=args.verdict, vehicle=args.vehicle, state=args.state)
+    finally:
+        session.close()
+    if args.json:
+        for answer in answers:
+            print(json.dumps(answer))
+        return 0
+    print(f"{'case':<28} {'verdict':<15} flagged object, b")
+    for answer in answers:
+        print(_reason_row(answer))
+    if args.case_id is None:
+        print(f"({len(answers)} cases)")
+    return 0
+
+
+def cmd_query_status(args: argparse.Namespace) -> int:
+    from drarl_sumo.service import client
+
+    session = _client_session(args)
+    try:
+        answer = client.status(session)
+    finally:
+        session.close()
+    print(json.dumps(answer, indent=None if args.json else 2))
+    return 0
+
+
+def _add_client_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--connect", action="append", default=None, metavar="ENDPOINT", help="zenoh endpoint (repeatable)"
+    )
+    p.add_argument(
+        "--zenoh-config", default=None, help="zenoh JSON5 config (e.g. services/zenoh/fleet.json5)"
+    )
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    """Add ``serve``, ``upload`` and ``query`` to the main parser's subcommands."""
+    from drarl_sumo.cli import _Parser
+    from drarl_sumo.cli import _positive_int as positive_int
+
+    p = sub.add_parser("serve", help="run the service (router, ingest, reasoner) until SIGTERM")
+    p.add_argument("--config", default=None, help="service TOML (e.g. services/drarl.toml)")
+    p.add_argument("--role", default=None, choices=sorted(ROLE_MODES), help="default: all (embedded)")
+    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT", help="repeatable")
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT", help="repeatable")
+    p.add_argument("--zenoh-config", default=None, help="zenoh JSON5 config of this role")
+    p.add_argument("--data", default=None, help="case store folder (default data/service)")
+    p.add_argument("--predictor", default=None, help="reasoner predictor (default: the shipped one)")
+    p.add_argument("--max-upload-mb", type=positive_int, default=None, help="upload size limit (default 64)")
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("upload", help="upload case files to the service (the fleet client)")
+    p.add_argument("files", nargs="+", help="case .mcap files")
+    p.add_argument("--vehicle", default=None, help="vehicle id (default: each case's own)")
+    p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for each reply")
+    p.add_argument("--json", action="store_true", help="one JSON line per file")
+    _add_client_args(p)
+    p.set_defaults(func=cmd_upload)
+
+    q = sub.add_parser("query", help="ask the service").add_subparsers(
+        dest="query_command", required=True, parser_class=_Parser
+    )
+    p = q.add_parser("reasons", help="reason results (one case, or all, filtered)")
+    p.add_argument("case_id", nargs="?", default=None)
+    p.add_argument("--verdict", default=None, choices=("policy_failure", "casual"))
+    p.add_argument("--vehicle", default=None)
+    p.add_argument("--state", default=None, help="reasoned (default), pending, failed or all")
+    p.add_argument("--json", action="store_true", help="one JSON line per case")
+    _add_client_args(p)
+    p.set_defaults(func=cmd_query_reasons)
+    p = q.add_parser("status", help="counts by state, queue length, versions, uptime, roles")
+    p.add_argument("--json", action="store_true")
+    _add_client_args(p)
+    p.set_defaults(func=cmd_query_status)

@@ -1,0 +1,252 @@
+"""The zenoh side of the service: every key expression, and sessions opened from config files.
+
+Key space (``DESIGN.md``; the ``drarl/work/**`` and ``drarl/alive/**`` keys are the service's
+own, used between its roles):
+
+* ``drarl/ingest/{vehicle_id}/{case_id}``: queryable (store role); payload = MCAP bytes;
+  reply JSON ``{"case_id", "status": "stored"|"duplicate"}`` or an error reply.
+* ``drarl/events/cases/{case_id}``, ``drarl/events/reasons/{case_id}``: puts after a step lands.
+* ``drarl/reasons/{case_id}``: queryable, the reason JSON or ``{"case_id", "state": "pending"}``
+  or an error reply ``unknown case``; ``drarl/reasons/*`` lists (selector parameters filter:
+  ``verdict``, ``vehicle``, ``state``, ``limit``).
+* ``drarl/status``: queryable, counts by state, queue length, versions, uptime.
+* ``drarl/work/claim``: queryable (store role): a reasoner asks for a case (parameter
+  ``worker``); the reply is the MCAP bytes with the claim as JSON attachment, or no reply.
+* ``drarl/work/done/{case_id}``: queryable (store role): a reasoner hands in a reason
+  (payload JSON) or an error (parameter ``error``).
+* ``drarl/alive/{role}/{name}``: liveliness tokens of every running role.
+
+Every key expression of the project is built here. Ids are checked (:func:`check_id`) before
+they go into a key, so a key can never hold ``/``, ``*`` or ``..``.
+
+Sessions come from a zenoh JSON5 config file (``services/*.json5``) or zenoh's defaults, with
+overrides on top (mode, listen and connect endpoints, credentials); multicast scouting is off
+unless asked for, so a service only talks to the endpoints it is given.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from drarl_sumo.errors import ConfigError
+from drarl_sumo.service.store import check_id
+
+PREFIX = "drarl"
+INGEST_ALL = f"{PREFIX}/ingest/*/*"
+CASE_EVENTS = f"{PREFIX}/events/cases/*"
+REASON_EVENTS = f"{PREFIX}/events/reasons/*"
+REASONS_ALL = f"{PREFIX}/reasons/*"
+STATUS = f"{PREFIX}/status"
+WORK_CLAIM = f"{PREFIX}/work/claim"
+WORK_DONE_ALL = f"{PREFIX}/work/done/*"
+ALIVE_ALL = f"{PREFIX}/alive/**"
+ROLES = ("router", "ingest", "reasoner", "client")
+MODES = ("peer", "client", "router")
+#: The embedded default: ``drarl serve`` with no config listens here (loopback only).
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+#: Environment variables holding the zenoh credentials (never in a committed file).
+USER_ENV, PASSWORD_ENV = "DRARL_ZENOH_USER", "DRARL_ZENOH_PASSWORD"
+
+
+def ingest_key(vehicle_id: str, case_id: str) -> str:
+    """``drarl/ingest/{vehicle_id}/{case_id}``."""
+    return f"{PREFIX}/ingest/{check_id('vehicle_id', vehicle_id)}/{check_id('case_id', case_id)}"
+
+
+def case_event_key(case_id: str) -> str:
+    """``drarl/events/cases/{case_id}``."""
+    return f"{PREFIX}/events/cases/{check_id('case_id', case_id)}"
+
+
+def reason_event_key(case_id: str) -> str:
+    """``drarl/events/reasons/{case_id}``."""
+    return f"{PREFIX}/events/reasons/{check_id('case_id', case_id)}"
+
+
+def reason_key(case_id: str) -> str:
+    """``drarl/reasons/{case_id}``."""
+    return f"{PREFIX}/reasons/{check_id('case_id', case_id)}"
+
+
+def work_done_key(case_id: str) -> str:
+    """``drarl/work/done/{case_id}``."""
+    return f"{PREFIX}/work/done/{check_id('case_id', case_id)}"
+
+
+def alive_key(role: str, name: str) -> str:
+    """``drarl/alive/{role}/{name}``: the liveliness token of one running role."""
+    if role not in ROLES:
+        raise ConfigError(f"role = {role!r} (one of {', '.join(ROLES)})")
+    return f"{PREFIX}/alive/{role}/{check_id('name', name)}"
+
+
+def _parts(key: str, prefix: str, n: int) -> list[str] | None:
+    head = f"{PREFIX}/{prefix}/"
+    if not key.startswith(head):
+        return None
+    rest = key[len(head) :].split("/")
+    return rest if len(rest) == n else None
+
+
+def parse_ingest_key(key: str) -> tuple[str, str]:
+    """``(vehicle_id, case_id)`` of an ingest key.
+
+    Raises:
+        CaseFormatError: an id is malformed (too long, a path, a wildcard).
+        ConfigError: the key is not an ingest key.
+    """
+    parts = _parts(key, "ingest", 2)
+    if parts is None:
+        raise ConfigError(f"key {key!r} is not drarl/ingest/{{vehicle_id}}/{{case_id}}")
+    return check_id("vehicle_id", parts[0]), check_id("case_id", parts[1])
+
+
+def parse_case_key(key: str, prefix: str) -> str | None:
+    """The case id of ``drarl/{prefix}/{case_id}`` (e.g. ``reasons``, ``work/done``), or None
+    when the last chunk is a wildcard (a listing). Raises as :func:`parse_ingest_key`."""
+    parts = _parts(key, prefix, 1)
+    if parts is None:
+        raise ConfigError(f"key {key!r} is not drarl/{prefix}/{{case_id}}")
+    if "*" in parts[0] or "$" in parts[0]:
+        return None
+    return check_id("case_id", parts[0])
+
+
+def parse_alive_key(key: str) -> tuple[str, str] | None:
+    """``(role, name)`` of a liveliness key, None if it is not one."""
+    parts = _parts(key, "alive", 2)
+    return None if parts is None else (parts[0], parts[1])
+
+
+def parse_parameters(text: str) -> dict[str, str]:
+    """Selector parameters ``a=1;b=x`` as a dict (a bare ``a`` is ``a=""``)."""
+    out: dict[str, str] = {}
+    for item in str(text).split(";"):
+        if not item:
+            continue
+        name, _, value = item.partition("=")
+        out[name] = value
+    return out
+
+
+# ------------------------------------------------------------------------------ sessions
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """How a process joins the zenoh network.
+
+    Attributes:
+        config_file: a zenoh JSON5 config (``services/*.json5``); None: zenoh's defaults.
+        mode: ``peer``, ``client`` or ``router``; None keeps the file's (zenoh's default: peer).
+        listen, connect: endpoints (``tcp/host:port``, ``tls/host:port``); None keeps the file's.
+        multicast_scouting: find peers by multicast (off unless asked for).
+        user, password: zenoh user/password authentication; None reads ``DRARL_ZENOH_USER`` /
+            ``DRARL_ZENOH_PASSWORD`` when set (credentials never sit in committed files).
+        extra: more zenoh config ``{path: value}`` (JSON values), applied last.
+    """
+
+    config_file: Path | None = None
+    mode: str | None = None
+    listen: tuple[str, ...] | None = None
+    connect: tuple[str, ...] | None = None
+    multicast_scouting: bool = False
+    user: str | None = None
+    password: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.mode is not None and self.mode not in MODES:
+            raise ConfigError(f"zenoh mode = {self.mode!r} (one of {', '.join(MODES)})")
+        for name in ("listen", "connect"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if isinstance(value, str):
+                value = (value,)
+            value = tuple(value)
+            for endpoint in value:
+                if not isinstance(endpoint, str) or "/" not in endpoint:
+                    raise ConfigError(
+                        f"zenoh {name} endpoint = {endpoint!r} (expected e.g. {DEFAULT_ENDPOINT})"
+                    )
+            object.__setattr__(self, name, value)
+        if self.config_file is not None:
+            object.__setattr__(self, "config_file", Path(self.config_file))
+        if (self.user is None) != (self.password is None):
+            raise ConfigError("zenoh credentials: give both user and password, or neither")
+
+    def credentials(self) -> tuple[str, str] | None:
+        """``(user, password)`` from the config or the environment, or None."""
+        if self.user is not None:
+            return self.user, str(self.password)
+        user, password = os.environ.get(USER_ENV), os.environ.get(PASSWORD_ENV)
+        if user and password:
+            return user, password
+        return None
+
+    def zenoh_config(self):
+        """The ``zenoh.Config`` of this process.
+
+        Raises:
+            ConfigError: the file is missing or zenoh refuses a setting (named).
+        """
+        import zenoh
+
+        if self.config_file is not None:
+            if not self.config_file.is_file():
+                raise ConfigError(f"zenoh config {self.config_file}: no such file")
+            try:
+                conf = zenoh.Config.from_file(str(self.config_file))
+            except Exception as exc:  # zenoh raises its own ZError
+                raise ConfigError(f"zenoh config {self.config_file}: {exc}") from None
+        else:
+            conf = zenoh.Config()
+        settings: list[tuple[str, Any]] = [("scouting/multicast/enabled", bool(self.multicast_scouting))]
+        if self.mode is not None:
+            settings.append(("mode", self.mode))
+        if self.listen is not None:
+            settings.append(("listen/endpoints", list(self.listen)))
+        if self.connect is not None:
+            settings.append(("connect/endpoints", list(self.connect)))
+        creds = self.credentials()
+        if creds is not None:
+            settings.append(("transport/auth/usrpwd/user", creds[0]))
+            settings.append(("transport/auth/usrpwd/password", creds[1]))
+        settings.extend(self.extra.items())
+        for path, value in settings:
+            try:
+                conf.insert_json5(path, json.dumps(value))
+            except Exception as exc:
+                raise ConfigError(f"zenoh config: {path} = {value!r}: {exc}") from None
+        return conf
+
+    def open(self):
+        """A zenoh session.
+
+        Raises:
+            ConfigError: the config is bad, or no endpoint could be reached / authenticated.
+        """
+        import zenoh
+
+        conf = self.zenoh_config()
+        try:
+            return zenoh.open(conf)
+        except Exception as exc:
+            where = ", ".join(self.connect or self.listen or ()) or "the configured endpoints"
+            raise ConfigError(f"zenoh: cannot open a session on {where}: {exc}") from None
+
+
+def embedded(listen: Sequence[str] = (DEFAULT_ENDPOINT,)) -> BusConfig:
+    """The embedded default of ``drarl serve``: a router on loopback, no credentials."""
+    return BusConfig(mode="router", listen=tuple(listen))
+
+
+def client(connect: Sequence[str] = (DEFAULT_ENDPOINT,), config_file: Path | None = None) -> BusConfig:
+    """A client of the service (``drarl upload``, ``drarl query``, remote reasoners)."""
+    return BusConfig(config_file=config_file, mode="client", connect=tuple(connect))

@@ -1,0 +1,149 @@
+"""Clients of the service: the fleet upload and the reason / status queries (over zenoh)."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+from drarl_sumo.errors import DrarlError
+from drarl_sumo.service import bus
+
+
+class ServiceError(DrarlError):
+    """The service answered with an error, or did not answer."""
+
+
+@dataclass(frozen=True)
+class UploadResult:
+    """The service's answer to one upload: ``status`` is ``stored``, ``duplicate`` or ``error``."""
+
+    case_id: str
+    status: str
+    detail: str = ""
+
+
+def _answers(session, selector: str, payload: bytes | None = None, timeout: float = 10.0) -> list[Any]:
+    return list(session.get(selector, payload=payload, timeout=timeout))
+
+
+def _error_text(reply) -> str:
+    text = reply.err.payload.to_string()
+    try:
+        return str(json.loads(text).get("error", text))
+    except (ValueError, AttributeError):
+        return text
+
+
+def upload_bytes(
+    session, data: bytes, case_id: str, vehicle_id: str, *, timeout: float = 30.0
+) -> UploadResult:
+    """Upload one case's MCAP bytes to ``drarl/ingest/{vehicle_id}/{case_id}``."""
+    try:
+        key = bus.ingest_key(vehicle_id, case_id)
+    except DrarlError as exc:
+        return UploadResult(str(case_id), "error", str(exc))
+    replies = _answers(session, key, data, timeout)
+    for reply in replies:
+        if reply.ok is not None:
+            body = json.loads(reply.ok.payload.to_bytes())
+            return UploadResult(str(body.get("case_id", case_id)), str(body["status"]))
+    for reply in replies:
+        if reply.err is not None:
+            return UploadResult(case_id, "error", _error_text(reply))
+    return UploadResult(case_id, "error", "no ingest service answered (is `drarl serve` running?)")
+
+
+def upload_file(session, path, vehicle_id: str | None = None, *, timeout: float = 30.0) -> UploadResult:
+    """Upload a case file; its case id (and, by default, vehicle id) come from its metadata.
+
+    The file is only read here, not validated: the service validates every upload, and its
+    error reply names the problem.
+    """
+    from pathlib import Path
+
+    from drarl_sumo.mcap_io import case_from_bytes
+
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        return UploadResult(p.stem, "error", f"{p}: {exc.strerror}")
+    try:
+        case = case_from_bytes(data, check_net=False)
+        case_id, vehicle = case.case_id, case.vehicle_id
+    except DrarlError:
+        case_id, vehicle = p.stem, "unknown"  # let the service name what is wrong with it
+    return upload_bytes(session, data, case_id, vehicle_id or vehicle, timeout=timeout)
+
+
+def reason(session, case_id: str, *, timeout: float = 10.0) -> dict[str, Any]:
+    """The reason JSON of a case, or ``{"case_id", "state": "pending"}``.
+
+    Raises:
+        ServiceError: ``unknown case`` (or another error reply), or no answer.
+    """
+    replies = _answers(session, bus.reason_key(case_id), timeout=timeout)
+    for reply in replies:
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())
+    for reply in replies:
+        if reply.err is not None:
+            raise ServiceError(f"case {case_id!r}: {_error_text(reply)}")
+    raise ServiceError("no reasons service answered (is `drarl serve` running?)")
+
+
+def reasons(
+    session,
+    *,
+    verdict: str | None = None,
+    vehicle: str | None = None,
+    state: str | None = None,
+    limit: int | None = None,
+    timeout: float = 10.0,
+) -> list[dict[str, Any]]:
+    """Every reason result (filtered by the selector parameters), oldest case first."""
+    params = {"verdict": verdict, "vehicle": vehicle, "state": state, "limit": limit}
+    query = ";".join(f"{k}={v}" for k, v in params.items() if v is not None)
+    out: list[dict[str, Any]] = []
+    for reply in _answers(
+        session, f"{bus.REASONS_ALL}?{query}" if query else bus.REASONS_ALL, timeout=timeout
+    ):
+        if reply.ok is not None:
+            out.append(json.loads(reply.ok.payload.to_bytes()))
+        elif reply.err is not None:
+            raise ServiceError(_error_text(reply))
+    return out
+
+
+def status(session, *, timeout: float = 10.0) -> dict[str, Any]:
+    """The service's ``drarl/status``."""
+    for reply in _answers(session, bus.STATUS, timeout=timeout):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())
+        if reply.err is not None:
+            raise ServiceError(_error_text(reply))
+    raise ServiceError("no status service answered (is `drarl serve` running?)")
+
+
+def wait_for_reasons(
+    session, case_ids: Iterable[str], *, timeout: float = 300.0, poll_s: float = 0.5
+) -> dict[str, dict[str, Any]]:
+    """Poll until every case has a reason (or ``timeout``); returns the answers so far."""
+    pending = list(case_ids)
+    done: dict[str, dict[str, Any]] = {}
+    deadline = time.monotonic() + timeout
+    while pending and time.monotonic() < deadline:
+        still = []
+        for case_id in pending:
+            answer = reason(session, case_id)
+            if "verdict" in answer or answer.get("state") == "failed":
+                done[case_id] = answer
+            else:
+                still.append(case_id)
+        pending = still
+        if pending:
+            time.sleep(poll_s)
+    return done

@@ -1,0 +1,489 @@
+"""The service's roles: ingest (store owner), reasoner, router; ``drarl serve`` runs them.
+
+* **ingest** owns the :class:`~drarl_sumo.service.store.CaseStore` (only this role touches the
+  SQLite file, so reasoners may run anywhere). It answers ``drarl/ingest/*/*`` (validate with
+  the same code as ``drarl case validate``, store, reply, then put ``drarl/events/cases/{id}``),
+  ``drarl/reasons/*``, ``drarl/status`` and the reasoners' ``drarl/work/**`` queries. It watches
+  the reasoners' liveliness tokens: the claims of a reasoner whose token goes away go back to
+  the queue at once (and a claim whose lease runs out, too).
+* **reasoner** loads the predictor once, then loops: claim a case over zenoh, reason it
+  (:func:`~drarl_sumo.reasoning.reason.reason_case`), hand the result in. The store decides who
+  gets which case in one SQLite transaction, so two reasoners never get the same case; a
+  result from a reasoner that lost its claim is dropped.
+* **router**: a zenoh router and nothing else (a Python process can be one; ``zenohd`` is not
+  needed).
+
+Queries are answered on zenoh's threads; the work they do (a SQLite transaction, an fsync,
+MCAP validation) takes milliseconds, and ingest runs on its own small thread pool so a burst of
+uploads never blocks the other queryables. Every handler answers every query: an error reply
+names the problem, and the service keeps serving.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import signal
+import socket
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from drarl_sumo.cases import DEFAULT_LIMITS, CaseLimits
+from drarl_sumo.errors import ConfigError, DrarlError
+from drarl_sumo.service import bus
+from drarl_sumo.service.store import STATUSES, CaseMeta, CaseStore, meta_from_bytes
+
+#: Largest upload accepted by default [bytes].
+DEFAULT_MAX_UPLOAD = 64 * 2**20
+#: How long a reasoner may hold a case before it goes back to the queue [s].
+DEFAULT_LEASE_S = 600.0
+_JSON = "application/json"
+
+
+def _json_bytes(obj: Any) -> bytes:
+    return json.dumps(obj, separators=(",", ":")).encode()
+
+
+def _reply_json(query, key: str, obj: Any) -> None:
+    import zenoh
+
+    query.reply(key, _json_bytes(obj), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+
+def _reply_error(query, message: str, **extra: Any) -> None:
+    import zenoh
+
+    query.reply_err(_json_bytes({"error": message, **extra}), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+
+def worker_name() -> str:
+    """A name for this process that is unique on the network: ``host-pid``."""
+    host = "".join(c if c.isalnum() or c in "-_." else "-" for c in socket.gethostname())[:60] or "host"
+    return f"{host}-{os.getpid()}"
+
+
+def versions() -> dict[str, str]:
+    """Versions of the project and the libraries the service speaks through."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for dist in ("drarl-sumo", "eclipse-zenoh", "torch"):
+        try:
+            out[dist] = version(dist)
+        except PackageNotFoundError:
+            out[dist] = "unknown"
+    return out
+
+
+# ====================================================================================== ingest
+
+
+@dataclass
+class IngestRole:
+    """The store owner: ingest, reason queries, status and the reasoners' work queue.
+
+    Args:
+        session: an open zenoh session.
+        data_dir: the case store's folder.
+        max_upload_bytes: uploads over this size are refused.
+        limits: the case limits of the validation.
+        lease_s: reasoner claim lease.
+        name: this process's name (liveliness token).
+    """
+
+    session: Any
+    data_dir: Path
+    max_upload_bytes: int = DEFAULT_MAX_UPLOAD
+    limits: CaseLimits = DEFAULT_LIMITS
+    lease_s: float = DEFAULT_LEASE_S
+    name: str = field(default_factory=worker_name)
+
+    def __post_init__(self) -> None:
+        self.started = time.time()
+        self.store = CaseStore(self.data_dir)
+        alive = {name for role, name in self._alive() if role == "reasoner"}
+        self.reconciled = self.store.reconcile(meta_from_bytes, alive_workers=alive)
+        self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="ingest")
+        self._stop = threading.Event()
+        s = self.session
+        self._handles = [
+            s.declare_queryable(bus.INGEST_ALL, self._on_ingest),
+            s.declare_queryable(bus.REASONS_ALL, self._on_reasons),
+            s.declare_queryable(bus.STATUS, self._on_status),
+            s.declare_queryable(bus.WORK_CLAIM, self._on_claim),
+            s.declare_queryable(bus.WORK_DONE_ALL, self._on_done),
+            s.liveliness().declare_subscriber(f"{bus.PREFIX}/alive/reasoner/*", self._on_liveliness),
+            s.liveliness().declare_token(bus.alive_key("ingest", self.name)),
+        ]
+        self._sweeper = threading.Thread(target=self._sweep, name="lease-sweeper", daemon=True)
+        self._sweeper.start()
+
+    # --------------------------------------------------------------------------- helpers
+    def _alive(self) -> list[tuple[str, str]]:
+        out = []
+        for reply in self.session.liveliness().get(bus.ALIVE_ALL, timeout=1.0):
+            if reply.ok is not None:
+                parsed = bus.parse_alive_key(str(reply.ok.key_expr))
+                if parsed is not None:
+                    out.append(parsed)
+        return out
+
+    def _sweep(self) -> None:
+        while not self._stop.wait(5.0):
+            with contextlib.suppress(DrarlError):  # the store is closing
+                self.store.requeue_expired()
+
+    def close(self) -> None:
+        """Stop answering, finish the uploads in flight, close the store."""
+        self._stop.set()
+        for handle in self._handles:
+            handle.undeclare()
+        self._pool.shutdown(wait=True)
+        self.store.close()
+
+    # ---------------------------------------------------------------------------- ingest
+    def _on_ingest(self, query) -> None:
+        try:
+            self._pool.submit(self._ingest, query)
+        except RuntimeError:  # shutting down
+            with query:
+                _reply_error(query, "service is shutting down")
+
+    def _ingest(self, query) -> None:
+        from drarl_sumo.mcap_io import case_from_bytes
+
+        with query:
+            key = str(query.key_expr)
+            try:
+                vehicle_id, case_id = bus.parse_ingest_key(key)
+                data = b"" if query.payload is None else query.payload.to_bytes()
+                if not data:
+                    raise ConfigError("empty upload: the payload must be the case's MCAP bytes")
+                if len(data) > self.max_upload_bytes:
+                    raise ConfigError(
+                        f"upload too large: {len(data)} bytes > the limit of {self.max_upload_bytes} bytes"
+                    )
+                case = case_from_bytes(data, limits=self.limits)
+                if case.case_id != case_id:
+                    raise ConfigError(
+                        f"case_id in the key is {case_id!r} but the MCAP's metadata says {case.case_id!r}"
+                    )
+                if case.vehicle_id != vehicle_id:
+                    raise ConfigError(
+                        f"vehicle_id in the key is {vehicle_id!r} but the MCAP's metadata says "
+                        f"{case.vehicle_id!r}"
+                    )
+                result = self.store.put(data, CaseMeta.from_case(case))
+            except DrarlError as exc:
+                _reply_error(query, str(exc), key=key)
+                return
+            except Exception as exc:  # never let one upload take the service down
+                _reply_error(query, f"internal error: {type(exc).__name__}: {exc}", key=key)
+                return
+            _reply_json(
+                query, key, {"case_id": result.case_id, "status": result.status, "sha256": result.sha256}
+            )
+        if result.status == "stored":
+            self.session.put(bus.case_event_key(result.case_id), _json_bytes({"case_id": result.case_id}))
+
+    # --------------------------------------------------------------------------- reasons
+    def _on_reasons(self, query) -> None:
+        with query:
+            key = str(query.key_expr)
+            try:
+                case_id = bus.parse_case_key(key, "reasons")
+                if case_id is None:
+                    self._list(query, bus.parse_parameters(str(query.parameters)))
+                    return
+                record = self.store.get(case_id)
+                if record is None:
+                    _reply_error(query, "unknown case", case_id=case_id)
+                elif record.reason_json is not None:
+                    query.reply(key, record.reason_json.encode())
+                else:
+                    state = "pending" if record.status in ("queued", "claimed") else record.status
+                    _reply_json(query, key, {"case_id": case_id, "state": state, "error": record.error})
+            except DrarlError as exc:
+                _reply_error(query, str(exc), key=key)
+
+    def _list(self, query, params: dict[str, str]) -> None:
+        unknown = sorted(set(params) - {"verdict", "vehicle", "state", "limit"})
+        if unknown:
+            raise ConfigError(f"unknown selector parameters {unknown} (verdict, vehicle, state, limit)")
+        try:
+            limit = int(params.get("limit", "1000"))
+        except ValueError:
+            raise ConfigError(f"limit = {params['limit']!r} (expected an integer)") from None
+        state = params.get("state", "reasoned")
+        statuses = {"pending": ("queued", "claimed"), "all": (None,)}.get(state, (state,))
+        for status in statuses:
+            if status is not None and status not in STATUSES:
+                raise ConfigError(f"state = {state!r} (one of pending, all, {', '.join(STATUSES)})")
+            records = self.store.list_cases(
+                status=status, verdict=params.get("verdict"), vehicle_id=params.get("vehicle"), limit=limit
+            )
+            for record in records:
+                rkey = bus.reason_key(record.case_id)
+                if record.reason_json is not None:
+                    query.reply(rkey, record.reason_json.encode())
+                else:
+                    _reply_json(query, rkey, {"case_id": record.case_id, "state": record.status})
+
+    def _on_status(self, query) -> None:
+        with query:
+            try:
+                alive = self._alive()
+                _reply_json(
+                    query,
+                    bus.STATUS,
+                    {
+                        "counts": self.store.counts(),
+                        "queue_length": self.store.queue_length(),
+                        "versions": versions(),
+                        "uptime_s": round(time.time() - self.started, 3),
+                        "roles": sorted(f"{r}/{n}" for r, n in alive),
+                        "reconciled_at_start": vars(self.reconciled),
+                    },
+                )
+            except DrarlError as exc:
+                _reply_error(query, str(exc))
+
+    # ------------------------------------------------------------------------------ work
+    def _on_claim(self, query) -> None:
+        with query:
+            try:
+                worker = bus.parse_parameters(str(query.parameters)).get("worker", "")
+                claim = self.store.claim(worker, lease_s=self.lease_s)
+                if claim is None:
+                    query.reply(bus.WORK_CLAIM, b"", attachment=_json_bytes({"case_id": None}))
+                    return
+                data = self.store.read_bytes(claim.case_id)
+                head = {"case_id": claim.case_id, "attempts": claim.attempts, "lease_s": self.lease_s}
+                query.reply(bus.WORK_CLAIM, data, attachment=_json_bytes(head))
+            except DrarlError as exc:
+                _reply_error(query, str(exc))
+
+    def _on_done(self, query) -> None:
+        with query:
+            key = str(query.key_expr)
+            try:
+                case_id = bus.parse_case_key(key, "work/done")
+                if case_id is None:
+                    raise ConfigError(f"key {key!r}: a case id, not a wildcard")
+                params = bus.parse_parameters(str(query.parameters))
+                worker = params.get("worker", "")
+                if "error" in params:
+                    body = query.payload.to_string() if query.payload is not None else params["error"]
+                    status = self.store.fail(case_id, worker, body or "reasoning failed")
+                    _reply_json(query, key, {"accepted": status is not None, "status": status})
+                    return
+                reason_json = query.payload.to_string() if query.payload is not None else ""
+                reason = json.loads(reason_json)
+                ok = self.store.complete(
+                    case_id, worker, str(reason["verdict"]), reason_json, params.get("predictor", "unknown")
+                )
+                _reply_json(query, key, {"accepted": ok})
+            except (DrarlError, ValueError, KeyError, TypeError) as exc:
+                _reply_error(query, f"{type(exc).__name__}: {exc}", key=key)
+                return
+        if ok:
+            self.session.put(bus.reason_event_key(case_id), reason_json.encode())
+
+    def _on_liveliness(self, sample) -> None:
+        import zenoh
+
+        if sample.kind != zenoh.SampleKind.DELETE:
+            return
+        parsed = bus.parse_alive_key(str(sample.key_expr))
+        if parsed is not None and parsed[0] == "reasoner":
+            with contextlib.suppress(DrarlError):  # closing: reconcile requeues it at the next start
+                self.store.requeue_worker(parsed[1])
+
+
+# ==================================================================================== reasoner
+
+
+@dataclass
+class ReasonerRole:
+    """A reasoning worker: claims cases over zenoh and hands in their reasons.
+
+    Args:
+        session: an open zenoh session (reaching an ingest role).
+        predictor: predictor.pt path; loaded once.
+        config: the reasoning settings (default ``ReasonConfig()``).
+        name: this worker's name (unique on the network).
+        idle_s: longest pause between claims when the queue is empty.
+    """
+
+    session: Any
+    predictor: Path
+    config: Any = None
+    name: str = field(default_factory=worker_name)
+    idle_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        import torch
+
+        from drarl_sumo.reasoning.cvae import load_predictor
+        from drarl_sumo.reasoning.reason import ReasonConfig
+
+        torch.set_num_threads(1)
+        self.model = load_predictor(self.predictor)
+        self.predictor_id = hashlib.sha256(Path(self.predictor).read_bytes()).hexdigest()[:16]
+        self.config = ReasonConfig() if self.config is None else self.config
+        self.reasoned = 0
+        self.failed = 0
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._handles = [
+            self.session.declare_subscriber(bus.CASE_EVENTS, lambda _s: self._wake.set()),
+            self.session.liveliness().declare_token(bus.alive_key("reasoner", self.name)),
+        ]
+
+    def stop(self) -> None:
+        """Ask :meth:`run` to return after the case in hand."""
+        self._stop.set()
+        self._wake.set()
+
+    def close(self) -> None:
+        for handle in self._handles:
+            handle.undeclare()
+
+    def _claim(self) -> tuple[dict[str, Any], bytes] | None:
+        for reply in self.session.get(f"{bus.WORK_CLAIM}?worker={self.name}", timeout=10.0):
+            if reply.ok is None:
+                continue
+            head = json.loads(reply.ok.attachment.to_bytes()) if reply.ok.attachment is not None else {}
+            if head.get("case_id"):
+                return head, reply.ok.payload.to_bytes()
+        return None
+
+    def _hand_in(self, case_id: str, body: bytes, error: bool) -> None:
+        params = f"worker={self.name};predictor={self.predictor_id}" + (";error" if error else "")
+        for _ in range(30):  # the ingest role may be restarting: keep the result until it is taken
+            for reply in self.session.get(
+                f"{bus.work_done_key(case_id)}?{params}", payload=body, timeout=10.0
+            ):
+                if reply.ok is not None:
+                    return
+            if self._stop.wait(1.0):
+                return
+
+    def work_one(self) -> bool:
+        """Claim, reason and hand in one case; False when the queue was empty."""
+        from drarl_sumo.mcap_io import case_from_bytes
+        from drarl_sumo.reasoning.reason import reason_case
+
+        got = self._claim()
+        if got is None:
+            return False
+        head, data = got
+        case_id = str(head["case_id"])
+        try:
+            reason = reason_case(case_from_bytes(data), self.model, self.config)
+            body = _json_bytes(reason.to_json())
+            error = False
+        except Exception as exc:  # a case that cannot be reasoned is reported, not retried forever
+            body = f"{type(exc).__name__}: {exc}".encode()
+            error = True
+        self._hand_in(case_id, body, error)
+        if error:
+            self.failed += 1
+        else:
+            self.reasoned += 1
+        return True
+
+    def run(self, until: Callable[[], bool] | None = None) -> None:
+        """Work until :meth:`stop` (or ``until()`` is true)."""
+        while not self._stop.is_set() and not (until is not None and until()):
+            if not self.work_one():
+                self._wake.wait(self.idle_s)
+                self._wake.clear()
+
+
+# ====================================================================================== serve
+
+
+@dataclass(frozen=True)
+class ServeConfig:
+    """``drarl serve`` settings (``services/drarl.toml`` plus command-line overrides).
+
+    Attributes:
+        role: ``all`` (router + ingest + one reasoner, the embedded default), ``router``,
+            ``ingest`` or ``reasoner``.
+        data: the case store's folder (ingest).
+        bus: how to join zenoh.
+        max_upload_bytes: ingest size limit.
+        predictor: reasoner predictor (None: the shipped one).
+        reason: ``ReasonConfig`` fields for the reasoner.
+        lease_s: reasoner claim lease.
+    """
+
+    role: str = "all"
+    data: Path = Path("data/service")
+    bus: bus.BusConfig = field(default_factory=bus.embedded)
+    max_upload_bytes: int = DEFAULT_MAX_UPLOAD
+    predictor: Path | None = None
+    reason: dict[str, Any] = field(default_factory=dict)
+    lease_s: float = DEFAULT_LEASE_S
+
+
+SERVE_ROLES = ("all", "router", "ingest", "reasoner")
+
+
+def serve(config: ServeConfig, *, ready: Callable[[str], None] | None = None) -> int:
+    """Run the roles of ``config`` until SIGTERM or SIGINT, then shut down cleanly.
+
+    ``ready`` is called with a one-line summary once everything is declared.
+    """
+    from drarl_sumo.reasoning.reason import ReasonConfig
+    from drarl_sumo.reasoning.shipped import resolve_predictor
+
+    if config.role not in SERVE_ROLES:
+        raise ConfigError(f"role = {config.role!r} (one of {', '.join(SERVE_ROLES)})")
+    stop = threading.Event()
+    reasoner: ReasonerRole | None = None
+
+    def on_signal(signum, _frame) -> None:
+        stop.set()
+        if reasoner is not None:
+            reasoner.stop()
+
+    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+    session = config.bus.open()
+    ingest = None
+    try:
+        token = None
+        if config.role == "router":
+            token = session.liveliness().declare_token(bus.alive_key("router", worker_name()))
+        if config.role in ("all", "ingest"):
+            ingest = IngestRole(session, Path(config.data), config.max_upload_bytes, lease_s=config.lease_s)
+        if config.role in ("all", "reasoner"):
+            reasoner = ReasonerRole(
+                session, resolve_predictor(config.predictor), ReasonConfig(**config.reason)
+            )
+        where = ", ".join(config.bus.listen or config.bus.connect or ())
+        if ready is not None:
+            ready(f"drarl serve: role {config.role} on {where or 'zenoh defaults'}, data {config.data}")
+        if reasoner is not None:
+            reasoner.run(until=stop.is_set)
+        else:
+            stop.wait()
+        if token is not None:
+            token.undeclare()
+    finally:
+        if reasoner is not None:
+            reasoner.close()
+        if ingest is not None:
+            ingest.close()
+        session.close()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    return 0
