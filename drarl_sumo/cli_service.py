@@ -69,17 +69,22 @@ def serve_config(args: argparse.Namespace):
     zenoh.update(_table(zenoh_all, role, _ZENOH_KEYS, f"{where} [zenoh]"))
     if args.zenoh_config is not None:
         zenoh["config"] = args.zenoh_config
+    if args.mode is not None:
+        zenoh["mode"] = args.mode
     if args.listen:
         zenoh["listen"] = args.listen
     if args.connect:
         zenoh["connect"] = args.connect
-    if ROLE_MODES[role] == "router" and "listen" not in zenoh and "config" not in zenoh:
-        zenoh["listen"] = [DEFAULT_ENDPOINT]
-    if ROLE_MODES[role] == "client" and "connect" not in zenoh and "config" not in zenoh:
-        zenoh["connect"] = [DEFAULT_ENDPOINT]
+    # without a zenoh file: the role's own mode and the embedded endpoint; with one, the file's
+    if "config" not in zenoh:
+        zenoh.setdefault("mode", ROLE_MODES[role])
+        if zenoh["mode"] == "router" and "listen" not in zenoh:
+            zenoh["listen"] = [DEFAULT_ENDPOINT]
+        if zenoh["mode"] == "client" and "connect" not in zenoh:
+            zenoh["connect"] = [DEFAULT_ENDPOINT]
     bus = BusConfig(
         config_file=zenoh.get("config"),
-        mode=zenoh.get("mode", ROLE_MODES[role]),
+        mode=zenoh.get("mode"),
         listen=zenoh.get("listen"),
         connect=zenoh.get("connect"),
         multicast_scouting=bool(zenoh.get("multicast_scouting", False)),
@@ -202,6 +207,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT", help="repeatable")
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT", help="repeatable")
     p.add_argument("--zenoh-config", default=None, help="zenoh JSON5 config of this role")
+    p.add_argument("--mode", default=None, choices=("router", "peer", "client"), help="zenoh mode override")
     p.add_argument("--data", default=None, help="case store folder (default data/service)")
     p.add_argument("--predictor", default=None, help="reasoner predictor (default: the shipped one)")
     p.add_argument("--max-upload-mb", type=positive_int, default=None, help="upload size limit (default 64)")

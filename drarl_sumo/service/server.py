@@ -24,9 +24,11 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import logging
 import os
 import signal
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -45,6 +47,7 @@ DEFAULT_MAX_UPLOAD = 64 * 2**20
 #: How long a reasoner may hold a case before it goes back to the queue [s].
 DEFAULT_LEASE_S = 600.0
 _JSON = "application/json"
+log = logging.getLogger("drarl.service")
 
 
 def _json_bytes(obj: Any) -> bytes:
@@ -182,14 +185,17 @@ class IngestRole:
                     )
                 result = self.store.put(data, CaseMeta.from_case(case))
             except DrarlError as exc:
+                log.info("ingest refused %s: %s", key, exc)
                 _reply_error(query, str(exc), key=key)
                 return
             except Exception as exc:  # never let one upload take the service down
+                log.exception("ingest %s: internal error", key)
                 _reply_error(query, f"internal error: {type(exc).__name__}: {exc}", key=key)
                 return
             _reply_json(
                 query, key, {"case_id": result.case_id, "status": result.status, "sha256": result.sha256}
             )
+        log.info("ingest %s from %s: %s", result.case_id, vehicle_id, result.status)
         if result.status == "stored":
             self.session.put(bus.case_event_key(result.case_id), _json_bytes({"case_id": result.case_id}))
 
@@ -396,8 +402,10 @@ class ReasonerRole:
         self._hand_in(case_id, body, error)
         if error:
             self.failed += 1
+            log.warning("reasoner %s: case %s failed: %s", self.name, case_id, body.decode(errors="replace"))
         else:
             self.reasoned += 1
+            log.info("reasoned %s by %s: %s", case_id, self.name, reason.verdict)
         return True
 
     def run(self, until: Callable[[], bool] | None = None) -> None:
@@ -438,52 +446,83 @@ class ServeConfig:
 SERVE_ROLES = ("all", "router", "ingest", "reasoner")
 
 
+def _log_to_stdout() -> None:
+    if not log.handlers:
+        handler = logging.StreamHandler(sys.stdout)
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+        log.addHandler(handler)
+        log.setLevel(logging.INFO)
+
+
+@dataclass
+class _Running:
+    """The roles one ``serve`` process runs (None where the role is not run)."""
+
+    ingest: IngestRole | None = None
+    reasoner: ReasonerRole | None = None
+    token: Any = None
+
+    def close(self) -> None:
+        for part in (self.reasoner, self.ingest):
+            if part is not None:
+                part.close()
+        if self.token is not None:
+            self.token.undeclare()
+
+
+def _start(config: ServeConfig, session, running: _Running) -> None:
+    from drarl_sumo.reasoning.reason import ReasonConfig
+    from drarl_sumo.reasoning.shipped import resolve_predictor
+
+    if config.role == "router":
+        running.token = session.liveliness().declare_token(bus.alive_key("router", worker_name()))
+    if config.role in ("all", "ingest"):
+        running.ingest = IngestRole(
+            session, Path(config.data), config.max_upload_bytes, lease_s=config.lease_s
+        )
+        log.info(
+            "store %s: %s at start; %s",
+            config.data,
+            vars(running.ingest.reconciled),
+            running.ingest.store.counts(),
+        )
+    if config.role in ("all", "reasoner"):
+        running.reasoner = ReasonerRole(
+            session, resolve_predictor(config.predictor), ReasonConfig(**config.reason)
+        )
+
+
 def serve(config: ServeConfig, *, ready: Callable[[str], None] | None = None) -> int:
     """Run the roles of ``config`` until SIGTERM or SIGINT, then shut down cleanly.
 
     ``ready`` is called with a one-line summary once everything is declared.
     """
-    from drarl_sumo.reasoning.reason import ReasonConfig
-    from drarl_sumo.reasoning.shipped import resolve_predictor
-
     if config.role not in SERVE_ROLES:
         raise ConfigError(f"role = {config.role!r} (one of {', '.join(SERVE_ROLES)})")
     stop = threading.Event()
-    reasoner: ReasonerRole | None = None
+    running = _Running()
 
     def on_signal(signum, _frame) -> None:
         stop.set()
-        if reasoner is not None:
-            reasoner.stop()
+        if running.reasoner is not None:
+            running.reasoner.stop()
 
     old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+    _log_to_stdout()
     session = config.bus.open()
-    ingest = None
     try:
-        token = None
-        if config.role == "router":
-            token = session.liveliness().declare_token(bus.alive_key("router", worker_name()))
-        if config.role in ("all", "ingest"):
-            ingest = IngestRole(session, Path(config.data), config.max_upload_bytes, lease_s=config.lease_s)
-        if config.role in ("all", "reasoner"):
-            reasoner = ReasonerRole(
-                session, resolve_predictor(config.predictor), ReasonConfig(**config.reason)
-            )
+        _start(config, session, running)
         where = ", ".join(config.bus.listen or config.bus.connect or ())
         if ready is not None:
             ready(f"drarl serve: role {config.role} on {where or 'zenoh defaults'}, data {config.data}")
-        if reasoner is not None:
-            reasoner.run(until=stop.is_set)
+        if running.reasoner is not None:
+            running.reasoner.run(until=stop.is_set)
         else:
             stop.wait()
-        if token is not None:
-            token.undeclare()
     finally:
-        if reasoner is not None:
-            reasoner.close()
-        if ingest is not None:
-            ingest.close()
+        running.close()
         session.close()
         for sig, handler in old.items():
             signal.signal(sig, handler)
+        log.info("drarl serve: role %s stopped", config.role)
     return 0
