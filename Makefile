@@ -20,13 +20,14 @@ setup: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
-# the main job (for now): record a case, validate it, print its summary, plot it
+# the main job, on the embedded default: `drarl serve` (loopback, one process), a small mix of
+# generated cases uploaded with `drarl upload`, their reasons as a table, then a clean stop
+DEMO_FAMILIES := pedestrian_rush cut_in casual
 run: $(STAMP)
-	@mkdir -p runs/demo
-	$(BIN)/drarl record --net intersection --seconds 20 --seed 1 --out runs/demo/intersection.mcap
-	$(BIN)/drarl case validate runs/demo/intersection.mcap
-	$(BIN)/drarl case show runs/demo/intersection.mcap
-	$(BIN)/drarl case plot runs/demo/intersection.mcap -o runs/demo/intersection.png
+	@rm -rf runs/demo && mkdir -p runs/demo
+	@for f in $(DEMO_FAMILIES); do \
+		$(BIN)/drarl generate $$f --n 3 --seed 21 --out runs/demo/$$f --quiet || exit 1; done
+	$(BIN)/python -m drarl_sumo.service.demo $(addprefix runs/demo/,$(DEMO_FAMILIES)) --data runs/demo/service
 
 # the benchmarks compare against highway-env (the `bench` extra)
 bench: $(STAMP)

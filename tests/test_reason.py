@@ -291,7 +291,7 @@ def test_reason_cli_json_one_line_per_case_and_errors_per_file(
     assert rc == 2  # one file failed
     assert [line.get("case_id") for line in lines] == ["case-rush", "case-casual", None]
     rush, cas, err = lines
-    assert set(rush) == {"case_id", "file", "verdict", "objects"}
+    assert set(rush) == {"case_id", "file", "verdict", "d_time", "objects"}
     assert rush["file"] == str(good)
     assert rush["verdict"] == "policy_failure"
     assert cas["verdict"] == "casual"

@@ -187,6 +187,7 @@ class Reason:
             "case_id": self.case_id,
             "file": self.file,
             "verdict": self.verdict,
+            "d_time": self.d_time,
             "objects": [o.to_json() for o in self.objects],
         }
 
