@@ -1,0 +1,236 @@
+"""Service throughput on loopback: uploads/s of 1 MB cases, reason-query latency, reasoned cases/s.
+
+Real processes: ``drarl serve --role ingest`` as the zenoh router on a free port, reasoners as
+``drarl serve --role reasoner`` processes, and this process as the client.
+
+* ``service_upload``: uploads/s of distinct ~1 MB cases (a real sample case with its objects
+  copied, shifted and jittered until the MCAP holds 1 MB), 4 uploads in flight; each reply
+  comes after validation, the fsync'ed file and the SQLite commit.
+* ``service_query``: latency of ``drarl/reasons/{case_id}`` gets, median and p99 [ms], one at a
+  time.
+* ``service_reason_1w`` / ``service_reason_2w``: reasoned cases/s with 1 and 2 reasoner
+  processes (default reasoning settings, the shipped predictor), on distinct copies of the real
+  sample cases; the clock runs from the first upload to the last reason.
+
+One JSON line each on stdout. Run: ``.venv/bin/python benchmarks/bench_service.py [--uploads N]
+[--cases N]``. On a 2-core machine the 2-worker figure is bounded by the cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+DRARL = [sys.executable, "-m", "drarl_sumo.cli"]
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _start(args: list[str], log: Path) -> subprocess.Popen:
+    out = log.open("wb")
+    proc = subprocess.Popen([*DRARL, "serve", *args], stdout=out, stderr=subprocess.STDOUT, cwd=ROOT)
+    deadline = time.monotonic() + 120
+    while "drarl serve: role" not in log.read_text(errors="replace"):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise SystemExit(f"drarl serve failed:\n{log.read_text(errors='replace')}")
+        time.sleep(0.1)
+    return proc
+
+
+def _stop(*procs: subprocess.Popen) -> None:
+    for p in procs:
+        p.send_signal(signal.SIGTERM)
+    for p in procs:
+        p.wait(timeout=60)
+
+
+def _samples():
+    from drarl_sumo.mcap_io import read_case
+
+    return [read_case(p) for p in sorted((ROOT / "scenarios" / "samples").glob("*/cases/*.mcap"))]
+
+
+def big_case(base, target_bytes: int = 2**20):
+    """``base`` with its objects copied (shifted 3 m per copy, jittered) until the MCAP is >= target."""
+    from drarl_sumo.cases import ObjectTracks
+    from drarl_sumo.mcap_io import case_to_bytes
+
+    rng = np.random.default_rng(0)
+    obj = base.objects
+    copies = 1
+    while True:
+        parts = []
+        for c in range(copies):
+            jitter = rng.normal(scale=0.01, size=obj.x.shape)
+            parts.append(
+                {
+                    "ids": tuple(f"{i}~{c}" for i in obj.ids) if c else obj.ids,
+                    "kinds": obj.kinds,
+                    "x": obj.x + 3.0 * c + jitter,
+                    "y": obj.y + jitter,
+                    "yaw": obj.yaw,
+                    "vx": obj.vx,
+                    "vy": obj.vy,
+                    "length_m": obj.length_m,
+                    "width_m": obj.width_m,
+                    "valid": obj.valid,
+                }
+            )
+        tracks = ObjectTracks(
+            ids=tuple(i for p in parts for i in p["ids"]),
+            kinds=tuple(k for p in parts for k in p["kinds"]),
+            **{
+                k: np.concatenate([p[k] for p in parts])
+                for k in ("x", "y", "yaw", "vx", "vy", "length_m", "width_m", "valid")
+            },
+        )
+        case = dataclasses.replace(base, objects=tracks)
+        if len(case_to_bytes(case)) >= target_bytes:
+            return case
+        copies += 1
+
+
+def bench_reasoning(n_workers: int, samples, n_cases: int, ingest, tmp: Path) -> None:
+    """Reasoned cases/s with ``n_workers`` reasoner processes."""
+    from drarl_sumo.mcap_io import case_to_bytes
+    from drarl_sumo.service import bus, client
+
+    port, proc = ingest(f"reason{n_workers}")
+    workers = [
+        _start(["--role", "reasoner", "--connect", f"tcp/127.0.0.1:{port}"], tmp / f"r{n_workers}-{w}.log")
+        for w in range(n_workers)
+    ]
+    session = bus.client([f"tcp/127.0.0.1:{port}"]).open()
+    try:
+        cases = []
+        for i in range(n_cases):
+            base = samples[i % len(samples)]
+            cid = f"r{n_workers}-{i:03d}"
+            cases.append((cid, base.vehicle_id, case_to_bytes(dataclasses.replace(base, case_id=cid))))
+        t0 = time.perf_counter()
+        for cid, vehicle, data in cases:
+            assert client.upload_bytes(session, data, cid, vehicle).status == "stored"
+        done = client.wait_for_reasons(session, [c for c, _, _ in cases], timeout=1800, poll_s=0.1)
+        dt = time.perf_counter() - t0
+        print(
+            json.dumps(
+                {
+                    "bench": f"service_reason_{n_workers}w",
+                    "workers": n_workers,
+                    "cases": len(done),
+                    "cases_per_s": round(len(done) / dt, 3),
+                    "seconds": round(dt, 1),
+                    "cpus": os.cpu_count(),
+                }
+            ),
+            flush=True,
+        )
+    finally:
+        session.close()
+        _stop(*workers, proc)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--uploads", type=int, default=40, help="1 MB uploads timed")
+    p.add_argument("--queries", type=int, default=300, help="reason queries timed")
+    p.add_argument("--cases", type=int, default=24, help="cases reasoned per worker count")
+    args = p.parse_args()
+    from drarl_sumo.mcap_io import case_to_bytes
+    from drarl_sumo.service import bus, client
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench_service_"))
+    samples = _samples()
+    big = big_case(samples[0])
+    uploads = [
+        (f"big-{i:03d}", case_to_bytes(dataclasses.replace(big, case_id=f"big-{i:03d}")))
+        for i in range(args.uploads)
+    ]
+    size_mb = statistics.mean(len(b) for _, b in uploads) / 2**20
+
+    def ingest(name: str):
+        port = _port()
+        proc = _start(
+            [
+                "--role",
+                "ingest",
+                "--mode",
+                "router",
+                "--listen",
+                f"tcp/127.0.0.1:{port}",
+                "--data",
+                str(tmp / name),
+            ],
+            tmp / f"{name}.log",
+        )
+        return port, proc
+
+    # ---------------------------------------------------------------- uploads and queries
+    port, proc = ingest("upload")
+    session = bus.client([f"tcp/127.0.0.1:{port}"]).open()
+    try:
+        t0 = time.perf_counter()
+        with ThreadPoolExecutor(4) as pool:
+            results = list(
+                pool.map(lambda c: client.upload_bytes(session, c[1], c[0], big.vehicle_id), uploads)
+            )
+        dt = time.perf_counter() - t0
+        assert all(r.status == "stored" for r in results), results[:3]
+        print(
+            json.dumps(
+                {
+                    "bench": "service_upload",
+                    "uploads": len(uploads),
+                    "mb_per_case": round(size_mb, 2),
+                    "uploads_per_s": round(len(uploads) / dt, 2),
+                    "mb_per_s": round(len(uploads) * size_mb / dt, 2),
+                }
+            ),
+            flush=True,
+        )
+        lat = []
+        for i in range(args.queries):
+            case_id = uploads[i % len(uploads)][0]
+            t = time.perf_counter()
+            client.reason(session, case_id)  # pending: no reasoner runs here
+            lat.append((time.perf_counter() - t) * 1e3)
+        print(
+            json.dumps(
+                {
+                    "bench": "service_query",
+                    "queries": len(lat),
+                    "median_ms": round(statistics.median(lat), 3),
+                    "p99_ms": round(float(np.percentile(lat, 99)), 3),
+                }
+            ),
+            flush=True,
+        )
+    finally:
+        session.close()
+        _stop(proc)
+
+    for n_workers in (1, 2):
+        bench_reasoning(n_workers, samples, args.cases, ingest, tmp)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
