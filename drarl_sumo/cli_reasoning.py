@@ -248,7 +248,7 @@ def _add_kernel_arg(p: argparse.ArgumentParser) -> None:
         dest="vehicle_kernel_std",
         type=_metres,
         default=None,
-        help="smallest KDE kernel std for vehicles and cyclists [m] (default: the ReasonConfig default)",
+        help="smallest KDE kernel std for vehicles [m] (default: the ReasonConfig default)",
     )
 
 

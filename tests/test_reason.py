@@ -430,4 +430,4 @@ def test_vehicles_get_their_own_kernel_floor() -> None:
     kinds = np.array([KINDS.index(k) for k in ("vehicle", "pedestrian", "cyclist", "static")])
     np.testing.assert_array_equal(ReasonConfig().kernel_floor_m(kinds), np.full(4, 0.01))
     floors = ReasonConfig(vehicle_min_kernel_std_m=0.2).kernel_floor_m(kinds)
-    np.testing.assert_array_equal(floors, [0.2, 0.01, 0.2, 0.01])
+    np.testing.assert_array_equal(floors, [0.2, 0.01, 0.01, 0.01])

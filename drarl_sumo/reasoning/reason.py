@@ -52,9 +52,10 @@ class ReasonConfig:
         chunk: pairs per predictor forward pass (bounds memory: ``chunk * samples`` paths).
         min_kernel_std_m: smallest standard deviation of the KDE's kernel [m]: the position
             resolution of the test (a prediction sharper than this is widened to it).
-        vehicle_min_kernel_std_m: the same for vehicles and cyclists (the kinds that drive);
-            None: ``min_kernel_std_m``. SUMO drives them so smoothly that the predictor learns
-            centimetre-wide futures; a normal, gentle change of speed then lies far in its tail.
+        vehicle_min_kernel_std_m: the same for vehicles; None: ``min_kernel_std_m``. SUMO
+            drives cars so smoothly that the predictor learns centimetre-wide futures, and a
+            normal, gentle change of speed then lies far in its tail. Cyclists keep the
+            general floor: a rushing cyclist is a reason the test must resolve.
         short_horizon: also test the frames whose ``t + gamma`` lies beyond the log (the last
             second before ``d``, as a log ends at the takeover), at the furthest prediction
             step that is logged (0.5 s). False is the paper's test (``gamma`` only).
@@ -97,8 +98,7 @@ class ReasonConfig:
         """The smallest kernel standard deviation [m] of each pair, by its kind (:data:`KINDS`)."""
         floor = np.full(np.shape(kind_index), float(self.min_kernel_std_m))
         if self.vehicle_min_kernel_std_m is not None:
-            drives = np.isin(kind_index, [KINDS.index("vehicle"), KINDS.index("cyclist")])
-            floor[drives] = self.vehicle_min_kernel_std_m
+            floor[np.asarray(kind_index) == KINDS.index("vehicle")] = self.vehicle_min_kernel_std_m
         return floor
 
 
