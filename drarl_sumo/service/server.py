@@ -270,7 +270,13 @@ class IngestRole:
                 if claim is None:
                     query.reply(bus.WORK_CLAIM, b"", attachment=_json_bytes({"case_id": None}))
                     return
-                data = self.store.read_bytes(claim.case_id)
+                try:
+                    data = self.store.read_bytes(claim.case_id)
+                except DrarlError as exc:  # its file is gone or corrupt: no reasoner can help
+                    self.store.fail(claim.case_id, worker, str(exc), max_attempts=1)
+                    log.error("case %s failed: %s", claim.case_id, exc)
+                    query.reply(bus.WORK_CLAIM, b"", attachment=_json_bytes({"case_id": None}))
+                    return
                 head = {"case_id": claim.case_id, "attempts": claim.attempts, "lease_s": self.lease_s}
                 query.reply(bus.WORK_CLAIM, data, attachment=_json_bytes(head))
             except DrarlError as exc:
