@@ -138,7 +138,11 @@ def _reason_config(args: argparse.Namespace, radius: float | None):
     from drarl_sumo.reasoning.reason import ReasonConfig
 
     torch.set_num_threads(args.threads)  # the batches are small: more threads mostly contend
-    extra = {} if args.vehicle_kernel_std is None else {"vehicle_min_kernel_std_m": args.vehicle_kernel_std}
+    extra: dict[str, Any] = {}
+    if args.vehicle_kernel_std is not None:
+        extra["vehicle_min_kernel_std_m"] = args.vehicle_kernel_std
+    if hasattr(args, "reaction_radius"):  # absent: the ReasonConfig default
+        extra["reaction_radius_m"] = args.reaction_radius
     return ReasonConfig(samples=args.samples, e_o=args.e_o, radius_m=radius, seed=args.seed, **extra)
 
 
@@ -240,6 +244,13 @@ def _add_reason_args(p: argparse.ArgumentParser, nonneg_int, positive_int) -> No
     p.add_argument("--seed", type=nonneg_int, default=0)
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
     _add_kernel_arg(p)
+    p.add_argument(
+        "--reaction-radius",
+        dest="reaction_radius",
+        type=_radius,
+        default=argparse.SUPPRESS,
+        help="metres within which a later flagged object counts as a reaction, or 'none' (default 20)",
+    )
 
 
 def _add_kernel_arg(p: argparse.ArgumentParser) -> None:

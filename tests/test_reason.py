@@ -25,7 +25,15 @@ from drarl_sumo.history import Episode
 from drarl_sumo.mcap_io import write_case
 from drarl_sumo.reasoning.cvae import fit, load_predictor
 from drarl_sumo.reasoning.history import sample_features
-from drarl_sumo.reasoning.reason import PairScores, ReasonConfig, filter_radius, reason_case, trace_back
+from drarl_sumo.reasoning.reason import (
+    ObjectReason,
+    PairScores,
+    ReasonConfig,
+    filter_radius,
+    reason_case,
+    split_reactions,
+    trace_back,
+)
 from drarl_sumo.scenarios.labels import CaseLabel, ReasonObject, write_labels
 
 torch.set_num_threads(1)
@@ -291,7 +299,7 @@ def test_reason_cli_json_one_line_per_case_and_errors_per_file(
     assert rc == 2  # one file failed
     assert [line.get("case_id") for line in lines] == ["case-rush", "case-casual", None]
     rush, cas, err = lines
-    assert set(rush) == {"case_id", "file", "verdict", "d_time", "objects"}
+    assert set(rush) == {"case_id", "file", "verdict", "d_time", "objects", "reactions"}
     assert rush["file"] == str(good)
     assert rush["verdict"] == "policy_failure"
     assert cas["verdict"] == "casual"
@@ -337,7 +345,8 @@ def test_eval_reasoning_against_labels(predictor, rush_case, tmp_path, capsys) -
     rc = main(["eval-reasoning", str(tmp_path), "--predictor", str(predictor), "--samples", "300", "--json"])
     out = json.loads(capsys.readouterr().out)
     assert rc == 0
-    assert set(out["by_radius"]) == {"all", "20m", "all paper-rule", "20m paper-rule"}
+    rules = ("", " paper-rule", " with-reactions")
+    assert set(out["by_radius"]) == {f"{r}{rule}" for r in ("all", "20m") for rule in rules}
     assert out["by_radius"]["all"]["casual"]["cases"] == 1
 
 
@@ -431,3 +440,28 @@ def test_vehicles_get_their_own_kernel_floor() -> None:
     np.testing.assert_array_equal(ReasonConfig().kernel_floor_m(kinds), np.full(4, 0.01))
     floors = ReasonConfig(vehicle_min_kernel_std_m=0.2).kernel_floor_m(kinds)
     np.testing.assert_array_equal(floors, [0.2, 0.01, 0.01, 0.01])
+
+
+def _flag(oid: str, b: float) -> ObjectReason:
+    return ObjectReason(id=oid, kind="vehicle", b_time=b, d_time=T * DT, min_e=1e-9, distance_m=5.0)
+
+
+def test_a_later_abnormal_object_near_an_earlier_one_is_its_reaction() -> None:
+    """The car behind a cut-in brakes hard 1 s later: it reacts, it is not the reason."""
+    objects = [
+        ("cutter", "vehicle", _cv(T, 0.0, 0.0, 8.0, 0.0)),
+        ("behind", "vehicle", _cv(T, -12.0, 0.0, 8.0, 0.0)),  # 12 m behind the cutter
+        ("far", "vehicle", _cv(T, 0.0, 60.0, 8.0, 0.0)),  # 60 m away: on its own
+    ]
+    case = _case(objects, "case-react")
+    flagged = (_flag("behind", 5.0), _flag("cutter", 4.0), _flag("far", 6.0))
+    reasons, reactions = split_reactions(case, flagged, 20.0)
+    assert [o.id for o in reasons] == ["cutter", "far"]
+    assert [(o.id, o.reaction_to) for o in reactions] == [("behind", "cutter")]
+    assert reactions[0].to_json()["reaction_to"] == "cutter"
+    # a tighter radius, or none at all, makes every flagged object a reason
+    assert len(split_reactions(case, flagged, 5.0)[0]) == 3
+    assert split_reactions(case, flagged, None) == (flagged, ())
+    # the same onset: no one reacts to the other
+    same = (_flag("cutter", 4.0), _flag("behind", 4.0))
+    assert len(split_reactions(case, same, 20.0)[0]) == 2

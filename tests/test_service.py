@@ -68,7 +68,7 @@ def test_100_uploads_are_stored_once_reasoned_and_queryable(service) -> None:
         listed = client.reasons(s)
         assert sorted(r["case_id"] for r in listed) == sorted(c for c, _ in cases)
         some = done["u-007"]
-        assert set(some) == {"case_id", "file", "verdict", "d_time", "objects"}
+        assert set(some) == {"case_id", "file", "verdict", "d_time", "objects", "reactions"}
         status = client.status(s)
         assert status["counts"]["reasoned"] == 100
         assert status["queue_length"] == 0

@@ -28,7 +28,7 @@ import numpy as np
 
 from drarl_sumo.errors import ConfigError
 from drarl_sumo.reasoning.cvae import TrajectoryCVAE
-from drarl_sumo.reasoning.reason import ReasonConfig, filter_radius, score_pairs, trace_back
+from drarl_sumo.reasoning.reason import ReasonConfig, filter_radius, score_pairs, split_reactions, trace_back
 
 POLICY_FAMILIES = ("pedestrian_rush", "cut_in", "pedestrian_rush_mild", "cut_in_mild")
 NOT_POLICY_FAMILIES = ("casual", "non_policy")
@@ -100,8 +100,12 @@ def _case_rows(
     rows = {}
     for r in radii:
         near = filter_radius(scores, r)
-        rows[_radius_key(r)] = case_outcome(label, trace_back(case, near, config.e_o, config.persistence))
-        if config.persistence != 1:  # the paper's rule on the same scores, for comparison
+        flagged = trace_back(case, near, config.e_o, config.persistence)
+        reasons, _ = split_reactions(case, flagged, config.reaction_radius_m)
+        rows[_radius_key(r)] = case_outcome(label, reasons)
+        if config.reaction_radius_m is not None:  # every flagged object counted as a reason
+            rows[f"{_radius_key(r)} with-reactions"] = case_outcome(label, flagged)
+        if config.persistence != 1 or config.reaction_radius_m is not None:  # the paper's rule, same scores
             rows[f"{_radius_key(r)} paper-rule"] = case_outcome(label, trace_back(case, near, config.e_o, 1))
     return rows, int(scores.e.size)
 
@@ -205,6 +209,7 @@ def eval_reasoning(
             "short_horizon": config.short_horizon,
             "min_kernel_std_m": config.min_kernel_std_m,
             "vehicle_min_kernel_std_m": config.vehicle_min_kernel_std_m,
+            "reaction_radius_m": config.reaction_radius_m,
         },
         "by_radius": {k: summarise(v) for k, v in outcomes.items()},
         "cases": dict(outcomes),
@@ -221,14 +226,14 @@ def format_table(result: dict[str, Any]) -> str:
         return "-" if v is None else f"{100 * v:.1f}%"
 
     lines = [
-        f"{'radius':<17} {'family':<22} {'cases':>5} {'casual':>8} {'recall':>8} {'precision':>9} "
+        f"{'radius':<20} {'family':<22} {'cases':>5} {'casual':>8} {'recall':>8} {'precision':>9} "
         f"{'onset<=1s':>9} {'onset med':>9}"
     ]
     for radius, fams in result["by_radius"].items():
         for family, s in fams.items():
             med = s.get("onset_error_median_s")
             lines.append(
-                f"{radius:<17} {family:<22} {s['cases']:>5} {pct(s['casual_rate']):>8} "
+                f"{radius:<20} {family:<22} {s['cases']:>5} {pct(s['casual_rate']):>8} "
                 f"{pct(s.get('recall')):>8} {pct(s.get('precision')):>9} {pct(s.get('onset_within_1s')):>9} "
                 f"{'-' if med is None else f'{med:.2f} s':>9}"
             )

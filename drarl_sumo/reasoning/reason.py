@@ -20,6 +20,7 @@ random draws are seeded, so a case always gets the same reason.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -61,6 +62,10 @@ class ReasonConfig:
             step that is logged (0.5 s). False is the paper's test (``gamma`` only).
         persistence: consecutive OOD frames that make an object a reason (see
             :func:`trace_back`; 1 is the paper's rule).
+        reaction_radius_m: a flagged object whose abnormal motion starts after another
+            flagged object's, within this distance of it [m], is reported as a reaction to it
+            (:func:`split_reactions`), not as a reason; None keeps every flagged object a
+            reason (the paper).
     """
 
     samples: int = 1000
@@ -73,6 +78,7 @@ class ReasonConfig:
     vehicle_min_kernel_std_m: float | None = None
     short_horizon: bool = True
     persistence: int = 2
+    reaction_radius_m: float | None = 20.0
 
     def __post_init__(self) -> None:
         for name, minimum in (("samples", 2), ("n_draws", 8), ("chunk", 1), ("seed", 0), ("persistence", 1)):
@@ -87,12 +93,15 @@ class ReasonConfig:
                 continue
             if isinstance(value, bool) or not (isinstance(value, (int, float)) and 0 < value < 100):
                 raise ConfigError(f"ReasonConfig.{name} = {value!r} (must be in (0, 100) m)")
-        if self.radius_m is not None and not (
-            isinstance(self.radius_m, (int, float)) and math.isfinite(self.radius_m) and self.radius_m > 0
-        ):
-            raise ConfigError(
-                f"ReasonConfig.radius_m = {self.radius_m!r} (must be > 0, or None for no filter)"
-            )
+        for name in ("radius_m", "reaction_radius_m"):
+            value = getattr(self, name)
+            if value is not None and not (
+                isinstance(value, (int, float))
+                and not isinstance(value, bool)
+                and math.isfinite(value)
+                and value > 0
+            ):
+                raise ConfigError(f"ReasonConfig.{name} = {value!r} (must be > 0, or None for no filter)")
 
     def kernel_floor_m(self, kind_index: np.ndarray) -> np.ndarray:
         """The smallest kernel standard deviation [m] of each pair, by its kind (:data:`KINDS`)."""
@@ -113,6 +122,8 @@ class ObjectReason:
         min_e: its smallest ``e`` over the tested frames.
         distance_m: its distance to the ego at ``b_time`` [m].
         ood_times: every frame time at which it was OOD [s].
+        reaction_to: for a reaction (see :func:`split_reactions`), the id of the flagged
+            object it reacted to; None for a reason.
     """
 
     id: str
@@ -122,6 +133,7 @@ class ObjectReason:
     min_e: float
     distance_m: float
     ood_times: tuple[float, ...] = ()
+    reaction_to: str | None = None
 
     def to_json(self) -> dict[str, Any]:
         """The schema of ``drarl reason --json`` (``ood_times`` left out)."""
@@ -132,7 +144,7 @@ class ObjectReason:
             "d_time": round(self.d_time, 3),
             "min_e": float(f"{self.min_e:.4g}"),
             "distance_m": round(self.distance_m, 2),
-        }
+        } | ({} if self.reaction_to is None else {"reaction_to": self.reaction_to})
 
 
 @dataclass(frozen=True, eq=False)
@@ -165,7 +177,8 @@ class Reason:
     Attributes:
         case_id: the case's id; ``file``: where it was read from ("" when given in memory).
         verdict: ``"policy_failure"`` (some object flagged) or ``"casual"``.
-        objects: the flagged objects, earliest ``b_time`` first.
+        objects: the flagged objects (the reasons), earliest ``b_time`` first.
+        reactions: flagged objects that reacted to an earlier one (not reasons).
         d_time: the disengagement time [s].
         pairs_tested: number of (object, frame) pairs scored.
         config: the settings used.
@@ -180,6 +193,7 @@ class Reason:
     pairs_tested: int
     config: ReasonConfig
     scores: PairScores = field(repr=False)
+    reactions: tuple[ObjectReason, ...] = ()
 
     def to_json(self) -> dict[str, Any]:
         """One line of ``drarl reason --json``."""
@@ -189,6 +203,7 @@ class Reason:
             "verdict": self.verdict,
             "d_time": self.d_time,
             "objects": [o.to_json() for o in self.objects],
+            "reactions": [o.to_json() for o in self.reactions],
         }
 
 
@@ -339,6 +354,55 @@ def trace_back(case: Case, scores: PairScores, e_o: float, persistence: int = 1)
     return tuple(sorted(out, key=lambda o: (o.b_time, o.id)))
 
 
+def split_reactions(
+    case: Case, flagged: tuple[ObjectReason, ...], radius_m: float | None
+) -> tuple[tuple[ObjectReason, ...], tuple[ObjectReason, ...]]:
+    """``(reasons, reactions)``: which flagged objects caused the situation, which reacted to it.
+
+    Beyond the paper. An abnormal object makes others behave abnormally too: a car that cuts in
+    makes the car behind brake hard, a pedestrian on the road makes a cyclist swerve. Their own
+    OOD onsets come later, near the cause. So, in order of ``b_time``: an object whose ``b`` is
+    later than an already flagged object's and that is within ``radius_m`` of it at its own
+    ``b`` is a reaction to the nearest such object; every other flagged object is a reason.
+    Objects with the same ``b`` are all reasons. ``radius_m = None`` keeps them all reasons.
+    """
+    if radius_m is None or len(flagged) < 2:
+        return tuple(flagged), ()
+    row = {oid: k for k, oid in enumerate(case.objects.ids)}
+    obj = case.objects
+
+    def where(oid: str, frame: int) -> np.ndarray | None:
+        r = row[oid]
+        seen = np.nonzero(obj.valid[r, : frame + 1])[0]
+        if seen.size == 0:
+            return None
+        k = seen[-1]  # its position then, or where it was last seen
+        return np.array([obj.x[r, k], obj.y[r, k]])
+
+    reasons: list[ObjectReason] = []
+    reactions: list[ObjectReason] = []
+    earlier: list[ObjectReason] = []
+    for o in sorted(flagged, key=lambda o: (o.b_time, o.id)):
+        frame = case.frame_index(o.b_time)
+        here = where(o.id, frame)
+        best, best_d = None, math.inf
+        for p in earlier:
+            if p.b_time >= o.b_time - 1e-6:
+                continue
+            there = where(p.id, frame)
+            if here is None or there is None:
+                continue
+            dist = float(np.hypot(*(here - there)))
+            if dist <= radius_m and dist < best_d:
+                best, best_d = p, dist
+        if best is None:
+            reasons.append(o)
+        else:
+            reactions.append(dataclasses.replace(o, reaction_to=best.id))
+        earlier.append(o)
+    return tuple(reasons), tuple(reactions)
+
+
 def _first_run(ood: np.ndarray, persistence: int) -> int | None:
     """Index where the first run of ``persistence`` True values (or one reaching the end) starts."""
     run = 0
@@ -379,7 +443,8 @@ def reason_case(
     if model.features is None:
         raise ConfigError("the predictor has no feature settings (train it with `drarl predictor fit`)")
     scores = score_pairs(case, model, config, keep_samples=keep_samples)
-    objects = trace_back(case, scores, config.e_o, config.persistence)
+    flagged = trace_back(case, scores, config.e_o, config.persistence)
+    objects, reactions = split_reactions(case, flagged, config.reaction_radius_m)
     return Reason(
         case_id=case.case_id,
         file=str(file),
@@ -389,6 +454,7 @@ def reason_case(
         pairs_tested=int(scores.e.size),
         config=config,
         scores=scores,
+        reactions=reactions,
     )
 
 
