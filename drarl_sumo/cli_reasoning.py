@@ -296,8 +296,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue from --out's checkpoint.pt (or extend it)")
     p.add_argument(
         "--map",
-        action="store_true",
-        help=f"give the predictor the map around each object ({MAP_CELLS}x{MAP_CELLS} cells of 2 m)",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help=f"the map around each object as input ({MAP_CELLS}x{MAP_CELLS} cells of 2 m; default on)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_predictor_fit)

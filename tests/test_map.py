@@ -206,8 +206,11 @@ def test_predictor_fit_map_flag(tmp_path, capsys) -> None:
     fields = {**dataclasses.asdict(MAP_SMALL), "epochs": 1, "map_hidden": 0}
     toml.write_text("".join(f"{k} = {v!r}\n".replace("'", '"') for k, v in fields.items()))
     argv = ["predictor", "fit", "--history", str(tmp_path / "history"), "--out", str(out), "--quiet"]
-    assert main([*argv, "--config", str(toml), "--map"]) == 0
+    assert main([*argv, "--config", str(toml)]) == 0  # the map is on by default
     model = load_predictor(out / "predictor.pt")
     assert model.features.map_cells == 12
     assert model.config.map_hidden == 32
+    no_map = [*argv[:-3], "--out", str(tmp_path / "nomap"), "--quiet", "--config", str(toml), "--no-map"]
+    assert main(no_map) == 0
+    assert load_predictor(tmp_path / "nomap" / "predictor.pt").features.map_cells == 0
     capsys.readouterr()

@@ -437,9 +437,10 @@ def test_vehicles_get_their_own_kernel_floor() -> None:
     from drarl_sumo.reasoning.history import KINDS
 
     kinds = np.array([KINDS.index(k) for k in ("vehicle", "pedestrian", "cyclist", "static")])
-    np.testing.assert_array_equal(ReasonConfig().kernel_floor_m(kinds), np.full(4, 0.01))
-    floors = ReasonConfig(vehicle_min_kernel_std_m=0.2).kernel_floor_m(kinds)
-    np.testing.assert_array_equal(floors, [0.2, 0.01, 0.01, 0.01])
+    one = ReasonConfig(vehicle_min_kernel_std_m=None).kernel_floor_m(kinds)
+    np.testing.assert_array_equal(one, np.full(4, 0.01))
+    floors = ReasonConfig().kernel_floor_m(kinds)  # the default: 10 cm for vehicles
+    np.testing.assert_array_equal(floors, [0.1, 0.01, 0.01, 0.01])
 
 
 def _flag(oid: str, b: float) -> ObjectReason:

@@ -75,7 +75,7 @@ class ReasonConfig:
     seed: int = 0
     chunk: int = 256
     min_kernel_std_m: float = math.sqrt(MIN_KERNEL_VAR_M2)
-    vehicle_min_kernel_std_m: float | None = None
+    vehicle_min_kernel_std_m: float | None = 0.1
     short_horizon: bool = True
     persistence: int = 2
     reaction_radius_m: float | None = 20.0
