@@ -254,7 +254,7 @@ class IngestRole:
                         "queue_length": self.store.queue_length(),
                         "versions": versions(),
                         "uptime_s": round(time.time() - self.started, 3),
-                        "roles": sorted(f"{r}/{n}" for r, n in alive),
+                        "roles": sorted({f"{r}/{n}" for r, n in alive}),
                         "reconciled_at_start": vars(self.reconciled),
                     },
                 )

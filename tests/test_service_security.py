@@ -1,0 +1,444 @@
+"""The service's zenoh security with real processes: who may connect, and who may do what.
+
+One `drarl serve --role all` subprocess (router + ingest + reasoner) runs for the whole module on
+a free loopback port, with multicast scouting off and a fresh data folder. Its router config is
+the committed ``services/zenoh/all.json5`` with only these test overrides:
+
+* ``listen/endpoints``: the free TCP port (no TLS listener: the test has no certificates);
+* ``transport/auth/usrpwd/dictionary_file``: a tmp users file with ``svc``, ``car1``, ``ana``;
+* ``access_control/subjects``: each subject's ``usernames`` rewritten, by subject id, to one test
+  user (``service`` -> svc, ``fleet`` -> car1, ``analyst`` -> ana). The rules and policies, which
+  are what this module tests, are the committed ones, unchanged.
+
+The clients use the committed ``fleet.json5`` / ``analyst.json5`` with ``--connect`` overriding
+their TLS endpoint, and take their credentials from DRARL_ZENOH_USER / DRARL_ZENOH_PASSWORD (or
+from ``BusConfig(user=, password=)`` in this process), as in production.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import time
+from collections.abc import Iterator
+from contextlib import closing
+from pathlib import Path
+
+import pytest
+import zenoh
+from service_proc import DRARL, REPO, Serve, endpoint, free_port
+
+from drarl_sumo.errors import ConfigError
+from drarl_sumo.service import bus, client
+
+ZENOH_DIR = REPO / "services" / "zenoh"
+CLIENT_CONFIGS = ("ingest", "reasoner", "fleet", "analyst")
+CASE_FILE = next((REPO / "scenarios" / "samples" / "pedestrian_rush" / "cases").glob("*.mcap"))
+#: The test user of each ACL subject (subject id -> (username, password)).
+USERS = {
+    "service": ("svc", "svc-test-password-1"),
+    "fleet": ("car1", "car1-test-password-2"),
+    "analyst": ("ana", "ana-test-password-3"),
+}
+#: What a forging fleet session answers on drarl/reasons/**.
+FAKE_REASON = {"case_id": "forged", "verdict": "casual", "objects": [], "forged_by": "fleet"}
+#: The zenoh config file each subject's clients use.
+CLIENT_FILE = {"service": "ingest", "fleet": "fleet", "analyst": "analyst"}
+
+
+def _insert(conf, path: str, value) -> None:
+    conf.insert_json5(path, json.dumps(value))
+
+
+def _router_config(
+    dst: Path, port: int, users_file: Path, *, source: str = "all.json5", acl: bool = True
+) -> Path:
+    """``source`` (a committed router config) with the test overrides of the module docstring,
+    written to ``dst``."""
+    conf = zenoh.Config.from_file(str(ZENOH_DIR / source))
+    _insert(conf, "listen/endpoints", [endpoint(port)])
+    _insert(conf, "transport/auth/usrpwd/dictionary_file", str(users_file))
+    subjects = json.loads(conf.get_json("access_control/subjects"))
+    # the committed file must name exactly these subjects, or the rewrite would leave one out
+    assert sorted(s["id"] for s in subjects) == sorted(USERS)
+    for subject in subjects:
+        subject["usernames"] = [USERS[subject["id"]][0]]
+    _insert(conf, "access_control/subjects", subjects)
+    if not acl:
+        _insert(conf, "access_control/enabled", False)
+    dst.write_text(str(conf))  # str(Config) is the whole config as JSON (JSON5 reads it back)
+    return dst
+
+
+def _users_file(dst: Path) -> Path:
+    # no comments: zenoh's dictionary has none (a `#` line without `:` stops the router)
+    dst.write_text("".join(f"{user}:{password}\n" for user, password in USERS.values()))
+    return dst
+
+
+def _open(subject: str, port: int, password: str | None = None):
+    """A client session of ``subject``'s test user, from the committed client config."""
+    user, good = USERS[subject]
+    return bus.BusConfig(
+        config_file=ZENOH_DIR / f"{CLIENT_FILE[subject]}.json5",
+        connect=(endpoint(port),),
+        user=user,
+        password=good if password is None else password,
+    ).open()
+
+
+def _cli(args: list[str], subject: str, port: int, password: str | None = None):
+    """``drarl ARGS`` as ``subject`` (credentials in the environment, as in production)."""
+    user, good = USERS[subject]
+    env = {
+        **os.environ,
+        bus.USER_ENV: user,
+        bus.PASSWORD_ENV: good if password is None else password,
+    }
+    config = ["--zenoh-config", str(ZENOH_DIR / f"{CLIENT_FILE[subject]}.json5")]
+    return subprocess.run(
+        [*DRARL, *args, *config, "--connect", endpoint(port)],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+
+
+def _replies(session, selector: str, **kwargs) -> list[tuple[str, str]]:
+    """Every reply, unconsolidated (a forged reply must not hide behind the real one):
+    ``("ok" | "err", payload text)``."""
+    out = []
+    for reply in session.get(selector, consolidation=zenoh.ConsolidationMode.NONE, timeout=3.0, **kwargs):
+        if reply.ok is not None:
+            out.append(("ok", reply.ok.payload.to_string()))
+        else:
+            out.append(("err", reply.err.payload.to_string()))
+    return out
+
+
+def _forging_queryable(session):
+    """A queryable on drarl/reasons/** that answers every query with :data:`FAKE_REASON`."""
+
+    def answer(query) -> None:
+        with query:  # finalise it: the asker's reply stream ends at once
+            query.reply(query.key_expr, json.dumps(FAKE_REASON).encode())
+
+    return session.declare_queryable(f"{bus.PREFIX}/reasons/**", answer)
+
+
+def _is_forged(payload: str) -> bool:
+    return "forged_by" in payload
+
+
+def _wait_until(predicate, timeout: float, poll_s: float = 0.2) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(poll_s)
+    return predicate()
+
+
+# =============================================================================== fixtures
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory) -> Iterator[int]:
+    """The secured service (role all); yields its port. Stopped with SIGTERM: it must exit 0."""
+    tmp = tmp_path_factory.mktemp("secure")
+    port = free_port()
+    config = _router_config(tmp / "router.json5", port, _users_file(tmp / "users.txt"))
+    user, password = USERS["service"]
+    proc = Serve(
+        [
+            # the production TOML (its data folder and zenoh file are overridden below)
+            "--config",
+            "services/drarl.toml",
+            "--role",
+            "all",
+            "--zenoh-config",
+            str(config),
+            "--data",
+            str(tmp / "data"),
+            "--listen",
+            endpoint(port),
+        ],
+        tmp / "serve.log",
+        env={bus.USER_ENV: user, bus.PASSWORD_ENV: password},
+    )
+    try:
+        proc.wait_ready(timeout=60.0)
+        # up = the analyst's `drarl query status` answers through the ACL
+        answered = _wait_until(
+            lambda: _cli(["query", "status", "--json"], "analyst", port).returncode == 0,
+            timeout=20.0,
+            poll_s=0.5,
+        )
+        assert answered, proc.text()
+    except BaseException:
+        proc.kill()
+        raise
+    yield port
+    try:
+        rc = proc.stop(timeout=20.0)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail(f"drarl serve did not stop within 20 s of SIGTERM:\n{proc.text()}")
+    assert rc == 0, proc.text()
+
+
+@pytest.fixture(scope="module")
+def analyst(service):
+    """An analyst session for the module."""
+    with closing(_open("analyst", service)) as session:
+        yield session
+
+
+@pytest.fixture(scope="module")
+def analyst_events(analyst) -> list[str]:
+    """Keys of every drarl/events/** sample the analyst receives (subscribed before the upload)."""
+    keys: list[str] = []
+    sub = analyst.declare_subscriber(
+        f"{bus.PREFIX}/events/**", lambda sample: keys.append(str(sample.key_expr))
+    )
+    time.sleep(0.3)  # let the router learn the subscription before anything is put
+    yield keys
+    sub.undeclare()
+
+
+@pytest.fixture(scope="module")
+def uploaded(service, analyst_events) -> tuple[subprocess.CompletedProcess, str]:
+    """``drarl upload`` of the sample case as the fleet user; (the run, the case id)."""
+    run = _cli(["upload", str(CASE_FILE), "--json"], "fleet", service)
+    return run, CASE_FILE.stem
+
+
+# ========================================================================= static checks
+
+
+def test_router_and_all_configs_share_the_security() -> None:
+    """The single-process config and the production router enforce the same rules."""
+    router = zenoh.Config.from_file(str(ZENOH_DIR / "router.json5"))
+    single = zenoh.Config.from_file(str(ZENOH_DIR / "all.json5"))
+    for path in ("mode", "access_control", "transport/auth", "transport/link/tls", "scouting", "listen"):
+        assert json.loads(router.get_json(path)) == json.loads(single.get_json(path)), path
+    acl = json.loads(router.get_json("access_control"))
+    assert acl["enabled"] is True
+    assert acl["default_permission"] == "deny"
+
+
+@pytest.mark.parametrize("name", CLIENT_CONFIGS)
+def test_client_configs_hold_no_credentials(name: str) -> None:
+    """Credentials come from the environment; a committed client file never holds one."""
+    conf = zenoh.Config.from_file(str(ZENOH_DIR / f"{name}.json5"))
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("transport/auth/usrpwd")) == {
+        "user": None,
+        "password": None,
+        "dictionary_file": None,
+    }
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+
+
+# ============================================================================ authentication
+
+
+@pytest.mark.parametrize(
+    ("user", "password"), [("car1", "not-the-password"), ("nobody", "whatever"), ("car1", "")]
+)
+def test_a_bad_credential_cannot_open_a_session(service, user: str, password: str) -> None:
+    """A wrong password or an unknown user is refused when the session opens."""
+    with pytest.raises(ConfigError, match="cannot open a session"):
+        bus.BusConfig(mode="client", connect=(endpoint(service),), user=user, password=password).open()
+
+
+def test_upload_with_a_wrong_password_exits_2_with_a_clear_error(service) -> None:
+    run = _cli(["upload", str(CASE_FILE)], "fleet", service, password="not-the-password")
+    assert run.returncode == 2, run.stdout + run.stderr
+    assert "cannot open a session" in run.stderr
+    assert endpoint(service) in run.stderr
+
+
+# ============================================================================ authorisation
+
+
+def test_fleet_uploads_a_case_and_it_is_stored(uploaded) -> None:
+    run, case_id = uploaded
+    assert run.returncode == 0, run.stdout + run.stderr
+    answer = json.loads(run.stdout.splitlines()[0])
+    assert answer["status"] == "stored"
+    assert answer["case_id"] == case_id
+
+
+def test_the_analyst_hears_the_service_events(uploaded, analyst_events) -> None:
+    """The analyst's subscription works: the service's drarl/events/cases/{id} reaches it."""
+    _run, case_id = uploaded
+    key = bus.case_event_key(case_id)
+    assert _wait_until(lambda: key in analyst_events, timeout=5.0), analyst_events
+
+
+def test_fleet_cannot_answer_reasons(service, analyst, uploaded) -> None:
+    """A fleet session's queryable on drarl/reasons/** never reaches an analyst: the router
+    drops its declaration (and would drop its replies), so only the service answers."""
+    _run, case_id = uploaded
+    with closing(_open("fleet", service)) as fleet:
+        forger = _forging_queryable(fleet)
+        time.sleep(0.5)  # time for the declaration to reach the router, were it allowed
+        # the forger works: its own session hears it (a local answer, never sent to the router)
+        assert any(
+            _is_forged(p)
+            for kind, p in _replies(
+                fleet, bus.reason_key("any"), allowed_destination=zenoh.Locality.SESSION_LOCAL
+            )
+            if kind == "ok"
+        )
+        unknown = _replies(analyst, bus.reason_key("no-such-case"))
+        known = _replies(analyst, bus.reason_key(case_id))
+        listing = _replies(analyst, f"{bus.REASONS_ALL}?state=all")
+        forger.undeclare()
+    assert not any(_is_forged(payload) for _kind, payload in unknown + known + listing)
+    assert len(unknown) == 1
+    assert unknown[0][0] == "err"
+    assert json.loads(unknown[0][1])["error"] == "unknown case"
+    assert [kind for kind, _p in known] == ["ok"]
+    assert json.loads(known[0][1])["case_id"] == case_id
+    assert case_id in {json.loads(p)["case_id"] for kind, p in listing if kind == "ok"}
+
+
+@pytest.mark.parametrize(
+    "selector",
+    [
+        f"{bus.PREFIX}/reasons/**",
+        bus.REASONS_ALL,
+        bus.reason_key(CASE_FILE.stem),
+        bus.STATUS,
+        f"{bus.WORK_CLAIM}?worker=car1",
+    ],
+)
+def test_fleet_cannot_read_reasons_status_or_work(service, uploaded, selector: str) -> None:
+    """Outside drarl/ingest/** a fleet query is dropped: no answer at all."""
+    with closing(_open("fleet", service)) as fleet:
+        assert [kind for kind, _p in _replies(fleet, selector) if kind == "ok"] == []
+
+
+def test_fleet_cannot_forge_events_or_liveliness(service, analyst, analyst_events) -> None:
+    """A fleet session's event puts never reach subscribers, and its liveliness token (a fake
+    reasoner) never reaches the service."""
+    forged_event = bus.reason_event_key("forged-event")
+    with closing(_open("fleet", service)) as fleet:
+        token = fleet.liveliness().declare_token(bus.alive_key("reasoner", "forged-worker"))
+        fleet.put(forged_event, json.dumps(FAKE_REASON).encode())
+        time.sleep(1.0)
+        roles = client.status(analyst)["roles"]
+        token.undeclare()
+    assert forged_event not in analyst_events
+    assert not any("forged-worker" in role for role in roles)
+    assert any(role.startswith("reasoner/") for role in roles)
+
+
+def test_analyst_cannot_upload_or_claim_work(service, analyst) -> None:
+    data = CASE_FILE.read_bytes()
+    upload = _replies(analyst, bus.ingest_key("av-analyst", "analyst-upload"), payload=data)
+    claim = _replies(analyst, f"{bus.WORK_CLAIM}?worker=ana")
+    assert [kind for kind, _p in upload + claim if kind == "ok"] == []
+
+
+def test_analyst_reads_the_reason_of_the_uploaded_case(analyst, analyst_events, uploaded) -> None:
+    """The whole path through the ACL: fleet upload -> ingest -> reasoner -> analyst query."""
+    _run, case_id = uploaded
+    answers: list[dict] = []
+
+    def reasoned() -> bool:
+        answers.append(client.reason(analyst, case_id))
+        return "verdict" in answers[-1]
+
+    assert _wait_until(reasoned, timeout=60.0, poll_s=0.5), answers[-1]
+    assert answers[-1]["case_id"] == case_id
+    assert answers[-1]["verdict"] in ("policy_failure", "casual")
+    key = bus.reason_event_key(case_id)
+    assert _wait_until(lambda: key in analyst_events, timeout=5.0), analyst_events
+
+
+# ================================================================================== control
+
+
+def test_control_without_the_acl_a_fleet_session_could_forge_reasons(tmp_path) -> None:
+    """The same router with access control off: the forger IS heard. So the ACL, not the
+    routing or the test, is what keeps it out in :func:`test_fleet_cannot_answer_reasons`."""
+    port = free_port()
+    config = _router_config(tmp_path / "open.json5", port, _users_file(tmp_path / "users.txt"), acl=False)
+    with (
+        closing(bus.BusConfig(config_file=config).open()),
+        closing(_open("fleet", port)) as fleet,
+        closing(_open("analyst", port)) as analyst,
+    ):
+        forger = _forging_queryable(fleet)
+        time.sleep(0.5)
+        heard = _replies(analyst, bus.reason_key("no-such-case"))
+        forger.undeclare()
+    assert [_is_forged(payload) for kind, payload in heard if kind == "ok"] == [True]
+
+
+# ============================================================================ split roles
+
+
+def _stop(proc: Serve) -> int:
+    try:
+        return proc.stop(timeout=20.0)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return -9
+
+
+def test_split_roles_work_through_the_production_router_acl(tmp_path) -> None:
+    """router.json5's `service` rule is enough for the roles as separate clients: the reasoner
+    claims over drarl/work/** and its liveliness token reaches the ingest role (status lists
+    it); a fleet upload is reasoned and an analyst reads the reason. (In role `all` the roles
+    sit on the router's own session, which the ACL never filters, so only this test exercises
+    the `service` rule.)"""
+    port = free_port()
+    config = _router_config(
+        tmp_path / "router.json5", port, _users_file(tmp_path / "users.txt"), source="router.json5"
+    )
+    user, password = USERS["service"]
+    env = {bus.USER_ENV: user, bus.PASSWORD_ENV: password}
+    base = ["--config", "services/drarl.toml"]
+    router = Serve([*base, "--role", "router", "--zenoh-config", str(config)], tmp_path / "router.log", env)
+    procs = [router]
+    try:
+        router.wait_ready(timeout=30.0)
+        for role in ("ingest", "reasoner"):
+            # the committed ingest.json5 / reasoner.json5 (from drarl.toml), endpoint overridden
+            extra = ["--data", str(tmp_path / "data")] if role == "ingest" else []
+            procs.append(
+                Serve(
+                    [*base, "--role", role, "--connect", endpoint(port), *extra],
+                    tmp_path / f"{role}.log",
+                    env,
+                )
+            )
+        for proc in procs[1:]:
+            proc.wait_ready(timeout=60.0)
+        with closing(_open("fleet", port)) as fleet:
+            stored = client.upload_file(fleet, CASE_FILE)
+        with closing(_open("analyst", port)) as analyst:
+            answers: list[dict] = []
+
+            def reasoned() -> bool:
+                answers.append(client.reason(analyst, stored.case_id))
+                return "verdict" in answers[-1]
+
+            done = _wait_until(reasoned, timeout=60.0, poll_s=0.5)
+            roles = client.status(analyst)["roles"]
+    finally:
+        codes = [_stop(proc) for proc in reversed(procs)]
+    logs = "\n".join(proc.text() for proc in procs)
+    assert stored.status == "stored", stored.detail
+    assert done, answers[-1]
+    assert answers[-1]["verdict"] in ("policy_failure", "casual")
+    assert {role.split("/")[0] for role in roles} == {"router", "ingest", "reasoner"}
+    assert codes == [0, 0, 0], logs
