@@ -290,3 +290,39 @@ def test_cli_upload_and_query(service, tmp_path) -> None:
     )
     assert one.returncode == 2
     assert "unknown case" in one.stderr
+
+
+def test_the_ingest_role_restarts_under_a_running_reasoner(tmp_path) -> None:
+    """Split roles: kill -9 the store owner mid-queue, restart it; the reasoner (a client that
+    reconnects) finishes the queue and nothing is reasoned into the void."""
+    port = free_port()
+    data = tmp_path / "data"
+    ingest_args = ["--role", "ingest", "--mode", "router", "--listen", endpoint(port), "--data", str(data)]
+    ingest = Serve(ingest_args, tmp_path / "ingest1.log")
+    ingest.wait_ready()
+    worker = Serve(
+        ["--role", "reasoner", "--connect", endpoint(port), "--config", str(_toml(tmp_path))],
+        tmp_path / "r.log",
+    )
+    worker.wait_ready()
+    cases = case_variants(30, prefix="s")
+    s = _session(port)
+    try:
+        assert [r.status for r in _upload_all(s, cases)] == ["stored"] * 30
+        deadline = time.monotonic() + 120
+        while client.status(s)["counts"]["reasoned"] < 5 and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        s.close()
+    ingest.kill()
+    ingest = Serve(ingest_args, tmp_path / "ingest2.log")
+    ingest.wait_ready()
+    s = _session(port)
+    try:
+        done = client.wait_for_reasons(s, [c for c, _ in cases], timeout=240)
+        assert len(done) == 30
+        assert client.status(s)["counts"] == {"queued": 0, "claimed": 0, "reasoned": 30, "failed": 0}
+    finally:
+        s.close()
+        assert worker.stop() == 0, worker.text()
+        assert ingest.stop() == 0, ingest.text()

@@ -33,6 +33,20 @@ def _wait_ready(proc: subprocess.Popen, log: Path, timeout: float = 120.0) -> No
     raise SystemExit(f"drarl serve not ready after {timeout:.0f} s (log: {log})")
 
 
+def _truth(folders: list[Path]) -> dict[str, str]:
+    """The generated ground truth per case (``labels.jsonl``), for the table only."""
+    out = {}
+    for folder in folders:
+        labels = folder / "labels.jsonl"
+        if not labels.is_file():
+            continue
+        for line in labels.read_text().splitlines():
+            row = json.loads(line)
+            objs = row.get("reason_objects") or []
+            out[row["case_id"]] = ", ".join(f"{o['id']}@{o['onset_time']:.1f}" for o in objs) or "-"
+    return out
+
+
 def _families(folders: list[Path]) -> dict[str, str]:
     out = {}
     for folder in folders:
@@ -42,15 +56,14 @@ def _families(folders: list[Path]) -> dict[str, str]:
     return out
 
 
-def _row(case_id: str, family: str, answer: dict) -> str:
+def _row(case_id: str, family: str, answer: dict, truth: str) -> str:
     objects = answer.get("objects") or []
     d = answer.get("d_time")
     flagged = ", ".join(f"{o['id']} ({o['kind']})" for o in objects) or "-"
     b = ", ".join(f"{o['b_time']:.1f}" for o in objects) or "-"
     verdict = answer.get("verdict", answer.get("state", "?"))
-    return (
-        f"{case_id:<24} {family:<16} {verdict:<15} {flagged:<44} {b:<12} {'-' if d is None else f'{d:.1f}'}"
-    )
+    d_text = "-" if d is None else f"{d:.1f}"
+    return f"{case_id:<24} {family:<16} {verdict:<15} {flagged:<44} {b:<12} {d_text:<7} {truth}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -84,9 +97,12 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             proc.send_signal(signal.SIGTERM)
             rc = proc.wait(timeout=60)
-    print(f"\n{'case':<24} {'family':<16} {'verdict':<15} {'flagged object':<44} {'b [s]':<12} d [s]")
+    truth = _truth(args.folders)
+    head = f"{'case':<24} {'family':<16} {'verdict':<15} {'flagged object':<44} {'b [s]':<12} {'d [s]':<7}"
+    print(f"\n{head} truth (generated: object@onset)")
     for case_id in sorted(families, key=lambda c: (families[c], c)):
-        print(_row(case_id, families[case_id], done.get(case_id, {"state": "not reasoned"})))
+        answer = done.get(case_id, {"state": "not reasoned"})
+        print(_row(case_id, families[case_id], answer, truth.get(case_id, "?")))
     print(
         f"\n{len(done)} of {len(families)} cases reasoned ({took:.1f} s after the upload); "
         f"store counts {status['counts']}; service stopped with exit status {rc} (log: {log})"

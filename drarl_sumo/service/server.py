@@ -377,9 +377,12 @@ class ReasonerRole:
                 return head, reply.ok.payload.to_bytes()
         return None
 
-    def _hand_in(self, case_id: str, body: bytes, error: bool) -> None:
+    def _hand_in(self, case_id: str, body: bytes, error: bool, lease_s: float) -> None:
+        """Hand a result in; while the ingest role is away (restarting), retry until the claim's
+        lease runs out (after that the case is someone else's: the result would be dropped)."""
         params = f"worker={self.name};predictor={self.predictor_id}" + (";error" if error else "")
-        for _ in range(30):  # the ingest role may be restarting: keep the result until it is taken
+        deadline = time.monotonic() + lease_s
+        while time.monotonic() < deadline:
             for reply in self.session.get(
                 f"{bus.work_done_key(case_id)}?{params}", payload=body, timeout=10.0
             ):
@@ -387,6 +390,7 @@ class ReasonerRole:
                     return
             if self._stop.wait(1.0):
                 return
+        log.warning("reasoner %s: the result of %s was not taken within its lease", self.name, case_id)
 
     def work_one(self) -> bool:
         """Claim, reason and hand in one case; False when the queue was empty."""
@@ -405,7 +409,7 @@ class ReasonerRole:
         except Exception as exc:  # a case that cannot be reasoned is reported, not retried forever
             body = f"{type(exc).__name__}: {exc}".encode()
             error = True
-        self._hand_in(case_id, body, error)
+        self._hand_in(case_id, body, error, float(head.get("lease_s", DEFAULT_LEASE_S)))
         if error:
             self.failed += 1
             log.warning("reasoner %s: case %s failed: %s", self.name, case_id, body.decode(errors="replace"))
