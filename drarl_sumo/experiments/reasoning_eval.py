@@ -186,6 +186,8 @@ def eval_reasoning(
             for res in pool.imap(_worker_case, jobs, chunksize=4):
                 results.append(res)
                 bar.update()
+            pool.close()  # let the workers exit on their own (terminate() leaks their semaphores)
+            pool.join()
     else:
         results = []
         for label in labels:
