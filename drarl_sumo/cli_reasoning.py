@@ -122,14 +122,23 @@ def _radius(text: str) -> float | None:
     return value
 
 
-def _probability(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a probability, got {text!r}") from None
-    if not 0.0 < value < 1.0:
-        raise argparse.ArgumentTypeError(f"expected a probability in (0, 1), got {text!r}")
-    return value
+def _float_between(what: str, lo: float, hi: float):
+    """An argparse type: a number strictly between ``lo`` and ``hi``."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not lo < value < hi:
+            raise argparse.ArgumentTypeError(f"expected {what} in ({lo:g}, {hi:g}), got {text!r}")
+        return value
+
+    return parse
+
+
+_probability = _float_between("a probability", 0.0, 1.0)
+_metres = _float_between("metres", 0.0, 100.0)
 
 
 def _reason_config(args: argparse.Namespace, radius: float | None):
@@ -261,16 +270,6 @@ def _add_kernel_arg(p: argparse.ArgumentParser) -> None:
         default=None,
         help="smallest KDE kernel std for vehicles [m] (default: the ReasonConfig default)",
     )
-
-
-def _metres(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected metres, got {text!r}") from None
-    if not 0.0 < value < 100.0:
-        raise argparse.ArgumentTypeError(f"expected metres in (0, 100), got {text!r}")
-    return value
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:

@@ -21,15 +21,16 @@ def fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def write_bytes_atomic(path: Path, data: bytes) -> Path:
+def write_bytes_atomic(path: Path, data: bytes, *, tmp_dir: Path | None = None) -> Path:
     """Write ``data`` to ``path`` so that readers see the old file or the whole new one.
 
-    The bytes go to a uniquely named temporary file in the same folder (which must exist), are
-    flushed and fsynced, and the file is renamed over ``path``; on any failure the temporary file
-    is removed and an existing ``path`` is left untouched.
+    The bytes go to a uniquely named temporary file in the same folder (which must exist; or in
+    ``tmp_dir``, which must be on the same filesystem), are flushed and fsynced, and the file is
+    renamed over ``path``; on any failure the temporary file is removed and an existing ``path``
+    is left untouched.
     """
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
+    tmp = (path.parent if tmp_dir is None else Path(tmp_dir)) / f".{path.name}.{secrets.token_hex(6)}.tmp"
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
         with os.fdopen(fd, "wb") as f:

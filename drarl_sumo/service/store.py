@@ -46,7 +46,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-from drarl_sumo.durable import fsync_dir
+from drarl_sumo.durable import fsync_dir, write_bytes_atomic
 from drarl_sumo.errors import CaseFormatError, ConfigError, DrarlError
 
 if TYPE_CHECKING:
@@ -437,19 +437,7 @@ class CaseStore:
         if not shard.is_dir():
             shard.mkdir(exist_ok=True)
             fsync_dir(self.cases_dir)
-        tmp = self.tmp_dir / f"{sha256}.{secrets.token_hex(6)}.tmp"
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, final)
-        except BaseException:
-            with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
-            raise
-        fsync_dir(shard)
+        write_bytes_atomic(final, data, tmp_dir=self.tmp_dir)  # temp files in tmp/: reconcile clears it
 
     def _quarantine(self, path: Path) -> None:
         """Move ``path`` to ``quarantine/`` (never overwriting an earlier quarantined file)."""
