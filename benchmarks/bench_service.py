@@ -110,49 +110,59 @@ def big_case(base, target_bytes: int = 2**20):
 
 def bench_reasoning(n_workers: int, samples, n_cases: int, ingest, tmp: Path) -> None:
     """Reasoned cases/s with ``n_workers`` reasoner processes."""
+    import sqlite3
+
     from drarl_sumo.mcap_io import case_to_bytes
     from drarl_sumo.service import bus, client
 
     port, proc = ingest(f"reason{n_workers}")
-    workers = [
-        _start(["--role", "reasoner", "--connect", f"tcp/127.0.0.1:{port}"], tmp / f"r{n_workers}-{w}.log")
-        for w in range(n_workers)
-    ]
     session = bus.client([f"tcp/127.0.0.1:{port}"]).open()
+    workers = []
     try:
         cases = []
         for i in range(n_cases):
             base = samples[i % len(samples)]
             cid = f"r{n_workers}-{i:03d}"
             cases.append((cid, base.vehicle_id, case_to_bytes(dataclasses.replace(base, case_id=cid))))
-        t0 = time.perf_counter()
-        for cid, vehicle, data in cases:
+        for cid, vehicle, data in cases:  # the whole queue first, then the workers
             assert client.upload_bytes(session, data, cid, vehicle).status == "stored"
+        workers = [
+            _start(
+                ["--role", "reasoner", "--connect", f"tcp/127.0.0.1:{port}"], tmp / f"r{n_workers}-{w}.log"
+            )
+            for w in range(n_workers)
+        ]
         done = client.wait_for_reasons(session, [c for c, _, _ in cases], timeout=1800, poll_s=0.1)
-        dt = time.perf_counter() - t0
-        print(
-            json.dumps(
-                {
-                    "bench": f"service_reason_{n_workers}w",
-                    "workers": n_workers,
-                    "cases": len(done),
-                    "cases_per_s": round(len(done) / dt, 3),
-                    "seconds": round(dt, 1),
-                    "cpus": os.cpu_count(),
-                }
-            ),
-            flush=True,
-        )
     finally:
         session.close()
         _stop(*workers, proc)
+    # the clock: the first claim to the last reason, from the store (no upload or start-up time)
+    db = sqlite3.connect(tmp / f"reason{n_workers}" / "index.sqlite")
+    first_claim, last_reason = db.execute(
+        "SELECT MIN(c.claimed_at), MAX(r.reasoned_at) FROM cases c JOIN reasons r USING (case_id)"
+    ).fetchone()
+    db.close()
+    dt = last_reason - first_claim
+    print(
+        json.dumps(
+            {
+                "bench": f"service_reason_{n_workers}w",
+                "workers": n_workers,
+                "cases": len(done),
+                "cases_per_s": round(len(done) / dt, 3),
+                "seconds": round(dt, 2),
+                "cpus": os.cpu_count(),
+            }
+        ),
+        flush=True,
+    )
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--uploads", type=int, default=40, help="1 MB uploads timed")
     p.add_argument("--queries", type=int, default=300, help="reason queries timed")
-    p.add_argument("--cases", type=int, default=24, help="cases reasoned per worker count")
+    p.add_argument("--cases", type=int, default=48, help="cases reasoned per worker count")
     args = p.parse_args()
     from drarl_sumo.mcap_io import case_to_bytes
     from drarl_sumo.service import bus, client

@@ -7,6 +7,7 @@ positions than the default (`FAST_TOML`) so the suite stays fast.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 import sqlite3
@@ -64,9 +65,18 @@ def test_100_uploads_are_stored_once_reasoned_and_queryable(service) -> None:
         done = client.wait_for_reasons(s, [c for c, _ in cases], timeout=240)
         assert len(done) == 100
         assert {d["case_id"] for d in done.values()} == {c for c, _ in cases}
-        assert all(d["verdict"] in ("policy_failure", "casual") for d in done.values())
+        assert all(d.get("verdict") in ("policy_failure", "casual") for d in done.values())
         listed = client.reasons(s)
         assert sorted(r["case_id"] for r in listed) == sorted(c for c, _ in cases)
+        # selector parameters and key patterns filter the listing on the service side
+        by_verdict = {v: client.reasons(s, verdict=v) for v in ("policy_failure", "casual")}
+        for verdict, rows in by_verdict.items():
+            assert all(r["verdict"] == verdict for r in rows)
+        assert sum(len(rows) for rows in by_verdict.values()) == 100
+        replies = s.get("drarl/reasons/u-00$*")  # a key pattern: the ids that start with u-00
+        some_ids = sorted(json.loads(r.ok.payload.to_bytes())["case_id"] for r in replies)
+        assert some_ids == [f"u-00{i}" for i in range(10)]
+        assert client.reasons(s, state="pending") == []
         some = done["u-007"]
         assert set(some) == {"case_id", "file", "verdict", "d_time", "objects", "reactions"}
         status = client.status(s)
@@ -102,6 +112,10 @@ def test_bad_uploads_get_an_error_reply_and_the_service_keeps_serving(service, t
         assert "vehicle_id" in answers["wrong vehicle"].detail
         # a bad id never reaches the service: the key would not be valid
         assert client.upload_bytes(s, good, "../etc", vehicle).status == "error"
+        # and the service checks ids itself (a raw client can put anything in a key)
+        raw = list(s.get(f"drarl/ingest/{vehicle}/.hidden", payload=good, timeout=10.0))
+        assert [r.ok for r in raw] == [None]
+        assert "case_id" in raw[0].err.payload.to_string()
         # the service still answers, and takes the good upload
         assert client.upload_bytes(s, good, case_id, vehicle).status == "stored"
         assert sum(client.status(s)["counts"].values()) == 1
@@ -176,6 +190,8 @@ def test_kill_9_during_a_burst_loses_no_stored_case(tmp_path) -> None:
     for case_id, sha, size in rows:
         path = data / "cases" / sha[:2] / f"{sha}.mcap"
         assert path.stat().st_size == size, case_id
+        assert hashlib.sha256(path.read_bytes()).hexdigest() == sha, case_id  # whole, not half-written
+    assert not (data / "quarantine").exists()  # nothing was found broken at the restart
 
 
 def test_two_reasoners_never_duplicate_work(tmp_path) -> None:

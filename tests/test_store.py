@@ -317,6 +317,16 @@ def test_complete_by_a_stale_worker_changes_nothing(store: CaseStore) -> None:
     assert store.get(case_id).verdict == "casual"
 
 
+def test_a_result_for_a_requeued_unclaimed_case_is_kept(store: CaseStore) -> None:
+    (case_id,) = fill(store, 1)
+    store.claim("w1")
+    assert store.requeue_worker("w1") == 1  # e.g. its token went away in a network blip
+    assert store.complete(case_id, "w1", "casual", REASON, "p") is True
+    record = store.get(case_id)
+    assert (record.status, record.reason_worker) == ("reasoned", "w1")
+    assert store.claim("w2") is None  # nothing left to do twice
+
+
 def test_complete_rejects_a_reason_that_is_not_json(store: CaseStore) -> None:
     (case_id,) = fill(store, 1)
     store.claim("w1")
@@ -525,3 +535,13 @@ def test_a_case_that_kills_its_workers_fails_after_max_attempts(store: CaseStore
     assert record.status == "failed"
     assert "3 attempts" in record.error
     assert store.claim("w9") is None
+
+
+def test_an_exclusive_store_has_one_owner(tmp_path: Path) -> None:
+    from drarl_sumo.service.store import StoreError
+
+    first = CaseStore(tmp_path / "s", exclusive=True)
+    with pytest.raises(StoreError, match="in use by another process"):
+        CaseStore(tmp_path / "s", exclusive=True)
+    first.close()
+    CaseStore(tmp_path / "s", exclusive=True).close()  # released on close

@@ -108,13 +108,15 @@ def reasons(
     params = {"verdict": verdict, "vehicle": vehicle, "state": state, "limit": limit}
     query = ";".join(f"{k}={v}" for k, v in params.items() if v is not None)
     out: list[dict[str, Any]] = []
-    for reply in _answers(
-        session, f"{bus.REASONS_ALL}?{query}" if query else bus.REASONS_ALL, timeout=timeout
-    ):
+    selector = f"{bus.REASONS_ALL}?{query}" if query else bus.REASONS_ALL
+    replies = _answers(session, selector, timeout=timeout)
+    for reply in replies:
         if reply.ok is not None:
             out.append(json.loads(reply.ok.payload.to_bytes()))
         elif reply.err is not None:
             raise ServiceError(_error_text(reply))
+    if not replies:
+        status(session, timeout=timeout)  # nothing matched, or no service at all? this raises for the latter
     return out
 
 
@@ -138,8 +140,13 @@ def wait_for_reasons(
     while pending and time.monotonic() < deadline:
         still = []
         for case_id in pending:
-            answer = reason(session, case_id)
-            if "verdict" in answer or answer.get("state") == "failed":
+            try:
+                answer = reason(session, case_id)
+            except ServiceError as exc:
+                if "unknown case" not in str(exc):
+                    raise
+                answer = {"case_id": case_id, "state": "unknown"}  # never stored: nothing to wait for
+            if "verdict" in answer or answer.get("state") in ("failed", "unknown"):
                 done[case_id] = answer
             else:
                 still.append(case_id)

@@ -96,7 +96,11 @@ def main(argv: list[str] | None = None) -> int:
                 session.close()
         finally:
             proc.send_signal(signal.SIGTERM)
-            rc = proc.wait(timeout=60)
+            try:
+                rc = proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                rc = proc.wait()
     truth = _truth(args.folders)
     head = f"{'case':<24} {'family':<16} {'verdict':<15} {'flagged object':<44} {'b [s]':<12} {'d [s]':<7}"
     print(f"\n{head} truth (generated: object@onset)")

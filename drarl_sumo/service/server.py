@@ -44,6 +44,8 @@ from drarl_sumo.service.store import STATUSES, CaseMeta, CaseStore, meta_from_by
 
 #: Largest upload accepted by default [bytes].
 DEFAULT_MAX_UPLOAD = 64 * 2**20
+#: Uploads validated or waiting at once; more get a "busy, retry" error reply (bounded memory).
+MAX_INGEST_BACKLOG = 32
 #: How long a reasoner may hold a case before it goes back to the queue [s].
 DEFAULT_LEASE_S = 600.0
 _JSON = "application/json"
@@ -64,6 +66,21 @@ def _reply_error(query, message: str, **extra: Any) -> None:
     import zenoh
 
     query.reply_err(_json_bytes({"error": message, **extra}), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+
+def _reply_failure(query, exc: BaseException, key: str = "") -> None:
+    """The error reply of a handler that failed: a DrarlError names the problem; anything else
+    is logged with its traceback and answered as an internal error (the service keeps serving)."""
+    if not isinstance(exc, DrarlError):
+        log.error("%s: internal error", key or query.key_expr, exc_info=exc)
+    message = str(exc) if isinstance(exc, DrarlError) else f"internal error: {type(exc).__name__}: {exc}"
+    with contextlib.suppress(Exception):  # the query may be gone already
+        _reply_error(query, message, **({"key": key} if key else {}))
+
+
+def _state(status: str) -> str:
+    """The state a client sees: ``pending`` while queued or claimed, else the store's status."""
+    return "pending" if status in ("queued", "claimed") else status
 
 
 def worker_name() -> str:
@@ -110,10 +127,11 @@ class IngestRole:
 
     def __post_init__(self) -> None:
         self.started = time.time()
-        self.store = CaseStore(self.data_dir)
+        self.store = CaseStore(self.data_dir, exclusive=True)
         alive = {name for role, name in self._alive() if role == "reasoner"}
         self.reconciled = self.store.reconcile(meta_from_bytes, alive_workers=alive)
         self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="ingest")
+        self._backlog = threading.BoundedSemaphore(MAX_INGEST_BACKLOG)
         self._stop = threading.Event()
         s = self.session
         self._handles = [
@@ -140,8 +158,11 @@ class IngestRole:
 
     def _sweep(self) -> None:
         while not self._stop.wait(5.0):
-            with contextlib.suppress(DrarlError):  # the store is closing
+            try:
                 self.store.requeue_expired()
+            except Exception:  # never let the sweeper die: log, and try again in 5 s
+                if not self._stop.is_set():
+                    log.exception("lease sweeper")
 
     def close(self) -> None:
         """Stop answering, finish the uploads in flight, close the store."""
@@ -153,11 +174,22 @@ class IngestRole:
 
     # ---------------------------------------------------------------------------- ingest
     def _on_ingest(self, query) -> None:
+        if not self._backlog.acquire(blocking=False):
+            with query:
+                _reply_error(query, f"busy: {MAX_INGEST_BACKLOG} uploads in progress, retry shortly")
+            return
         try:
-            self._pool.submit(self._ingest, query)
+            self._pool.submit(self._ingest_one, query)
         except RuntimeError:  # shutting down
+            self._backlog.release()
             with query:
                 _reply_error(query, "service is shutting down")
+
+    def _ingest_one(self, query) -> None:
+        try:
+            self._ingest(query)
+        finally:
+            self._backlog.release()
 
     def _ingest(self, query) -> None:
         from drarl_sumo.mcap_io import case_from_bytes
@@ -166,13 +198,14 @@ class IngestRole:
             key = str(query.key_expr)
             try:
                 vehicle_id, case_id = bus.parse_ingest_key(key)
+                size = 0 if query.payload is None else len(query.payload)
+                if size > self.max_upload_bytes:  # before copying it out of zenoh's buffer
+                    raise ConfigError(
+                        f"upload too large: {size} bytes > the limit of {self.max_upload_bytes} bytes"
+                    )
                 data = b"" if query.payload is None else query.payload.to_bytes()
                 if not data:
                     raise ConfigError("empty upload: the payload must be the case's MCAP bytes")
-                if len(data) > self.max_upload_bytes:
-                    raise ConfigError(
-                        f"upload too large: {len(data)} bytes > the limit of {self.max_upload_bytes} bytes"
-                    )
                 case = case_from_bytes(data, limits=self.limits)
                 if case.case_id != case_id:
                     raise ConfigError(
@@ -214,12 +247,18 @@ class IngestRole:
                 elif record.reason_json is not None:
                     query.reply(key, record.reason_json.encode())
                 else:
-                    state = "pending" if record.status in ("queued", "claimed") else record.status
-                    _reply_json(query, key, {"case_id": case_id, "state": state, "error": record.error})
-            except DrarlError as exc:
-                _reply_error(query, str(exc), key=key)
+                    _reply_json(
+                        query,
+                        key,
+                        {"case_id": case_id, "state": _state(record.status), "error": record.error},
+                    )
+            except Exception as exc:
+                _reply_failure(query, exc, key)
 
     def _list(self, query, params: dict[str, str]) -> None:
+        import zenoh
+
+        asked = zenoh.KeyExpr(str(query.key_expr))
         unknown = sorted(set(params) - {"verdict", "vehicle", "state", "limit"})
         if unknown:
             raise ConfigError(f"unknown selector parameters {unknown} (verdict, vehicle, state, limit)")
@@ -237,10 +276,12 @@ class IngestRole:
             )
             for record in records:
                 rkey = bus.reason_key(record.case_id)
+                if not asked.intersects(zenoh.KeyExpr(rkey)):  # e.g. drarl/reasons/case-1*
+                    continue
                 if record.reason_json is not None:
                     query.reply(rkey, record.reason_json.encode())
                 else:
-                    _reply_json(query, rkey, {"case_id": record.case_id, "state": record.status})
+                    _reply_json(query, rkey, {"case_id": record.case_id, "state": _state(record.status)})
 
     def _on_status(self, query) -> None:
         with query:
@@ -258,11 +299,13 @@ class IngestRole:
                         "reconciled_at_start": vars(self.reconciled),
                     },
                 )
-            except DrarlError as exc:
-                _reply_error(query, str(exc))
+            except Exception as exc:
+                _reply_failure(query, exc)
 
     # ------------------------------------------------------------------------------ work
     def _on_claim(self, query) -> None:
+        claim = None
+        worker = ""
         with query:
             try:
                 worker = bus.parse_parameters(str(query.parameters)).get("worker", "")
@@ -272,15 +315,19 @@ class IngestRole:
                     return
                 try:
                     data = self.store.read_bytes(claim.case_id)
-                except DrarlError as exc:  # its file is gone or corrupt: no reasoner can help
+                except (DrarlError, OSError) as exc:  # its file is gone or unreadable: no reasoner can help
                     self.store.fail(claim.case_id, worker, str(exc), max_attempts=1)
                     log.error("case %s failed: %s", claim.case_id, exc)
+                    claim = None
                     query.reply(bus.WORK_CLAIM, b"", attachment=_json_bytes({"case_id": None}))
                     return
                 head = {"case_id": claim.case_id, "attempts": claim.attempts, "lease_s": self.lease_s}
                 query.reply(bus.WORK_CLAIM, data, attachment=_json_bytes(head))
-            except DrarlError as exc:
-                _reply_error(query, str(exc))
+            except Exception as exc:
+                if claim is not None:  # the worker never got it: back to the queue at once
+                    with contextlib.suppress(Exception):
+                        self.store.requeue_worker(worker)
+                _reply_failure(query, exc)
 
     def _on_done(self, query) -> None:
         with query:
@@ -302,8 +349,11 @@ class IngestRole:
                     case_id, worker, str(reason["verdict"]), reason_json, params.get("predictor", "unknown")
                 )
                 _reply_json(query, key, {"accepted": ok})
-            except (DrarlError, ValueError, KeyError, TypeError) as exc:
-                _reply_error(query, f"{type(exc).__name__}: {exc}", key=key)
+            except (ValueError, KeyError, TypeError) as exc:  # a malformed reason
+                _reply_error(query, f"bad reason: {type(exc).__name__}: {exc}", key=key)
+                return
+            except Exception as exc:
+                _reply_failure(query, exc, key)
                 return
         if ok:
             self.session.put(bus.reason_event_key(case_id), reason_json.encode())
@@ -315,8 +365,10 @@ class IngestRole:
             return
         parsed = bus.parse_alive_key(str(sample.key_expr))
         if parsed is not None and parsed[0] == "reasoner":
-            with contextlib.suppress(DrarlError):  # closing: reconcile requeues it at the next start
+            try:
                 self.store.requeue_worker(parsed[1])
+            except Exception:  # closing: reconcile requeues it at the next start
+                log.exception("requeue of %s", parsed[1])
 
 
 # ==================================================================================== reasoner
@@ -388,6 +440,11 @@ class ReasonerRole:
             ):
                 if reply.ok is not None:
                     return
+                if reply.err is not None and "Timeout" not in reply.err.payload.to_string():
+                    log.error(
+                        "reasoner %s: %s refused: %s", self.name, case_id, reply.err.payload.to_string()
+                    )
+                    return  # an answer, if a refusal: retrying would not change it
             if self._stop.wait(1.0):
                 return
         log.warning("reasoner %s: the result of %s was not taken within its lease", self.name, case_id)

@@ -336,7 +336,7 @@ class CaseStore:
     Use as a context manager, or call :meth:`close`.
     """
 
-    def __init__(self, root: Path | str, *, busy_timeout_s: float = 30.0) -> None:
+    def __init__(self, root: Path | str, *, busy_timeout_s: float = 30.0, exclusive: bool = False) -> None:
         self.root = Path(root)
         self.cases_dir = self.root / "cases"
         self.tmp_dir = self.root / "tmp"
@@ -347,6 +347,7 @@ class CaseStore:
                 folder.mkdir(parents=True, exist_ok=True)
                 fsync_dir(folder.parent)
         self._lock = threading.Lock()
+        self._owner = self._own(self.root) if exclusive else None
         timeout = _check_positive("busy_timeout_s", busy_timeout_s)
         # isolation_level=None: no implicit transactions; every write below opens its own
         # BEGIN IMMEDIATE, so a read-then-write never has to upgrade its lock (no SQLITE_BUSY).
@@ -362,9 +363,25 @@ class CaseStore:
             self._init_schema()
         except BaseException:
             conn.close()
+            if self._owner is not None:
+                self._owner.close()
             raise
 
     # ----------------------------------------------------------------------------- plumbing
+
+    @staticmethod
+    def _own(root: Path):
+        """An exclusive lock on ``root/owner.lock`` for this object's lifetime: one store owner
+        per folder (a second one would delete the first's temp files in :meth:`reconcile`)."""
+        import fcntl
+
+        handle = (root / "owner.lock").open("a+")
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.close()
+            raise StoreError(f"store {root} is in use by another process (owner.lock is held)") from None
+        return handle
 
     def __enter__(self) -> CaseStore:
         return self
@@ -378,6 +395,9 @@ class CaseStore:
             if self._conn is not None:
                 self._conn.close()
                 self._conn = None
+            if self._owner is not None:
+                self._owner.close()  # releases the lock
+                self._owner = None
 
     def _connection(self) -> sqlite3.Connection:
         if self._conn is None:
@@ -550,9 +570,12 @@ class CaseStore:
     def complete(self, case_id: str, worker: str, verdict: str, reason_json: str, predictor: str) -> bool:
         """Record the reason of a claimed case and mark it ``reasoned`` (one transaction).
 
+        A result for a case that was requeued (its worker's token went away in a network blip
+        or an ingest restart) but not yet claimed again is taken: the work is not thrown away.
+
         Returns:
-            False, changing nothing, if ``case_id`` is not currently claimed by ``worker`` (its
-            claim was requeued and maybe taken by another worker): a stale result is dropped.
+            False, changing nothing, if ``case_id`` is claimed by another worker or no longer
+            waiting (already reasoned or failed): a stale result is dropped.
 
         Raises:
             StoreError: ``reason_json`` is not JSON text.
@@ -566,9 +589,9 @@ class CaseStore:
         now = time.time()
         with self._tx() as conn:
             cur = conn.execute(
-                """UPDATE cases SET status = 'reasoned', lease_until = NULL, error = NULL
-                WHERE case_id = ? AND status = 'claimed' AND worker = ?""",
-                (case_id, worker),
+                """UPDATE cases SET status = 'reasoned', worker = ?, lease_until = NULL, error = NULL
+                WHERE case_id = ? AND ((status = 'claimed' AND worker = ?) OR status = 'queued')""",
+                (worker, case_id, worker),
             )
             if cur.rowcount != 1:
                 return False
