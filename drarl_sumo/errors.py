@@ -1,8 +1,11 @@
-"""The project's exception types.
+"""The project's exception types, and the one integer check every config shares.
 
 Every error caused by bad input is a :class:`DrarlError`; its message names the field and
 the offending value, so the CLI can print it as one line and exit 2.
 """
+
+import operator
+from typing import Any
 
 
 class DrarlError(Exception):
@@ -19,3 +22,20 @@ class ConfigError(DrarlError):
 
 class SimError(DrarlError):
     """The SUMO simulation cannot do what was asked (bad net, second session, lost object)."""
+
+
+def int_at_least(label: str, value: Any, minimum: int) -> int:
+    """``value`` as an int >= ``minimum`` (numpy integers welcome; bools, floats and strings not).
+
+    Raises:
+        ConfigError: ``"{label} = {value!r} (must be an integer >= {minimum})"``.
+    """
+    try:
+        if isinstance(value, bool) or type(value).__name__ == "bool_":
+            raise TypeError
+        out = operator.index(value)
+    except TypeError:
+        raise ConfigError(f"{label} = {value!r} (must be an integer >= {minimum})") from None
+    if out < minimum:
+        raise ConfigError(f"{label} = {value!r} (must be an integer >= {minimum})")
+    return out

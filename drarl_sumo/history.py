@@ -76,7 +76,7 @@ from drarl_sumo.cases import (
     validate_object_tracks,
 )
 from drarl_sumo.durable import fsync_dir, write_bytes_atomic
-from drarl_sumo.errors import CaseFormatError, ConfigError
+from drarl_sumo.errors import CaseFormatError, ConfigError, int_at_least
 
 logger = logging.getLogger(__name__)
 
@@ -456,19 +456,6 @@ def _read_index(path: Path) -> list[dict[str, Any]]:
 # ==================================================================================== writer
 
 
-def _count_arg(name: str, value: Any, minimum: int) -> int:
-    """``value`` as an int >= ``minimum`` (numpy ints welcome, bools and floats not)."""
-    try:
-        if isinstance(value, (bool, np.bool_)):
-            raise TypeError
-        out = operator.index(value)
-    except TypeError:
-        raise ConfigError(f"{name} must be an integer >= {minimum}, got {value!r}") from None
-    if out < minimum:
-        raise ConfigError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return out
-
-
 class HistoryWriter:
     """Appends episodes to the history in ``root`` (one writer per worker process).
 
@@ -492,8 +479,8 @@ class HistoryWriter:
     """
 
     def __init__(self, root: Path, *, worker: int = 0, episodes_per_shard: int = 50) -> None:
-        worker = _count_arg("worker", worker, 0)
-        episodes_per_shard = _count_arg("episodes_per_shard", episodes_per_shard, 1)
+        worker = int_at_least("worker", worker, 0)
+        episodes_per_shard = int_at_least("episodes_per_shard", episodes_per_shard, 1)
         self.root = Path(root)
         self.worker = worker
         self.episodes_per_shard = episodes_per_shard
@@ -666,7 +653,7 @@ class HistoryReader:
         self.root = Path(root)
         if not self.root.is_dir():
             raise FileNotFoundError(f"history folder not found: {self.root}")
-        cache_shards = _count_arg("cache_shards", cache_shards, 1)
+        cache_shards = int_at_least("cache_shards", cache_shards, 1)
         entries = [e for p in sorted(self.root.glob("index-w*.jsonl")) for e in _read_index(p)]
         entries.sort(key=lambda e: (e["episode"], e["worker"], e["shard"], e["slot"]))
         self._index = entries

@@ -484,9 +484,9 @@ def test_object_windows_reads_the_history_and_checks_its_arguments(tmp_path: Pat
 
 
 def test_bad_writer_and_reader_arguments_are_config_errors(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match="worker must be an integer >= 0, got -1"):
+    with pytest.raises(ConfigError, match=r"worker = -1 \(must be an integer >= 0\)"):
         HistoryWriter(tmp_path, worker=-1)
-    with pytest.raises(ConfigError, match="episodes_per_shard must be an integer >= 1, got 0"):
+    with pytest.raises(ConfigError, match=r"episodes_per_shard = 0 \(must be an integer >= 1\)"):
         HistoryWriter(tmp_path, episodes_per_shard=0)
     with pytest.raises(ConfigError, match="cache_shards"):
         HistoryReader(tmp_path, cache_shards=0)

@@ -87,7 +87,7 @@ import torch
 from torch import nn
 
 from drarl_sumo.durable import write_bytes_atomic, write_text_atomic
-from drarl_sumo.errors import ConfigError
+from drarl_sumo.errors import ConfigError, int_at_least
 from drarl_sumo.reasoning.history import EGO_KIND, FEATURES, KINDS, MAP_KEY, FeatureConfig
 
 #: File format tag of ``predictor.pt``.
@@ -187,7 +187,7 @@ class CVAEConfig:
         for f in fields(self):
             value = getattr(self, f.name)
             if f.type == "int":
-                _check_int(f.name, value, minimum.get(f.name, 1))
+                int_at_least(f"CVAEConfig.{f.name}", value, minimum.get(f.name, 1))
             elif f.type == "float":
                 ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
                 if not ok:
@@ -227,11 +227,6 @@ class CVAEConfig:
         if unknown:
             raise ConfigError(f"unknown CVAEConfig fields: {unknown}")
         return cls(**dict(data))
-
-
-def _check_int(name: str, value: Any, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ConfigError(f"CVAEConfig.{name} = {value!r} (must be an integer >= {minimum})")
 
 
 def kl_annealing(config: CVAEConfig, step: int) -> float:

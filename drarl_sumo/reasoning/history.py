@@ -58,7 +58,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import operator
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -76,7 +75,7 @@ from drarl_sumo.cases import (
     validate_ego_track,
     validate_object_tracks,
 )
-from drarl_sumo.errors import CaseFormatError, ConfigError
+from drarl_sumo.errors import CaseFormatError, ConfigError, int_at_least
 from drarl_sumo.history import STATE_FIELDS, Episode, HistoryReader, _to_frame
 from drarl_sumo.sim.netgeom import MAP_LAYERS
 
@@ -154,11 +153,16 @@ class FeatureConfig:
     max_speed_mps: float = 70.0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "frame_step", _int_field("frame_step", self.frame_step, 1))
-        object.__setattr__(self, "past_frames", _int_field("past_frames", self.past_frames, 0))
-        object.__setattr__(self, "gamma", _int_field("gamma", self.gamma, 1))
-        object.__setattr__(self, "max_neighbours", _int_field("max_neighbours", self.max_neighbours, 1))
-        object.__setattr__(self, "map_cells", _int_field("map_cells", self.map_cells, 0))
+        for name, minimum in (
+            ("frame_step", 1),
+            ("past_frames", 0),
+            ("gamma", 1),
+            ("max_neighbours", 1),
+            ("map_cells", 0),
+        ):
+            object.__setattr__(
+                self, name, int_at_least(f"FeatureConfig.{name}", getattr(self, name), minimum)
+            )
         for name in ("dt", "neighbour_radius_m", "map_cell_m", "max_speed_mps"):
             value = getattr(self, name)
             ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
@@ -166,7 +170,7 @@ class FeatureConfig:
                 raise ConfigError(f"FeatureConfig.{name} = {value!r} (must be a finite number > 0)")
             object.__setattr__(self, name, float(value))
         if self.min_past_frames is not None:
-            m = _int_field("min_past_frames", self.min_past_frames, 1)
+            m = int_at_least("FeatureConfig.min_past_frames", self.min_past_frames, 1)
             if m > self.past_frames + 1:
                 raise ConfigError(
                     f"FeatureConfig.min_past_frames = {m} (must be <= past_frames + 1 = "
@@ -227,18 +231,6 @@ class FeatureConfig:
         if "kinds" in values and isinstance(values["kinds"], list):
             values["kinds"] = tuple(values["kinds"])
         return cls(**values)
-
-
-def _int_field(name: str, value: Any, minimum: int) -> int:
-    try:
-        if isinstance(value, (bool, np.bool_)):
-            raise TypeError
-        out = operator.index(value)
-    except TypeError:
-        raise ConfigError(f"FeatureConfig.{name} = {value!r} (must be an integer >= {minimum})") from None
-    if out < minimum:
-        raise ConfigError(f"FeatureConfig.{name} = {out} (must be an integer >= {minimum})")
-    return out
 
 
 # ================================================================================ track view
