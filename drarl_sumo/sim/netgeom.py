@@ -558,33 +558,30 @@ class NetRaster:
         return np.moveaxis(np.where(inside[None], vals, 0.0), 0, -1)
 
 
-def _paint_band(layer: np.ndarray, gx: FloatArray, gy: FloatArray, points: FloatArray, half_w: float) -> None:
-    """Set the cells of ``layer`` within ``half_w`` of a polyline (bbox-limited)."""
-    if len(points) < 2:
-        return
-    lo, hi = points.min(axis=0) - half_w, points.max(axis=0) + half_w
+def _paint(
+    layer: np.ndarray, gx: FloatArray, gy: FloatArray, lo: FloatArray, hi: FloatArray, covered
+) -> None:
+    """Set the cells of ``layer`` inside the box ``lo..hi`` whose centres ``covered(x, y)`` says."""
     ci = np.nonzero((gx >= lo[0]) & (gx <= hi[0]))[0]
     rj = np.nonzero((gy >= lo[1]) & (gy <= hi[1]))[0]
     if ci.size == 0 or rj.size == 0:
         return
     X, Y = np.meshgrid(gx[ci], gy[rj])
-    d = _seg_distance(points, X.ravel(), Y.ravel()).reshape(X.shape)
-    sub = layer[rj[0] : rj[-1] + 1, ci[0] : ci[-1] + 1]
-    sub[d <= half_w] = 1.0
+    hit = covered(X.ravel(), Y.ravel()).reshape(X.shape)
+    layer[rj[0] : rj[-1] + 1, ci[0] : ci[-1] + 1][hit] = 1.0
+
+
+def _paint_band(layer: np.ndarray, gx: FloatArray, gy: FloatArray, points: FloatArray, half_w: float) -> None:
+    """Set the cells of ``layer`` within ``half_w`` of a polyline."""
+    if len(points) >= 2:
+        lo, hi = points.min(axis=0) - half_w, points.max(axis=0) + half_w
+        _paint(layer, gx, gy, lo, hi, lambda x, y: _seg_distance(points, x, y) <= half_w)
 
 
 def _paint_polygon(layer: np.ndarray, gx: FloatArray, gy: FloatArray, poly: FloatArray) -> None:
-    if len(poly) < 3:
-        return
-    lo, hi = poly.min(axis=0), poly.max(axis=0)
-    ci = np.nonzero((gx >= lo[0]) & (gx <= hi[0]))[0]
-    rj = np.nonzero((gy >= lo[1]) & (gy <= hi[1]))[0]
-    if ci.size == 0 or rj.size == 0:
-        return
-    X, Y = np.meshgrid(gx[ci], gy[rj])
-    hit = _inside(poly, X.ravel(), Y.ravel()).reshape(X.shape)
-    sub = layer[rj[0] : rj[-1] + 1, ci[0] : ci[-1] + 1]
-    sub[hit] = 1.0
+    """Set the cells of ``layer`` inside a polygon."""
+    if len(poly) >= 3:
+        _paint(layer, gx, gy, poly.min(axis=0), poly.max(axis=0), lambda x, y: _inside(poly, x, y))
 
 
 def _box_average(layer: np.ndarray, k: int) -> np.ndarray:
