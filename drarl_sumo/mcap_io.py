@@ -344,8 +344,12 @@ def _check_crcs(data: bytes) -> None:
         raise CaseFormatError("crc mismatch: the data section does not match its CRC")
 
 
-def _scan(data: bytes, limits: CaseLimits) -> _Records:
-    """Read every record, validating the data-section CRC before any chunk is decompressed."""
+def _scan(data: bytes, limits: CaseLimits, *, unpack: bool = True) -> _Records:
+    """Read every record, validating the data-section CRC before any chunk is decompressed.
+
+    With ``unpack=False`` the chunks (where the messages are) are left compressed, unless no
+    metadata record stood outside them.
+    """
     reader = StreamReader(io.BytesIO(data), emit_chunks=True, validate_crcs=True, record_size_limit=len(data))
     chunks: list[Chunk] = []
     found = _Records()
@@ -368,7 +372,8 @@ def _scan(data: bytes, limits: CaseLimits) -> _Records:
         raise CaseFormatError(f"corrupt MCAP: {exc}") from None
     if not data_end_seen:  # every MCAP ends its data section with one; without it no CRC was checked
         raise CaseFormatError("corrupt MCAP: no DataEnd record closes the data section")
-    _unpack_chunks(chunks, found, limits)
+    if unpack or not found.metadata:
+        _unpack_chunks(chunks, found, limits)
     return found
 
 
@@ -627,6 +632,20 @@ def _check_net(case: Case) -> None:
             f"net hash mismatch: case net {case.net!r} has net_sha256 = {case.net_sha256!r} "
             f"but the shipped net has {shipped!r}"
         )
+
+
+def case_metadata(
+    data: bytes | bytearray | memoryview, *, limits: CaseLimits = DEFAULT_LIMITS
+) -> dict[str, str]:
+    """The ``drarl.case`` metadata of MCAP bytes (case_id, vehicle_id, net, ...), without
+    parsing the messages: a cheap look at what a file claims to be (it is not a validation).
+
+    Raises:
+        CaseFormatError: the bytes are not MCAP, or carry no (or a bad) ``drarl.case`` record.
+    """
+    data = bytes(data)
+    _check_envelope(data, limits)
+    return dict(_metadata(_scan(data, limits, unpack=False)))
 
 
 def case_from_bytes(

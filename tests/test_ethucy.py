@@ -14,7 +14,7 @@ import pytest
 from drarl_sumo.cases import EgoTrack, ObjectTracks
 from drarl_sumo.cli_reasoning import add_ethucy_parser
 from drarl_sumo.errors import CaseFormatError, ConfigError
-from drarl_sumo.reasoning.cvae import batch_from_samples
+from drarl_sumo.reasoning.cvae import INPUT_KEYS, batch_from_samples
 from drarl_sumo.reasoning.ethucy import (
     DT_S,
     ETHUCY_FEATURES,
@@ -44,15 +44,7 @@ _CANDIDATES = [  # next to the checkout (as the CLI's default), or the machine's
     Path("/work/shared/data/ethucy/raw"),
 ]
 REAL_DATA = next((p for p in _CANDIDATES if p.is_dir()), _CANDIDATES[1])
-INPUTS = (
-    "past",
-    "past_mask",
-    "kind",
-    "neighbour_past",
-    "neighbour_mask",
-    "neighbour_kind",
-    "neighbour_object",
-)
+INPUTS = (*INPUT_KEYS, "neighbour_object")
 
 
 # ---------------------------------------------------------------------------------- helpers

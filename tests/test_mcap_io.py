@@ -21,7 +21,7 @@ from mcap.writer import CompressionType
 from drarl_sumo import mcap_io, nets
 from drarl_sumo.cases import OBJECT_KINDS, Case, CaseLimits, EgoTrack, ObjectTracks, cases_equal
 from drarl_sumo.errors import CaseFormatError
-from drarl_sumo.mcap_io import case_from_bytes, case_to_bytes, read_case, write_case
+from drarl_sumo.mcap_io import case_from_bytes, case_metadata, case_to_bytes, read_case, write_case
 
 FINITE = st.floats(allow_nan=False, allow_infinity=False)
 SIZES = st.floats(min_value=1e-6, max_value=1e6)
@@ -301,3 +301,11 @@ def test_write_replaces_an_existing_file(tmp_path: Path) -> None:
     umask = os.umask(0)
     os.umask(umask)
     assert os.stat(path).st_mode & 0o777 == 0o666 & ~umask  # like open(): not mkstemp's 0600
+
+
+def test_case_metadata_reads_the_ids_without_the_messages() -> None:
+    case = make_case()
+    meta = case_metadata(case_to_bytes(case))
+    assert (meta["case_id"], meta["vehicle_id"], meta["net"]) == (case.case_id, case.vehicle_id, case.net)
+    with pytest.raises(CaseFormatError, match="not an MCAP"):
+        case_metadata(b"not an mcap at all")

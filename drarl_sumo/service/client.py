@@ -64,7 +64,7 @@ def upload_file(session, path, vehicle_id: str | None = None, *, timeout: float 
     """
     from pathlib import Path
 
-    from drarl_sumo.mcap_io import case_from_bytes
+    from drarl_sumo.mcap_io import case_metadata
 
     p = Path(path)
     try:
@@ -72,8 +72,8 @@ def upload_file(session, path, vehicle_id: str | None = None, *, timeout: float 
     except OSError as exc:
         return UploadResult(p.stem, "error", f"{p}: {exc.strerror}")
     try:
-        case = case_from_bytes(data, check_net=False)
-        case_id, vehicle = case.case_id, case.vehicle_id
+        meta = case_metadata(data)  # the ids only: the service validates the whole case
+        case_id, vehicle = meta["case_id"], meta["vehicle_id"]
     except DrarlError:
         case_id, vehicle = p.stem, "unknown"  # let the service name what is wrong with it
     return upload_bytes(session, data, case_id, vehicle_id or vehicle, timeout=timeout)

@@ -48,7 +48,6 @@ DEFAULT_MAX_UPLOAD = 64 * 2**20
 MAX_INGEST_BACKLOG = 32
 #: How long a reasoner may hold a case before it goes back to the queue [s].
 DEFAULT_LEASE_S = 600.0
-_JSON = "application/json"
 log = logging.getLogger("drarl.service")
 
 
