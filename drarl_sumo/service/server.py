@@ -126,6 +126,7 @@ class IngestRole:
 
     def __post_init__(self) -> None:
         self.started = time.time()
+        self.versions = versions()  # read once: installed packages do not change under a process
         self.store = CaseStore(self.data_dir, exclusive=True)
         alive = {name for role, name in self._alive() if role == "reasoner"}
         self.reconciled = self.store.reconcile(meta_from_bytes, alive_workers=alive)
@@ -292,7 +293,7 @@ class IngestRole:
                     {
                         "counts": self.store.counts(),
                         "queue_length": self.store.queue_length(),
-                        "versions": versions(),
+                        "versions": self.versions,
                         "uptime_s": round(time.time() - self.started, 3),
                         "roles": sorted({f"{r}/{n}" for r, n in alive}),
                         "reconciled_at_start": vars(self.reconciled),
