@@ -46,15 +46,39 @@ _STATE_FIELDS = ("x", "y", "yaw", "vx", "vy")
 class CaseLimits:
     """Upper bounds that protect readers from oversized or hostile cases.
 
+    Reading a case never holds more than a bounded amount of memory, whatever the bytes claim:
+    the file itself (``max_bytes``), at most ``max_decoded_bytes`` of decompressed chunk data
+    (decoded one chunk at a time, each at most ``max_chunk_bytes``), one JSON message at a time
+    (:func:`max_message_bytes`), and the case's arrays (at most ``max_object_frames`` cells of
+    ``(N, T)``). ``drarl_sumo.mcap_io`` states the resulting peak (README, "Case format").
+
     Attributes:
         max_objects: most surrounding objects in one case.
         max_frames: most frames in one case (36 000 = one hour at 0.1 s).
         max_bytes: largest serialised (MCAP) case [bytes]; checked before parsing.
+        max_object_frames: most cells ``N x T`` of the object arrays (objects times frames,
+            present or not): 2 000 000 is e.g. 200 objects over 16.7 minutes.
+        max_decoded_bytes: most decompressed chunk bytes in one case [bytes], summed over the
+            chunks (a decompression bomb is refused before it is inflated).
+        max_chunk_bytes: largest decompressed chunk [bytes] (MCAP writers use 1-4 MiB).
+        require_crcs: refuse files without CRCs (a zero data-section or chunk CRC means "not
+            computed", and then corruption in transit goes unnoticed). Valid MCAP may omit them;
+            ``--allow-no-crc`` (False here) accepts such files.
     """
 
     max_objects: int = 1000
     max_frames: int = 36000
-    max_bytes: int = 256 * 2**20
+    max_bytes: int = 64 * 2**20
+    max_object_frames: int = 2_000_000
+    max_decoded_bytes: int = 128 * 2**20
+    max_chunk_bytes: int = 32 * 2**20
+    require_crcs: bool = True
+
+    def max_message_bytes(self, topic_objects: bool) -> int:
+        """Largest JSON message accepted [bytes]: 4 KiB for an ``/ego`` or ``/disengagement``
+        message, plus 1 KiB per object (``max_objects``) for an ``/objects`` message, so that no
+        single message is parsed beyond what the object limit allows."""
+        return 4096 + (self.max_objects * 1024 if topic_objects else 0)
 
 
 #: The default limits (a module constant, usable as a default argument).

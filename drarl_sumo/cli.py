@@ -85,6 +85,7 @@ def _limits(args: argparse.Namespace):
         max_objects=args.max_objects or base.max_objects,
         max_frames=args.max_frames or base.max_frames,
         max_bytes=args.max_bytes or base.max_bytes,
+        require_crcs=not args.allow_no_crc,
     )
 
 
@@ -92,6 +93,9 @@ def _add_limit_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-objects", type=_positive_int, default=None, help="reject cases with more objects")
     p.add_argument("--max-frames", type=_positive_int, default=None, help="reject cases with more frames")
     p.add_argument("--max-bytes", type=_positive_int, default=None, help="reject files larger than this")
+    p.add_argument(
+        "--allow-no-crc", action="store_true", help="accept files written without MCAP data/chunk CRCs"
+    )
 
 
 def _print_json(obj: object) -> None:

@@ -29,17 +29,18 @@ import math
 import os
 import struct
 import zlib
+from array import array
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, DataEnd, Message, Metadata, Schema
-from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -277,30 +278,22 @@ def write_case(case: Case, path: str | os.PathLike[str], *, limits: CaseLimits |
 
 
 # ==================================================================================== reading
-
-
-@dataclass
-class _Records:
-    """What one pass over an MCAP file found, messages per channel in file order."""
-
-    metadata: list[Metadata] = field(default_factory=list)
-    schemas: dict[int, Schema] = field(default_factory=dict)
-    channels: dict[int, Channel] = field(default_factory=dict)
-    messages: dict[int, list[Message]] = field(default_factory=dict)
-
-    def add(self, record: Any) -> None:
-        if isinstance(record, Message):
-            self.messages.setdefault(record.channel_id, []).append(record)
-        elif isinstance(record, Channel):
-            self.channels.setdefault(record.id, record)
-        elif isinstance(record, Schema):
-            self.schemas.setdefault(record.id, record)
-        elif isinstance(record, Metadata):
-            self.metadata.append(record)
+#
+# Reading is one pass over the records, in file order, that never holds more than a bounded
+# amount of memory whatever the bytes claim (CaseLimits): chunks are decompressed one at a time
+# into a buffer of exactly the size their header claims (a frame that would produce more, or
+# ends elsewhere, is refused before it is inflated), every message is checked against the count
+# and size limits as it is read and parsed at once into compact arrays, and the messages of
+# other channels are dropped. Pitfalls of the libraries this replaces:
+# * ``zstandard.decompress(data, max_output_size=n)`` ignores ``n`` when the frame header states
+#   its own content size (a 16 KB frame that says 512 MiB gets 512 MiB);
+# * ``lz4.frame.decompress`` has no cap at all;
+# * mcap's ``breakup_chunk`` trusts ``uncompressed_size`` and skips the CRC check when it is 0,
+#   and its records (each a copy of its bytes) are all kept before any limit applies.
 
 
 def _check_envelope(data: bytes, limits: CaseLimits) -> None:
-    """Checks that need no parsing: size, magic at both ends."""
+    """Checks that need no parsing: size, magic at both ends, the footer's CRCs."""
     if len(data) == 0:
         raise CaseFormatError("empty: 0 bytes (not an MCAP file)")
     if len(data) > limits.max_bytes:
@@ -312,14 +305,18 @@ def _check_envelope(data: bytes, limits: CaseLimits) -> None:
         raise CaseFormatError(f"not an MCAP: bad magic {head!r} (expected {MAGIC!r})")
     if len(data) < 2 * len(MAGIC) or data[-len(MAGIC) :] != MAGIC:
         raise CaseFormatError(f"truncated MCAP: {len(data)} bytes and no closing magic (file cut short?)")
-    _check_crcs(data)
+    _check_crcs(data, limits)
 
 
-def _check_crcs(data: bytes) -> None:
+_NO_CRC = "(written without CRCs; read it with --allow-no-crc if your fleet cannot write them)"
+
+
+def _check_crcs(data: bytes, limits: CaseLimits) -> None:
     """Check the summary and data-section CRCs named by the footer before parsing anything.
 
     Structures that do not look like a plain MCAP v0 footer / DataEnd are left to the
-    stream reader, which validates the data-section CRC itself.
+    stream reader, which validates the data-section CRC itself (and :class:`_Scan` then
+    requires a non-zero one).
     """
     footer_pos = len(data) - len(MAGIC) - _FOOTER.size
     if footer_pos < len(MAGIC):
@@ -340,65 +337,249 @@ def _check_crcs(data: bytes) -> None:
     opcode, length, data_crc = _DATA_END.unpack_from(data, data_end_pos)
     if opcode != Opcode.DATA_END or length != _DATA_END.size - 9:
         return
+    if data_crc == 0 and limits.require_crcs:
+        raise CaseFormatError(f"no crc: the data section has no CRC {_NO_CRC}")
     if data_crc and zlib.crc32(data[:data_end_pos]) != data_crc:
         raise CaseFormatError("crc mismatch: the data section does not match its CRC")
 
 
-def _scan(data: bytes, limits: CaseLimits, *, unpack: bool = True) -> _Records:
-    """Read every record, validating the data-section CRC before any chunk is decompressed.
-
-    With ``unpack=False`` the chunks (where the messages are) are left compressed, unless no
-    metadata record stood outside them.
-    """
-    reader = StreamReader(io.BytesIO(data), emit_chunks=True, validate_crcs=True, record_size_limit=len(data))
-    chunks: list[Chunk] = []
-    found = _Records()
-    data_end_seen = False
+def _zstd_exact(data: bytes, size: int, window: int) -> bytes:
+    """The one zstd frame in ``data``, which must decompress to exactly ``size`` bytes."""
     try:
-        for record in reader.records:
-            if isinstance(record, Chunk):
-                chunks.append(record)
-            elif isinstance(record, DataEnd):
-                data_end_seen = True
-            else:
-                found.add(record)
-    except CRCValidationError as exc:
-        raise CaseFormatError(f"crc mismatch: {exc}") from None
-    except (EndOfFile, RecordLengthLimitExceeded) as exc:
-        raise CaseFormatError(
-            f"truncated MCAP: a record runs past the end of the file ({exc or 'EOF'})"
-        ) from None
-    except (McapError, ValueError, struct.error) as exc:
-        raise CaseFormatError(f"corrupt MCAP: {exc}") from None
-    if not data_end_seen:  # every MCAP ends its data section with one; without it no CRC was checked
-        raise CaseFormatError("corrupt MCAP: no DataEnd record closes the data section")
-    if unpack or not found.metadata:
-        _unpack_chunks(chunks, found, limits)
-    return found
+        declared = zstandard.get_frame_parameters(data).content_size
+    except zstandard.ZstdError as exc:
+        raise ValueError(f"not a zstd frame ({exc})") from None
+    if declared not in (zstandard.CONTENTSIZE_UNKNOWN, size):
+        # checked first: with a declared size, decompress() allocates it whatever the cap says
+        raise ValueError(f"its zstd frame holds {declared} bytes")
+    dctx = zstandard.ZstdDecompressor(max_window_size=window)
+    try:
+        out = dctx.decompress(data, max_output_size=size, allow_extra_data=False)
+    except zstandard.ZstdError as exc:
+        raise ValueError(f"zstd: {exc}") from None
+    if len(out) != size:
+        raise ValueError(f"its zstd frame holds {len(out)} bytes")
+    return out
 
 
-def _unpack_chunks(chunks: list[Chunk], found: _Records, limits: CaseLimits) -> None:
-    """Decompress the chunks in file order, checking each one's CRC, into ``found``."""
-    for n, chunk in enumerate(chunks):
-        if chunk.uncompressed_size > limits.max_bytes:
-            raise CaseFormatError(
-                f"too many bytes: chunk {n} holds {chunk.uncompressed_size} bytes "
-                f"> max_bytes = {limits.max_bytes}"
+def _lz4_exact(data: bytes, size: int) -> bytes:
+    """The one lz4 frame in ``data``, which must decompress to exactly ``size`` bytes."""
+    import lz4.frame
+
+    decompressor = lz4.frame.LZ4FrameDecompressor()
+    try:
+        out = decompressor.decompress(data, max_length=size + 1)  # one byte more tells "too much"
+    except RuntimeError as exc:
+        raise ValueError(f"lz4: {exc}") from None
+    if len(out) > size:
+        raise ValueError("its lz4 frame holds more bytes")
+    if len(out) < size or not decompressor.eof:
+        raise ValueError(
+            f"its lz4 frame ends after {len(out)} bytes" if decompressor.eof else "lz4 frame cut"
+        )
+    if decompressor.unused_data:
+        raise ValueError(f"{len(decompressor.unused_data)} bytes follow its lz4 frame")
+    return out
+
+
+def _chunk_records(buf: bytes, n: int) -> Iterator[Schema | Channel | Message | None]:
+    """The records of one decompressed chunk (None for record kinds a chunk may carry that
+    reading does not need); a message's ``data`` is a view of ``buf``, not a copy."""
+    view = memoryview(buf)
+    pos = 0
+    while pos < len(buf):
+        if pos + 9 > len(buf):
+            raise CaseFormatError(f"corrupt MCAP: chunk {n} ends inside a record header")
+        opcode, length = _RECORD_HEAD.unpack_from(buf, pos)
+        if opcode == 0:  # reserved: never written, but what a run of zeros would parse as
+            raise CaseFormatError(f"corrupt MCAP: chunk {n} holds a record of opcode 0x00 (reserved)")
+        start, pos = pos + 9, pos + 9 + length
+        if pos > len(buf):
+            raise CaseFormatError(f"corrupt MCAP: chunk {n} has a record of {length} bytes past its end")
+        if opcode == Opcode.MESSAGE:
+            if length < _MESSAGE_HEAD.size:
+                raise CaseFormatError(f"corrupt MCAP: chunk {n} has a message record of {length} bytes")
+            channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(buf, start)
+            yield Message(
+                channel_id=channel_id,
+                sequence=sequence,
+                log_time=log_time,
+                publish_time=publish_time,
+                data=view[start + _MESSAGE_HEAD.size : pos],  # type: ignore[arg-type]
             )
+        elif opcode in (Opcode.CHANNEL, Opcode.SCHEMA):
+            stream = ReadDataStream(io.BytesIO(view[start:pos]))
+            try:
+                yield Channel.read(stream) if opcode == Opcode.CHANNEL else Schema.read(stream)
+            except (McapError, ValueError, struct.error, UnicodeDecodeError) as exc:
+                raise CaseFormatError(f"corrupt MCAP: chunk {n}: bad record ({exc})") from None
+        else:
+            yield None
+
+
+_RECORD_HEAD = struct.Struct("<BQ")
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+
+class _Scan:
+    """One pass over an MCAP file's records, routed as they are read (see the section comment).
+
+    With ``messages=False`` only the top-level records are read (the chunks, where the
+    messages are, are skipped): :func:`case_metadata`'s cheap look at the metadata.
+    """
+
+    def __init__(self, limits: CaseLimits, *, messages: bool = True) -> None:
+        self.limits = limits
+        self.messages = messages
+        self.metadata: list[Metadata] = []
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self.ego = _EgoTable(limits)
+        self.objects = _ObjectTable(limits)
+        self.disengagements: list[float] = []
+        self.decoded = 0
+        self.chunks = 0
+        self._topic_of: dict[int, str | None] = {}  # channel id -> our topic (checked), or None
+
+    def run(self, data: bytes) -> _Scan:
+        reader = StreamReader(
+            io.BytesIO(data), emit_chunks=True, validate_crcs=True, record_size_limit=len(data)
+        )
+        data_end: DataEnd | None = None
         try:
-            inner = breakup_chunk(chunk, validate_crc=True)
+            for record in reader.records:
+                if isinstance(record, Chunk):
+                    if self.messages:
+                        self._chunk(record)
+                    self.chunks += 1
+                elif isinstance(record, DataEnd):
+                    data_end = record
+                elif isinstance(record, Metadata):
+                    self.metadata.append(record)
+                elif isinstance(record, (Schema, Channel, Message)):
+                    self._record(record)
         except CRCValidationError as exc:
-            raise CaseFormatError(f"crc mismatch: chunk {n}: {exc}") from None
-        except (zstandard.ZstdError, RuntimeError, McapError, ValueError, struct.error) as exc:
+            raise CaseFormatError(f"crc mismatch: {exc}") from None
+        except (EndOfFile, RecordLengthLimitExceeded) as exc:
+            raise CaseFormatError(
+                f"truncated MCAP: a record runs past the end of the file ({exc or 'EOF'})"
+            ) from None
+        except (McapError, ValueError, struct.error, UnicodeDecodeError) as exc:
+            raise CaseFormatError(f"corrupt MCAP: {exc}") from None
+        if data_end is None:  # every MCAP ends its data section with one; without it no CRC was checked
+            raise CaseFormatError("corrupt MCAP: no DataEnd record closes the data section")
+        if data_end.data_section_crc == 0 and self.limits.require_crcs:
+            raise CaseFormatError(f"no crc: the data section has no CRC {_NO_CRC}")
+        return self
+
+    def _chunk(self, chunk: Chunk) -> None:
+        """Decompress one chunk within the budgets, check its CRC, route its records."""
+        n, limits, claimed = self.chunks, self.limits, chunk.uncompressed_size
+        if claimed > limits.max_chunk_bytes:
+            raise CaseFormatError(
+                f"too many bytes: chunk {n} claims {claimed} decompressed bytes "
+                f"> max_chunk_bytes = {limits.max_chunk_bytes}"
+            )
+        if self.decoded + claimed > limits.max_decoded_bytes:
+            raise CaseFormatError(
+                f"too many bytes: chunks 0-{n} decompress to {self.decoded + claimed} bytes "
+                f"> max_decoded_bytes = {limits.max_decoded_bytes}"
+            )
+        if chunk.uncompressed_crc == 0 and limits.require_crcs:
+            raise CaseFormatError(f"no crc: chunk {n} has no CRC {_NO_CRC}")
+        try:
+            if chunk.compression == "zstd":
+                buf = _zstd_exact(chunk.data, claimed, limits.max_chunk_bytes)
+            elif chunk.compression == "lz4":
+                buf = _lz4_exact(chunk.data, claimed)
+            elif chunk.compression == "":
+                buf = chunk.data
+                if len(buf) != claimed:
+                    raise ValueError(f"it holds {len(buf)} bytes")
+            else:
+                raise CaseFormatError(
+                    f"corrupt MCAP: chunk {n} has unknown compression {chunk.compression!r}"
+                )
+        except ValueError as exc:
             # a flipped byte in compressed data often breaks decompression before the CRC check
             raise CaseFormatError(
-                f"crc mismatch: chunk {n} is corrupt ({type(exc).__name__}: {exc})"
+                f"crc mismatch: chunk {n} is corrupt: it claims {claimed} bytes but {exc}"
             ) from None
-        for record in inner:
-            found.add(record)
+        self.decoded += claimed
+        if chunk.uncompressed_crc and zlib.crc32(buf) != chunk.uncompressed_crc:
+            raise CaseFormatError(f"crc mismatch: chunk {n} does not match its CRC")
+        for record in _chunk_records(buf, n):
+            if record is not None:
+                self._record(record)
+
+    def _record(self, record: Schema | Channel | Message) -> None:
+        if isinstance(record, Message):
+            self._message(record)
+        elif isinstance(record, Channel):
+            known = self.channels.setdefault(record.id, record)
+            if record.topic in SCHEMAS and known is record:
+                for other in self.channels.values():
+                    if other is not record and other.topic == record.topic:
+                        raise CaseFormatError(f"duplicate channel: {record.topic!r} is declared 2 times")
+        else:
+            self.schemas.setdefault(record.id, record)
+
+    def _message(self, message: Message) -> None:
+        topic = self._topic_of.get(message.channel_id, "")
+        if topic == "":
+            channel = self.channels.get(message.channel_id)
+            if channel is None:
+                raise CaseFormatError(
+                    f"corrupt MCAP: a message on channel {message.channel_id} comes before its Channel record"
+                )
+            topic = self._topic_of[message.channel_id] = (
+                _check_channel(channel, self.schemas) if channel.topic in SCHEMAS else None
+            )
+        if topic is None:
+            return  # another channel's message: not part of the case, not kept
+        limit = self.limits.max_message_bytes(topic == TOPIC_OBJECTS)
+        if len(message.data) > limit:
+            raise CaseFormatError(
+                f"too many bytes: a {topic} message of {len(message.data)} bytes > {limit} "
+                f"(max_objects = {self.limits.max_objects} allows that much)"
+            )
+        if topic == TOPIC_EGO:
+            self.ego.add(message)
+        elif topic == TOPIC_OBJECTS:
+            self.objects.add_frame(message)
+        else:
+            if self.disengagements:
+                raise CaseFormatError(
+                    f"bad disengagement: {TOPIC_DISENGAGEMENT} has more than 1 message (expected exactly 1)"
+                )
+            body = _load(TOPIC_DISENGAGEMENT, 0, message)
+            self.disengagements.append(_number(body, "t", f"{TOPIC_DISENGAGEMENT} message 0"))
+
+    def check_channels(self) -> None:
+        """Every topic of the case is declared (a channel without messages is still checked)."""
+        for topic in SCHEMAS:
+            matches = [c for c in self.channels.values() if c.topic == topic]
+            if not matches:
+                raise CaseFormatError(f"missing channel: {topic!r}")
+            _check_channel(matches[0], self.schemas)
 
 
-def _metadata(found: _Records) -> dict[str, str]:
+def _check_channel(channel: Channel, schemas: dict[int, Schema]) -> str:
+    """The topic of one of the case's channels, after checking its encoding and schema."""
+    topic = channel.topic
+    if channel.message_encoding != MessageEncoding.JSON:
+        raise CaseFormatError(
+            f"bad channel: {topic!r} has message encoding {channel.message_encoding!r} (expected 'json')"
+        )
+    expected = SCHEMAS[topic][0]
+    schema = schemas.get(channel.schema_id)
+    if schema is None or schema.name != expected:
+        name = None if schema is None else schema.name
+        raise CaseFormatError(f"bad channel: {topic!r} has schema {name!r} (expected {expected!r})")
+    return topic
+
+
+def _metadata(found: _Scan) -> dict[str, str]:
     records = [m for m in found.metadata if m.name == METADATA_NAME]
     if not records:
         raise CaseFormatError(f"missing metadata: no {METADATA_NAME!r} metadata record")
@@ -440,28 +621,10 @@ def _metadata_route(meta: dict[str, str]) -> tuple[str, ...]:
     return tuple(route)
 
 
-def _channel_messages(found: _Records, topic: str) -> list[Message]:
-    matches = [c for c in found.channels.values() if c.topic == topic]
-    if not matches:
-        raise CaseFormatError(f"missing channel: {topic!r}")
-    if len(matches) > 1:
-        raise CaseFormatError(f"duplicate channel: {topic!r} is declared {len(matches)} times")
-    channel = matches[0]
-    if channel.message_encoding != MessageEncoding.JSON:
-        raise CaseFormatError(
-            f"bad channel: {topic!r} has message encoding {channel.message_encoding!r} (expected 'json')"
-        )
-    expected = SCHEMAS[topic][0]
-    schema = found.schemas.get(channel.schema_id)
-    if schema is None or schema.name != expected:
-        name = None if schema is None else schema.name
-        raise CaseFormatError(f"bad channel: {topic!r} has schema {name!r} (expected {expected!r})")
-    return found.messages.get(channel.id, [])
-
-
 def _load(topic: str, k: int, message: Message) -> dict[str, Any]:
+    data = message.data
     try:
-        body = json.loads(message.data)
+        body = json.loads(data.tobytes() if isinstance(data, memoryview) else data)
     except (ValueError, RecursionError) as exc:
         raise CaseFormatError(f"bad message: {topic} message {k} is not JSON ({exc})") from None
     if not isinstance(body, dict):
@@ -491,83 +654,150 @@ def _frame_time(topic: str, k: int, body: dict[str, Any]) -> float:
     return _number(body, "t", f"{topic} message {k}")
 
 
-@dataclass
-class _EgoFrames:
-    t: np.ndarray
-    track: EgoTrack
+class _EgoTable:
+    """``/ego`` frames as they are read: rows ``(t, x, y, yaw, vx, vy, length, width)``."""
 
+    def __init__(self, limits: CaseLimits) -> None:
+        self.limits = limits
+        self.rows = array("d")
+        self.count = 0
 
-def _parse_ego(messages: list[Message], limits: CaseLimits) -> _EgoFrames:
-    if not messages:
-        raise CaseFormatError(f"empty case: {TOPIC_EGO} has no messages (0 frames)")
-    if len(messages) > limits.max_frames:
-        raise CaseFormatError(f"too many frames: {len(messages)} frames > max_frames = {limits.max_frames}")
-    rows = np.empty((len(messages), 8))
-    for k, message in enumerate(messages):
+    def add(self, message: Message) -> None:
+        k = self.count
+        if k >= self.limits.max_frames:
+            raise CaseFormatError(
+                f"too many frames: more than max_frames = {self.limits.max_frames} {TOPIC_EGO} messages"
+            )
         body = _load(TOPIC_EGO, k, message)
         t = _frame_time(TOPIC_EGO, k, body)
-        if k and t <= rows[k - 1, 0]:
+        if k and t <= self.rows[8 * (k - 1)]:
             raise CaseFormatError(
                 f"time not increasing: {TOPIC_EGO} frame {k} t = {t!r} "
-                f"<= previous t = {float(rows[k - 1, 0])!r}"
+                f"<= previous t = {self.rows[8 * (k - 1)]!r}"
             )
         where = f"{TOPIC_EGO} t={t!r}"
-        rows[k, 0] = t
-        rows[k, 1:] = [_number(body, key, where) for key in (*_STATE, *_BOX)]
-    track = EgoTrack(*rows[:, 1:6].T, length_m=float(rows[0, 6]), width_m=float(rows[0, 7]))
-    return _EgoFrames(t=rows[:, 0].copy(), track=track)
+        self.rows.extend([t, *(_number(body, key, where) for key in (*_STATE, *_BOX))])
+        self.count += 1
+
+    def frames(self) -> tuple[np.ndarray, EgoTrack]:
+        """(frame times (T,), the ego track)."""
+        if not self.count:
+            raise CaseFormatError(f"empty case: {TOPIC_EGO} has no messages (0 frames)")
+        rows = np.frombuffer(self.rows, dtype=np.float64).reshape(-1, 8)
+        track = EgoTrack(*rows[:, 1:6].T, length_m=float(rows[0, 6]), width_m=float(rows[0, 7]))
+        return rows[:, 0].copy(), track
 
 
-@dataclass
 class _ObjectTable:
-    """Objects by first appearance while /objects is parsed; flat lists of observations."""
+    """``/objects`` frames as they are read: objects by first appearance, and every observation
+    in compact arrays (8 bytes a number, not a Python float) until :meth:`tracks` lays them out.
 
-    index: dict[str, int] = field(default_factory=dict)
-    kinds: list[str] = field(default_factory=list)
-    sizes: list[tuple[float, float]] = field(default_factory=list)
-    rows: list[int] = field(default_factory=list)
-    frames: list[int] = field(default_factory=list)
-    values: list[list[float]] = field(default_factory=list)
+    An object's box size is the same in every frame (the format's rule: a case holds one size
+    per object); a frame that lists another size is refused, not silently dropped.
+    """
 
-    def add(self, k: int, t: float, obj: Any, limits: CaseLimits, seen: set[str]) -> None:
+    def __init__(self, limits: CaseLimits) -> None:
+        self.limits = limits
+        self.index: dict[str, int] = {}
+        self.kinds: list[str] = []
+        self.sizes: list[tuple[float, float]] = []
+        self.times = array("d")  # the t of each /objects message, checked against /ego at the end
+        self.rows = array("i")
+        self.frames = array("i")
+        self.values = array("d")
+
+    def add_frame(self, message: Message) -> None:
+        k = len(self.times)
+        if k >= self.limits.max_frames:
+            raise CaseFormatError(
+                f"too many frames: more than max_frames = {self.limits.max_frames} {TOPIC_OBJECTS} messages"
+            )
+        body = _load(TOPIC_OBJECTS, k, message)
+        t = _frame_time(TOPIC_OBJECTS, k, body)
+        listed = body.get("objects")
+        if not isinstance(listed, list):
+            raise CaseFormatError(
+                f"bad message: {TOPIC_OBJECTS} t={t!r} field 'objects' = {_short(listed)} is not a list"
+            )
+        if len(listed) > self.limits.max_objects:
+            raise CaseFormatError(
+                f"too many objects: {len(listed)} listed at {TOPIC_OBJECTS} t={t!r} "
+                f"> max_objects = {self.limits.max_objects}"
+            )
+        seen: set[str] = set()
+        for obj in listed:
+            self._add(k, t, obj, seen)
+        self.times.append(t)
+
+    def _add(self, k: int, t: float, obj: Any, seen: set[str]) -> None:
         if not isinstance(obj, dict):
-            raise CaseFormatError(f"bad message: {TOPIC_OBJECTS} t={t!r} lists a non-object {obj!r}")
+            raise CaseFormatError(f"bad message: {TOPIC_OBJECTS} t={t!r} lists a non-object {_short(obj)}")
         obj_id, kind = obj.get("id"), obj.get("kind")
         if not isinstance(obj_id, str) or not obj_id:
-            raise CaseFormatError(f"empty id: {TOPIC_OBJECTS} t={t!r} object id = {obj_id!r}")
-        where = f"{TOPIC_OBJECTS} t={t!r} object {obj_id!r}"
+            raise CaseFormatError(f"empty id: {TOPIC_OBJECTS} t={t!r} object id = {_short(obj_id)}")
+        where = f"{TOPIC_OBJECTS} t={t!r} object {_short(obj_id)}"
         if obj_id in seen:
-            raise CaseFormatError(f"duplicate object id: {obj_id!r} listed twice at {TOPIC_OBJECTS} t={t!r}")
+            raise CaseFormatError(
+                f"duplicate object id: {_short(obj_id)} listed twice at {TOPIC_OBJECTS} t={t!r}"
+            )
         seen.add(obj_id)
         if kind not in OBJECT_KINDS:
-            raise CaseFormatError(f"unknown kind: {where} kind = {kind!r} (known: {', '.join(OBJECT_KINDS)})")
+            raise CaseFormatError(
+                f"unknown kind: {where} kind = {_short(kind)} (known: {', '.join(OBJECT_KINDS)})"
+            )
         values = [_number(obj, key, where) for key in (*_STATE, *_BOX)]
+        size = (values[5], values[6])
         row = self.index.get(obj_id)
         if row is None:
-            if len(self.index) >= limits.max_objects:
+            if len(self.index) >= self.limits.max_objects:
                 raise CaseFormatError(
-                    f"too many objects: more than max_objects = {limits.max_objects} "
-                    f"(object {obj_id!r} at t={t!r})"
+                    f"too many objects: more than max_objects = {self.limits.max_objects} "
+                    f"(object {_short(obj_id)} at t={t!r})"
                 )
             row = self.index[obj_id] = len(self.kinds)
             self.kinds.append(kind)
-            self.sizes.append((values[5], values[6]))
+            self.sizes.append(size)
         elif kind != self.kinds[row]:
             raise CaseFormatError(
-                f"object kind changes: {obj_id!r} was {self.kinds[row]!r}, "
+                f"object kind changes: {_short(obj_id)} was {self.kinds[row]!r}, "
                 f"is {kind!r} at {TOPIC_OBJECTS} t={t!r}"
+            )
+        elif size != self.sizes[row]:
+            first = self.sizes[row]
+            raise CaseFormatError(
+                f"object size changes: {_short(obj_id)} was {first[0]!r} x {first[1]!r} m, "
+                f"is {size[0]!r} x {size[1]!r} m at {TOPIC_OBJECTS} t={t!r} (one size per object)"
             )
         self.rows.append(row)
         self.frames.append(k)
-        self.values.append(values[:5])
+        self.values.extend(values[:5])
 
-    def tracks(self, T: int) -> ObjectTracks:
-        N = len(self.kinds)
+    def tracks(self, t: np.ndarray) -> ObjectTracks:
+        """The (N, T) tracks, once every frame is read; ``t`` are the /ego frame times."""
+        T, N = len(t), len(self.kinds)
+        if len(self.times) != T:
+            raise CaseFormatError(
+                f"frame times disagree: {TOPIC_EGO} has {T} messages, {TOPIC_OBJECTS} has {len(self.times)}"
+            )
+        times = np.frombuffer(self.times, dtype=np.float64)
+        off = np.flatnonzero(times != t)
+        if off.size:
+            k = int(off[0])
+            raise CaseFormatError(
+                f"frame times disagree: frame {k} is t = {float(t[k])!r} on {TOPIC_EGO} "
+                f"but t = {float(times[k])!r} on {TOPIC_OBJECTS}"
+            )
+        if self.limits.max_object_frames < N * T:
+            raise CaseFormatError(
+                f"too many object frames: {N} objects x {T} frames = {N * T} "
+                f"> max_object_frames = {self.limits.max_object_frames}"
+            )
         state = np.full((5, N, T), np.nan)
         valid = np.zeros((N, T), dtype=bool)
         if self.rows:
-            rows, frames = np.asarray(self.rows), np.asarray(self.frames)
-            state[:, rows, frames] = np.asarray(self.values).T
+            rows = np.frombuffer(self.rows, dtype=np.int32)
+            frames = np.frombuffer(self.frames, dtype=np.int32)
+            state[:, rows, frames] = np.frombuffer(self.values, dtype=np.float64).reshape(-1, 5).T
             valid[rows, frames] = True
         sizes = np.asarray(self.sizes, dtype=np.float64).reshape(N, 2)
         return ObjectTracks(
@@ -580,37 +810,19 @@ class _ObjectTable:
         )
 
 
-def _parse_objects(messages: list[Message], t: np.ndarray, limits: CaseLimits) -> ObjectTracks:
-    if len(messages) != len(t):
-        raise CaseFormatError(
-            f"frame times disagree: {TOPIC_EGO} has {len(t)} messages, {TOPIC_OBJECTS} has {len(messages)}"
-        )
-    table = _ObjectTable()
-    for k, message in enumerate(messages):
-        body = _load(TOPIC_OBJECTS, k, message)
-        t_k = _frame_time(TOPIC_OBJECTS, k, body)
-        if t_k != t[k]:
-            raise CaseFormatError(
-                f"frame times disagree: frame {k} is t = {float(t[k])!r} on {TOPIC_EGO} "
-                f"but t = {t_k!r} on {TOPIC_OBJECTS}"
-            )
-        listed = body.get("objects")
-        if not isinstance(listed, list):
-            raise CaseFormatError(
-                f"bad message: {TOPIC_OBJECTS} t={t_k!r} field 'objects' = {listed!r} is not a list"
-            )
-        seen: set[str] = set()
-        for obj in listed:
-            table.add(k, t_k, obj, limits, seen)
-    return table.tracks(len(t))
+def _short(value: Any) -> str:
+    """``repr(value)`` for an error message, cut when long (a hostile id may be 60 000 chars)."""
+    text = repr(value)
+    return text if len(text) <= 80 else f"{text[:64]}... ({len(text)} chars)"
 
 
-def _parse_disengagement(messages: list[Message], metadata_d: float) -> float:
-    if len(messages) != 1:
+def _disengagement(found: _Scan, metadata_d: float) -> float:
+    if len(found.disengagements) != 1:
         raise CaseFormatError(
-            f"bad disengagement: {TOPIC_DISENGAGEMENT} has {len(messages)} messages (expected exactly 1)"
+            f"bad disengagement: {TOPIC_DISENGAGEMENT} has {len(found.disengagements)} messages "
+            "(expected exactly 1)"
         )
-    d = _number(_load(TOPIC_DISENGAGEMENT, 0, messages[0]), "t", f"{TOPIC_DISENGAGEMENT} message 0")
+    d = found.disengagements[0]
     if d != metadata_d:
         raise CaseFormatError(
             f"bad disengagement: {TOPIC_DISENGAGEMENT} t = {d!r} "
@@ -645,7 +857,7 @@ def case_metadata(
     """
     data = bytes(data)
     _check_envelope(data, limits)
-    return dict(_metadata(_scan(data, limits, unpack=False)))
+    return dict(_metadata(_Scan(limits, messages=False).run(data)))
 
 
 def case_from_bytes(
@@ -667,29 +879,27 @@ def case_from_bytes(
     """
     data = bytes(data)
     _check_envelope(data, limits)
-    found = _scan(data, limits)
+    found = _Scan(limits).run(data)
     meta = _metadata(found)
     dt = _metadata_float(meta, "dt")
     metadata_d = _metadata_float(meta, "disengagement_time")
     route = _metadata_route(meta)
-    ego_messages = _channel_messages(found, TOPIC_EGO)
-    object_messages = _channel_messages(found, TOPIC_OBJECTS)
-    disengagement_messages = _channel_messages(found, TOPIC_DISENGAGEMENT)
-    ego = _parse_ego(ego_messages, limits)
-    objects = _parse_objects(object_messages, ego.t, limits)
-    d = _parse_disengagement(disengagement_messages, metadata_d)
+    found.check_channels()
+    t, ego = found.ego.frames()
+    objects = found.objects.tracks(t)
+    d = _disengagement(found, metadata_d)
     case = Case(
         case_id=meta["case_id"],
         vehicle_id=meta["vehicle_id"],
         net=meta["net"],
         net_sha256=meta["net_sha256"],
         dt=dt,
-        t=ego.t,
+        t=t,
         ego_route=route,
         disengagement_time=d,
         source=meta["source"],
         created_at=meta["created_at"],
-        ego=ego.track,
+        ego=ego,
         objects=objects,
     ).validate(limits)
     if check_net:

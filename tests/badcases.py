@@ -382,7 +382,13 @@ BAD_CASES: dict[str, BadCase] = {
     "empty": BadCase(lambda tmp: _bytes(tmp, "empty", b""), "empty"),
     "truncated": BadCase(_truncated, "truncated"),
     "crc_mismatch": BadCase(_crc_in_data, "crc mismatch"),
-    "crc_mismatch_chunk": BadCase(_crc_in_chunk, "crc mismatch"),
+    # a file without a data-section CRC is refused by default ("no crc"); read without that
+    # requirement, the flipped byte is still caught by the chunk's own CRC
+    "crc_mismatch_chunk": BadCase(_crc_in_chunk, "crc mismatch", limits=CaseLimits(require_crcs=False)),
+    "no_data_crc": BadCase(
+        lambda tmp: _bytes(tmp, "no_data_crc", raw_mcap_bytes(raw_from_case(make_case()), data_crcs=False)),
+        "no crc",
+    ),
     "unknown_schema_version": BadCase(
         lambda tmp: _raw(tmp, "unknown_schema_version", _set_metadata("schema_version", "drarl.case/99")),
         "unknown schema version: schema_version = 'drarl.case/99'",

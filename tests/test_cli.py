@@ -38,6 +38,7 @@ def _limit_args(limits: CaseLimits | None) -> list[str]:
         str(limits.max_frames),
         "--max-bytes",
         str(limits.max_bytes),
+        *([] if limits.require_crcs else ["--allow-no-crc"]),
     ]
 
 

@@ -110,14 +110,17 @@ def test_an_independent_writer_of_the_format_is_read_back() -> None:
     assert cases_equal(case_from_bytes(raw_mcap_bytes(raw_from_case(case)), check_net=False), case)
 
 
-def test_object_size_comes_from_its_first_frame() -> None:
+@pytest.mark.parametrize("later", [99.0, 0.0, -1.0])
+def test_an_object_size_that_changes_in_a_later_frame_is_refused(later: float) -> None:
+    # one size per object (the format's rule): before, later sizes were silently dropped, so a
+    # length of -1 or a width of 0 in frame 5 was accepted
     case = make_case(num_objects=2)
     raw = raw_from_case(case)
     for _, frame in raw.messages["/objects"][5:]:
         for obj in frame["objects"]:
-            obj["length"] = 99.0
-    back = case_from_bytes(raw_mcap_bytes(raw), check_net=False)
-    np.testing.assert_array_equal(back.objects.length_m, case.objects.length_m)
+            obj["width"] = later
+    with pytest.raises(CaseFormatError, match=r"object size changes: .* is [0-9.]+ x -?[0-9.]+ m at /objects t="):
+        case_from_bytes(raw_mcap_bytes(raw), check_net=False)
 
 
 # ------------------------------------------------------------------------------ file layout
@@ -256,10 +259,13 @@ def test_every_flipped_byte_is_rejected() -> None:
 
 
 @pytest.mark.parametrize("compression", [CompressionType.NONE, CompressionType.LZ4, CompressionType.ZSTD])
-def test_files_of_other_writers_without_data_crc_are_read(compression: CompressionType) -> None:
+def test_files_without_data_crc_are_refused_unless_allowed(compression: CompressionType) -> None:
     case = make_case(num_objects=3, num_frames=15)
     data = raw_mcap_bytes(raw_from_case(case), compression=compression, data_crcs=False)
-    assert cases_equal(case_from_bytes(data, check_net=False), case)
+    with pytest.raises(CaseFormatError, match="no crc: the data section has no CRC .*--allow-no-crc"):
+        case_from_bytes(data, check_net=False)
+    relaxed = CaseLimits(require_crcs=False)
+    assert cases_equal(case_from_bytes(data, check_net=False, limits=relaxed), case)
 
 
 # ---------------------------------------------------------------------------- atomic writes
