@@ -518,6 +518,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     for module in (cli_reasoning, cli_service):
         module.add_parsers(sub)
+    cli_service.add_case_retry(case)  # `drarl case retry` asks the service
 
     nets_p = sub.add_parser("nets", help="the shipped SUMO networks").add_subparsers(
         dest="nets_command", required=True, parser_class=_Parser

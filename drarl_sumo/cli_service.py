@@ -20,8 +20,11 @@ from drarl_sumo.errors import ConfigError
 #: Default zenoh mode of each ``serve`` role: ``all`` and ``router`` are the router; the others
 #: join one as clients.
 ROLE_MODES = {"all": "router", "router": "router", "ingest": "client", "reasoner": "client"}
-_SERVE_KEYS = {"role", "data", "max_upload_mb", "lease_s"}
-_ZENOH_KEYS = {"config", "mode", "listen", "connect", "multicast_scouting"}
+_SERVE_KEYS = {"role", "data", "max_upload_mb", "lease_s", "allow_no_crc"}
+#: [reasoner] keys of the reasoning subprocess's limits -> WorkerLimits fields
+_WORKER_KEYS = {"worker_memory_mb": "memory_mb", "worker_timeout_s": "timeout_s"}
+_REASONER_KEYS = {"predictor", "reason", *_WORKER_KEYS}
+_ZENOH_KEYS = {"config", "mode", "listen", "connect", "multicast_scouting", "fleet"}
 
 
 def _table(data: dict[str, Any], name: str, allowed: set[str], where: str) -> dict[str, Any]:
@@ -34,20 +37,35 @@ def _table(data: dict[str, Any], name: str, allowed: set[str], where: str) -> di
     return table
 
 
+def _flag(table: dict[str, Any], key: str, given: bool, where: str) -> bool:
+    """A true/false setting: on if given on the command line, else the table's (default off)."""
+    value = given or table.get(key, False)
+    if not isinstance(value, bool):
+        raise ConfigError(f"{where}: {key} = {value!r} (must be true or false)")
+    return value
+
+
 def serve_config(args: argparse.Namespace):
     """The :class:`~drarl_sumo.service.server.ServeConfig` of ``drarl serve``'s arguments.
 
     TOML layout (every key optional)::
 
-        [serve]     role, data, max_upload_mb, lease_s
-        [zenoh]     config (a zenoh JSON5 file), mode, listen, connect, multicast_scouting
+        [serve]     role, data, max_upload_mb, lease_s, allow_no_crc
+        [zenoh]     config (a zenoh JSON5 file), mode, listen, connect, multicast_scouting,
+                    fleet (the fleet registry; only the roles that are the router use it)
         [zenoh.ROLE]  the same keys, for one role (router, ingest, reasoner, all)
-        [reasoner]  predictor, and a [reasoner.reason] table of ReasonConfig fields
+        [reasoner]  predictor, worker_memory_mb, worker_timeout_s, and a [reasoner.reason]
+                    table of ReasonConfig fields
+
+    Without a zenoh config file the router (role ``all`` or ``router``) caps the size of one
+    message at the upload limit plus 16 MiB, as the committed configs do: zenoh's own default
+    (1 GiB) would let one upload hold a GiB before the size check sees it.
 
     Relative paths in the file are relative to the folder the command runs in.
     """
     from drarl_sumo.service.bus import DEFAULT_ENDPOINT, BusConfig
     from drarl_sumo.service.server import DEFAULT_LEASE_S, ServeConfig
+    from drarl_sumo.service.worker import WorkerLimits
 
     data: dict[str, Any] = {}
     where = "no config"
@@ -67,14 +85,9 @@ def serve_config(args: argparse.Namespace):
     zenoh_all = _table(data, "zenoh", _ZENOH_KEYS | set(ROLE_MODES), where)
     zenoh = {k: v for k, v in zenoh_all.items() if k in _ZENOH_KEYS}
     zenoh.update(_table(zenoh_all, role, _ZENOH_KEYS, f"{where} [zenoh]"))
-    if args.zenoh_config is not None:
-        zenoh["config"] = args.zenoh_config
-    if args.mode is not None:
-        zenoh["mode"] = args.mode
-    if args.listen:
-        zenoh["listen"] = args.listen
-    if args.connect:
-        zenoh["connect"] = args.connect
+    given = {"config": args.zenoh_config, "mode": args.mode, "listen": args.listen, "connect": args.connect}
+    given["fleet"] = getattr(args, "fleet", None)
+    zenoh.update({k: v for k, v in given.items() if v})
     # without a zenoh file: the role's own mode and the embedded endpoint; with one, the file's
     if "config" not in zenoh:
         zenoh.setdefault("mode", ROLE_MODES[role])
@@ -82,17 +95,23 @@ def serve_config(args: argparse.Namespace):
             zenoh["listen"] = [DEFAULT_ENDPOINT]
         if zenoh["mode"] == "client" and "connect" not in zenoh:
             zenoh["connect"] = [DEFAULT_ENDPOINT]
+    max_mb = serve.get("max_upload_mb", 64) if args.max_upload_mb is None else args.max_upload_mb
+    if not isinstance(max_mb, (int, float)) or isinstance(max_mb, bool) or max_mb <= 0:
+        raise ConfigError(f"{where}: max_upload_mb = {max_mb!r} (must be a number > 0)")
+    extra = {}
+    if "config" not in zenoh and zenoh["mode"] == "router":
+        extra["transport/link/rx/max_message_size"] = int(max_mb * 2**20) + 16 * 2**20
     bus = BusConfig(
         config_file=zenoh.get("config"),
         mode=zenoh.get("mode"),
         listen=zenoh.get("listen"),
         connect=zenoh.get("connect"),
         multicast_scouting=bool(zenoh.get("multicast_scouting", False)),
+        extra=extra,
+        # the router (role all or router) merges the fleet into its ACL; its clients have none
+        fleet=zenoh.get("fleet") if ROLE_MODES[role] == "router" else None,
     )
-    reasoner = _table(data, "reasoner", {"predictor", "reason"}, where)
-    max_mb = serve.get("max_upload_mb", 64) if args.max_upload_mb is None else args.max_upload_mb
-    if not isinstance(max_mb, (int, float)) or isinstance(max_mb, bool) or max_mb <= 0:
-        raise ConfigError(f"{where}: max_upload_mb = {max_mb!r} (must be a number > 0)")
+    reasoner = _table(data, "reasoner", _REASONER_KEYS, where)
     return ServeConfig(
         role=role,
         data=Path(args.data or serve.get("data", "data/service")),
@@ -101,6 +120,8 @@ def serve_config(args: argparse.Namespace):
         predictor=args.predictor or reasoner.get("predictor"),
         reason=dict(reasoner.get("reason", {})),
         lease_s=float(serve.get("lease_s", DEFAULT_LEASE_S)),
+        allow_no_crc=_flag(serve, "allow_no_crc", args.allow_no_crc, where),
+        worker=WorkerLimits(**{k: reasoner[key] for key, k in _WORKER_KEYS.items() if key in reasoner}),
     )
 
 
@@ -133,6 +154,8 @@ def cmd_upload(args: argparse.Namespace) -> int:
                 print(json.dumps({"file": str(path), **vars(result)}), flush=True)
             elif result.status == "error":
                 print(f"{path}: error: {result.detail}", flush=True)
+            elif result.state == "failed":  # stored before, and given up on: say so, and why
+                print(f"{path}: {result.status} {result.case_id}, {result.detail}", flush=True)
             else:
                 print(f"{path}: {result.status} {result.case_id}", flush=True)
     finally:
@@ -158,7 +181,7 @@ def cmd_query_reasons(args: argparse.Namespace) -> int:
     session = _client_session(args)
     try:
         if args.case_id is not None:
-            answers = [client.reason(session, args.case_id)]
+            answers = [client.reason(session, args.case_id, args.vehicle)]
         else:
             answers = client.reasons(session, verdict=args.verdict, vehicle=args.vehicle, state=args.state)
     finally:
@@ -175,6 +198,27 @@ def cmd_query_reasons(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_case_retry(args: argparse.Namespace) -> int:
+    from drarl_sumo.service import client
+
+    session = _client_session(args)
+    try:
+        answer = client.retry(session, args.case_id, args.vehicle)
+    finally:
+        session.close()
+    print(f"{answer['vehicle_id']}/{answer['case_id']}: queued again (retry {answer['retries']})")
+    return 0
+
+
+def add_case_retry(case_sub: argparse._SubParsersAction) -> None:
+    """``drarl case retry``, hung on the ``case`` group of :mod:`drarl_sumo.cli`."""
+    p = case_sub.add_parser("retry", help="queue a failed case of the service again (operator)")
+    p.add_argument("case_id")
+    p.add_argument("--vehicle", default=None, help="its vehicle (needed if several have the id)")
+    _add_client_args(p)
+    p.set_defaults(func=cmd_case_retry)
+
+
 def cmd_query_status(args: argparse.Namespace) -> int:
     from drarl_sumo.service import client
 
@@ -184,6 +228,60 @@ def cmd_query_status(args: argparse.Namespace) -> int:
     finally:
         session.close()
     print(json.dumps(answer, indent=None if args.json else 2))
+    return 0
+
+
+_RESTART_NOTE = (
+    "restart the router to apply it (systemd: systemctl restart drarl-router; compose: drarl fleet "
+    "render --zenoh-config services/zenoh/router.json5 -o /etc/drarl/router.json5, then docker "
+    "compose restart router)"
+)
+
+
+def cmd_fleet_add(args: argparse.Namespace) -> int:
+    from drarl_sumo.service import fleet
+
+    passwords = fleet.add_vehicles(
+        args.vehicle_ids, registry=args.registry, users_file=args.users, credentials_dir=args.credentials_dir
+    )
+    for vehicle_id, password in passwords.items():
+        if args.credentials_dir is None:
+            print(f"DRARL_ZENOH_USER={vehicle_id} DRARL_ZENOH_PASSWORD={password}", flush=True)
+        else:
+            print(f"{vehicle_id}: credentials in {Path(args.credentials_dir) / f'{vehicle_id}.env'}", flush=True)
+    shown = "" if args.credentials_dir else "; each password is shown only here: hand it to its vehicle"
+    print(f"drarl fleet: added {len(passwords)} to {args.registry} and {args.users}{shown}", file=sys.stderr)
+    print(f"drarl fleet: {_RESTART_NOTE}", file=sys.stderr)
+    return 0
+
+
+def cmd_fleet_remove(args: argparse.Namespace) -> int:
+    from drarl_sumo.service import fleet
+
+    fleet.remove_vehicles(args.vehicle_ids, registry=args.registry, users_file=args.users)
+    for vehicle_id in args.vehicle_ids:
+        print(f"{vehicle_id}: removed", flush=True)
+    print(f"drarl fleet: {_RESTART_NOTE}", file=sys.stderr)
+    return 0
+
+
+def cmd_fleet_list(args: argparse.Namespace) -> int:
+    from drarl_sumo.service import fleet
+
+    vehicles = fleet.load_registry(args.registry)
+    if args.json:
+        print(json.dumps({"vehicles": vehicles}))
+    else:
+        for vehicle_id in vehicles:
+            print(vehicle_id)
+    return 0
+
+
+def cmd_fleet_render(args: argparse.Namespace) -> int:
+    from drarl_sumo.service import fleet
+
+    out = fleet.write_rendered(args.output, fleet.render(args.zenoh_config, args.registry))
+    print(f"{out}: {args.zenoh_config} with the fleet of {args.registry}; restart the router", flush=True)
     return 0
 
 
@@ -211,6 +309,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", default=None, help="case store folder (default data/service)")
     p.add_argument("--predictor", default=None, help="reasoner predictor (default: the shipped one)")
     p.add_argument("--max-upload-mb", type=positive_int, default=None, help="upload size limit (default 64)")
+    p.add_argument(
+        "--allow-no-crc", action="store_true", help="accept uploads written without MCAP data/chunk CRCs"
+    )
+    p.add_argument(
+        "--fleet", default=None, help="fleet registry merged into the router's ACL (default: [zenoh] fleet)"
+    )
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("upload", help="upload case files to the service (the fleet client)")
@@ -227,7 +331,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p = q.add_parser("reasons", help="reason results (one case, or all, filtered)")
     p.add_argument("case_id", nargs="?", default=None)
     p.add_argument("--verdict", default=None, choices=("policy_failure", "casual"))
-    p.add_argument("--vehicle", default=None)
+    p.add_argument("--vehicle", default=None, help="only this vehicle's cases (or: the case's vehicle)")
     p.add_argument("--state", default=None, help="reasoned (default), pending, failed or all")
     p.add_argument("--json", action="store_true", help="one JSON line per case")
     _add_client_args(p)
@@ -236,3 +340,36 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true")
     _add_client_args(p)
     p.set_defaults(func=cmd_query_status)
+
+    from drarl_sumo.service.fleet import DEFAULT_REGISTRY, DEFAULT_USERS
+
+    f = sub.add_parser("fleet", help="the vehicles allowed to upload (router ACL + users file)").add_subparsers(
+        dest="fleet_command", required=True, parser_class=_Parser
+    )
+    registry_help = f"fleet registry (default {DEFAULT_REGISTRY})"
+    users_help = f"the router's zenoh users file (default {DEFAULT_USERS})"
+    p = f.add_parser("add", help="new vehicles: a password each, and upload rights under their own ids")
+    p.add_argument("vehicle_ids", nargs="+", metavar="VEHICLE_ID", help="= the vehicle's zenoh username")
+    p.add_argument("--registry", type=Path, default=DEFAULT_REGISTRY, help=registry_help)
+    p.add_argument("--users", type=Path, default=DEFAULT_USERS, help=users_help)
+    p.add_argument(
+        "--credentials-dir",
+        type=Path,
+        default=None,
+        help="write DIR/VEHICLE_ID.env (mode 0600) instead of printing the passwords",
+    )
+    p.set_defaults(func=cmd_fleet_add)
+    p = f.add_parser("remove", help="revoke vehicles (registry entry and users-file line)")
+    p.add_argument("vehicle_ids", nargs="+", metavar="VEHICLE_ID")
+    p.add_argument("--registry", type=Path, default=DEFAULT_REGISTRY, help=registry_help)
+    p.add_argument("--users", type=Path, default=DEFAULT_USERS, help=users_help)
+    p.set_defaults(func=cmd_fleet_remove)
+    p = f.add_parser("list", help="the vehicles of the registry")
+    p.add_argument("--registry", type=Path, default=DEFAULT_REGISTRY, help=registry_help)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_fleet_list)
+    p = f.add_parser("render", help="a zenoh router config with the fleet merged in (for zenohd)")
+    p.add_argument("--zenoh-config", type=Path, required=True, help="the template (services/zenoh/router.json5)")
+    p.add_argument("--registry", type=Path, default=DEFAULT_REGISTRY, help=registry_help)
+    p.add_argument("-o", "--output", type=Path, required=True, help="the rendered JSON5 file")
+    p.set_defaults(func=cmd_fleet_render)

@@ -14,9 +14,13 @@ from drarl_sumo.service import bus
 
 def test_keys_follow_the_design_key_space() -> None:
     assert bus.ingest_key("av-7", "case-1") == "drarl/ingest/av-7/case-1"
-    assert bus.case_event_key("case-1") == "drarl/events/cases/case-1"
-    assert bus.reason_event_key("case-1") == "drarl/events/reasons/case-1"
-    assert bus.reason_key("case-1") == "drarl/reasons/case-1"
+    # a case is (vehicle, id) everywhere, as in its upload key
+    assert bus.case_event_key("av-7", "case-1") == "drarl/events/cases/av-7/case-1"
+    assert bus.reason_event_key("av-7", "case-1") == "drarl/events/reasons/av-7/case-1"
+    assert bus.reason_key("av-7", "case-1") == "drarl/reasons/av-7/case-1"
+    assert bus.reasons_of_case_id("case-1") == "drarl/reasons/*/case-1"
+    assert bus.retry_key("av-7", "case-1") == "drarl/admin/retry/av-7/case-1"
+    assert bus.work_done_key("av-7", "case-1") == "drarl/work/done/av-7/case-1"
     assert bus.STATUS == "drarl/status"
     assert bus.alive_key("reasoner", "host-12") == "drarl/alive/reasoner/host-12"
 
@@ -33,9 +37,16 @@ def test_parsing_keys() -> None:
     assert bus.parse_ingest_key("drarl/ingest/av-1/case-9") == ("av-1", "case-9")
     with pytest.raises(ConfigError, match="not drarl/ingest"):
         bus.parse_ingest_key("drarl/ingest/av-1")
-    assert bus.parse_case_key("drarl/reasons/case-9", "reasons") == "case-9"
-    assert bus.parse_case_key("drarl/reasons/*", "reasons") is None  # a listing
-    assert bus.parse_case_key("drarl/work/done/c-1", "work/done") == "c-1"
+    assert bus.parse_case_key("drarl/reasons/av-1/case-9", "reasons") == ("av-1", "case-9")
+    assert bus.parse_case_key("drarl/reasons/*/*", "reasons") == (None, None)  # a listing
+    assert bus.parse_case_key("drarl/reasons/**", "reasons") == (None, None)
+    assert bus.parse_case_key("drarl/reasons/av-1/*", "reasons") == ("av-1", None)
+    assert bus.parse_case_key("drarl/reasons/*/case-9", "reasons") == (None, "case-9")
+    assert bus.parse_case_key("drarl/work/done/av-1/c-1", "work/done") == ("av-1", "c-1")
+    with pytest.raises(ConfigError, match=r"not drarl/reasons/\{vehicle_id\}/\{case_id\}"):
+        bus.parse_case_key("drarl/reasons/case-9", "reasons")
+    with pytest.raises(CaseFormatError, match="vehicle_id"):
+        bus.parse_case_key("drarl/reasons/.hidden/case-9", "reasons")
     assert bus.parse_alive_key("drarl/alive/reasoner/h-1") == ("reasoner", "h-1")
     assert bus.parse_alive_key("drarl/status") is None
     assert bus.parse_parameters("verdict=casual;limit=5;flag") == {
@@ -85,6 +96,7 @@ def _args(**kw) -> argparse.Namespace:
         "data": None,
         "predictor": None,
         "max_upload_mb": None,
+        "allow_no_crc": False,
     }
     return argparse.Namespace(**(base | kw))
 
@@ -94,9 +106,16 @@ def test_serve_defaults_are_the_embedded_loopback_router() -> None:
     assert cfg.role == "all"
     assert cfg.bus.mode == "router"
     assert cfg.bus.listen == (bus.DEFAULT_ENDPOINT,)
+    # the embedded router caps one message at the upload limit plus 16 MiB (zenoh: 1 GiB)
+    assert cfg.bus.extra == {"transport/link/rx/max_message_size": (64 + 16) * 2**20}
+    conf = cfg.bus.zenoh_config()
+    assert json.loads(conf.get_json("transport/link/rx/max_message_size")) == (64 + 16) * 2**20
+    assert cfg.allow_no_crc is False
+    assert serve_config(_args(allow_no_crc=True)).allow_no_crc is True
     worker = serve_config(_args(role="reasoner"))
     assert worker.bus.mode == "client"
     assert worker.bus.connect == (bus.DEFAULT_ENDPOINT,)
+    assert worker.bus.extra == {}  # a client: the router's limit applies
 
 
 def test_serve_toml_per_role_tables_and_overrides(tmp_path) -> None:
@@ -111,6 +130,8 @@ connect = ["tcp/10.0.0.1:7447"]
 [zenoh.reasoner]
 connect = ["tcp/10.0.0.2:7447"]
 [reasoner]
+worker_memory_mb = 1500
+worker_timeout_s = 60
 [reasoner.reason]
 samples = 500
 """
@@ -122,6 +143,7 @@ samples = 500
     reasoner = serve_config(_args(config=str(toml), role="reasoner", data="/tmp/x"))
     assert reasoner.bus.connect == ("tcp/10.0.0.2:7447",)
     assert reasoner.reason == {"samples": 500}
+    assert (reasoner.worker.memory_mb, reasoner.worker.timeout_s) == (1500, 60)
     assert str(reasoner.data) == "/tmp/x"  # the command line wins
     toml.write_text("[serve]\nthreads = 4\n")
     with pytest.raises(ConfigError, match="unknown keys in \\[serve\\]"):

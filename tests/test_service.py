@@ -73,7 +73,7 @@ def test_100_uploads_are_stored_once_reasoned_and_queryable(service) -> None:
         for verdict, rows in by_verdict.items():
             assert all(r["verdict"] == verdict for r in rows)
         assert sum(len(rows) for rows in by_verdict.values()) == 100
-        replies = s.get("drarl/reasons/u-00$*")  # a key pattern: the ids that start with u-00
+        replies = s.get("drarl/reasons/av-1/u-00$*")  # a key pattern: the ids that start with u-00
         some_ids = sorted(json.loads(r.ok.payload.to_bytes())["case_id"] for r in replies)
         assert some_ids == [f"u-00{i}" for i in range(10)]
         assert client.reasons(s, state="pending") == []
@@ -223,7 +223,7 @@ def test_two_reasoners_never_duplicate_work(tmp_path) -> None:
     for w in workers:
         assert w.stop() == 0, w.text()
     assert ingest.stop() == 0, ingest.text()
-    per_worker = [re.findall(r"reasoned (w-\d+) by", w.text()) for w in workers]
+    per_worker = [re.findall(r"reasoned av-1/(w-\d+) by", w.text()) for w in workers]
     assert all(per_worker), "both workers took part"
     flat = [c for ids in per_worker for c in ids]
     assert len(flat) == len(set(flat)) == 40  # each case reasoned exactly once
@@ -248,7 +248,7 @@ vehicle = sys.argv[1]
 replies = list(s.get(f"drarl/ingest/{{vehicle}}/{{case_id}}", payload=data, timeout=10.0))
 print("ingest", replies[0].ok.payload.to_string())
 for _ in range(240):
-    r = list(s.get(f"drarl/reasons/{{case_id}}", timeout=5.0))[0]
+    r = list(s.get(f"drarl/reasons/{{vehicle}}/{{case_id}}", timeout=5.0))[0]
     body = json.loads(r.ok.payload.to_string())
     if "verdict" in body:
         print("reason", json.dumps(body))

@@ -80,9 +80,10 @@ def test_put_stores_the_bytes_under_their_hash(store: CaseStore) -> None:
     path = store.root / "cases" / sha(data)[:2] / f"{sha(data)}.mcap"
     assert store.path_of(sha(data)) == path
     assert path.read_bytes() == data
-    assert store.read_bytes("case-1") == data
+    assert store.read_bytes("av-7", "case-1") == data
     assert list(store.tmp_dir.iterdir()) == []
-    record = store.get("case-1")
+    assert store.get("av-1", "case-1") is None  # a case is named by its vehicle and its id
+    record = store.get("av-7", "case-1")
     assert isinstance(record, CaseRecord)
     assert (record.vehicle_id, record.net, record.t_start, record.t_end, record.d_time) == (
         "av-7",
@@ -93,11 +94,11 @@ def test_put_stores_the_bytes_under_their_hash(store: CaseStore) -> None:
     )
     assert record.size_bytes == len(data)
     assert record.status == "queued"
-    assert record.attempts == 0
+    assert (record.attempts, record.failures, record.retries) == (0, 0, 0)
     assert record.verdict is None
     assert record.reason_json is None
     assert abs(record.received_at - time.time()) < 60
-    assert store.get("nope") is None
+    assert store.get("av-1", "nope") is None
 
 
 def test_same_bytes_again_are_a_duplicate_and_nothing_is_written(store: CaseStore) -> None:
@@ -112,7 +113,7 @@ def test_same_bytes_again_are_a_duplicate_and_nothing_is_written(store: CaseStor
     # identical bytes under another id are the same case: the reply names the stored id
     other = store.put(data, meta("other-id"))
     assert (other.status, other.case_id) == ("duplicate", "case-2")
-    assert store.get("other-id") is None
+    assert store.get("av-1", "other-id") is None
     assert store.counts()["queued"] == 1
 
 
@@ -127,7 +128,7 @@ def test_a_case_id_with_other_bytes_is_a_conflict(store: CaseStore) -> None:
     assert sha(new) in message
     assert isinstance(info.value, DrarlError)
     assert not store.path_of(sha(new)).exists()
-    assert store.read_bytes("case-3") == old
+    assert store.read_bytes("av-1", "case-3") == old
     assert sum(store.counts().values()) == 1
 
 
@@ -139,7 +140,7 @@ def test_put_after_a_crash_between_rename_and_commit_keeps_the_file(store: CaseS
     inode = path.stat().st_ino
     assert store.put(data, meta("case-5")).status == "stored"
     assert path.stat().st_ino == inode
-    assert store.get("case-5").status == "queued"
+    assert store.get("av-1", "case-5").status == "queued"
 
 
 def test_put_replaces_a_corrupt_file_at_the_final_path(store: CaseStore) -> None:
@@ -176,11 +177,11 @@ def test_a_stored_reply_survives_a_crash_right_after_put(tmp_path: Path) -> None
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split() == ["stored", sha(data)]
     with CaseStore(root) as store:
-        record = store.get("crash-1")
+        record = store.get("av-1", "crash-1")
         assert record is not None
         assert record.status == "queued"
         assert record.sha256 == sha(data)
-        assert store.read_bytes("crash-1") == data
+        assert store.read_bytes("av-1", "crash-1") == data
 
 
 def test_reopening_keeps_everything_and_uses_wal(tmp_path: Path) -> None:
@@ -190,7 +191,7 @@ def test_reopening_keeps_everything_and_uses_wal(tmp_path: Path) -> None:
         claim = store.claim("w1")
         assert claim is not None
     with CaseStore(root) as store:
-        record = store.get("case-8")
+        record = store.get("av-1", "case-8")
         assert (record.status, record.worker, record.attempts) == ("claimed", "w1", 1)
         assert store._query("PRAGMA journal_mode")[0][0] == "wal"
         assert store._query("PRAGMA synchronous")[0][0] == 2  # FULL
@@ -265,7 +266,7 @@ def test_path_of_refuses_anything_but_a_hash(store: CaseStore) -> None:
     with pytest.raises(StoreError, match="sha256"):
         store.path_of("../../etc/passwd")
     with pytest.raises(StoreError, match="unknown case"):
-        store.read_bytes("nope")
+        store.read_bytes("av-1", "nope")
 
 
 # =============================================================================== queue
@@ -280,8 +281,8 @@ def test_claims_hand_out_the_oldest_queued_case_once(store: CaseStore) -> None:
     first = claims[0]
     assert first.attempts == 1
     assert first.path == store.path_of(first.sha256)
-    assert first.path.read_bytes() == store.read_bytes(first.case_id)
-    record = store.get(first.case_id)
+    assert first.path.read_bytes() == store.read_bytes("av-1", first.case_id)
+    record = store.get("av-1", first.case_id)
     assert (record.status, record.worker) == ("claimed", "w1")
     assert start - 1 <= record.claimed_at <= time.time() + 1
     assert record.lease_until == pytest.approx(record.claimed_at + 60.0)
@@ -293,15 +294,15 @@ def test_claims_hand_out_the_oldest_queued_case_once(store: CaseStore) -> None:
 def test_complete_records_the_reason(store: CaseStore) -> None:
     (case_id,) = fill(store, 1)
     store.claim("w1")
-    assert store.complete(case_id, "w1", "ood", REASON, "cvae-v3")
-    record = store.get(case_id)
+    assert store.complete("av-1", case_id, "w1", "ood", REASON, "cvae-v3")
+    record = store.get("av-1", case_id)
     assert record.status == "reasoned"
     assert (record.verdict, record.reason_worker, record.predictor) == ("ood", "w1", "cvae-v3")
     assert record.reason_json == REASON
     assert record.lease_until is None
-    assert store.reason_json(case_id) == REASON
+    assert store.reason_json("av-1", case_id) == REASON
     assert json.loads(json.dumps(record.to_dict()))["verdict"] == "ood"
-    assert store.complete(case_id, "w1", "ood", REASON, "cvae-v3") is False  # no longer claimed
+    assert store.complete("av-1", case_id, "w1", "ood", REASON, "cvae-v3") is False  # no longer claimed
 
 
 def test_complete_by_a_stale_worker_changes_nothing(store: CaseStore) -> None:
@@ -309,20 +310,20 @@ def test_complete_by_a_stale_worker_changes_nothing(store: CaseStore) -> None:
     store.claim("w1")
     assert store.requeue_worker("w1") == 1
     assert store.claim("w2").case_id == case_id
-    assert store.complete(case_id, "w1", "casual", REASON, "p") is False
-    assert store.reason_json(case_id) is None
-    record = store.get(case_id)
+    assert store.complete("av-1", case_id, "w1", "casual", REASON, "p") is False
+    assert store.reason_json("av-1", case_id) is None
+    record = store.get("av-1", case_id)
     assert (record.status, record.worker, record.attempts) == ("claimed", "w2", 2)
-    assert store.complete(case_id, "w2", "casual", "{}", "p")
-    assert store.get(case_id).verdict == "casual"
+    assert store.complete("av-1", case_id, "w2", "casual", "{}", "p")
+    assert store.get("av-1", case_id).verdict == "casual"
 
 
 def test_a_result_for_a_requeued_unclaimed_case_is_kept(store: CaseStore) -> None:
     (case_id,) = fill(store, 1)
     store.claim("w1")
     assert store.requeue_worker("w1") == 1  # e.g. its token went away in a network blip
-    assert store.complete(case_id, "w1", "casual", REASON, "p") is True
-    record = store.get(case_id)
+    assert store.complete("av-1", case_id, "w1", "casual", REASON, "p") is True
+    record = store.get("av-1", case_id)
     assert (record.status, record.reason_worker) == ("reasoned", "w1")
     assert store.claim("w2") is None  # nothing left to do twice
 
@@ -331,24 +332,25 @@ def test_complete_rejects_a_reason_that_is_not_json(store: CaseStore) -> None:
     (case_id,) = fill(store, 1)
     store.claim("w1")
     with pytest.raises(StoreError, match="reason_json"):
-        store.complete(case_id, "w1", "ood", "{not json", "p")
-    assert store.get(case_id).status == "claimed"
-    assert store.reason_json(case_id) is None
+        store.complete("av-1", case_id, "w1", "ood", "{not json", "p")
+    assert store.get("av-1", case_id).status == "claimed"
+    assert store.reason_json("av-1", case_id) is None
 
 
-def test_fail_requeues_until_max_attempts_then_fails(store: CaseStore) -> None:
+def test_fail_requeues_until_max_failures_then_fails(store: CaseStore) -> None:
     (case_id,) = fill(store, 1)
     for attempt in (1, 2):
         assert store.claim("w1").attempts == attempt
-        assert store.fail(case_id, "w1", f"boom {attempt}", max_attempts=3) == "queued"
-        record = store.get(case_id)
+        assert store.fail("av-1", case_id, "w1", f"boom {attempt}", max_failures=3) == "queued"
+        record = store.get("av-1", case_id)
         assert (record.status, record.worker, record.error) == ("queued", None, f"boom {attempt}")
+        assert record.failures == attempt
     assert store.claim("w1").attempts == 3
-    assert store.fail(case_id, "w2", "not mine") is None
-    assert store.get(case_id).status == "claimed"
-    assert store.fail(case_id, "w1", "boom 3", max_attempts=3) == "failed"
-    record = store.get(case_id)
-    assert (record.status, record.error, record.attempts) == ("failed", "boom 3", 3)
+    assert store.fail("av-1", case_id, "w2", "not mine") is None
+    assert store.get("av-1", case_id).status == "claimed"
+    assert store.fail("av-1", case_id, "w1", "boom 3", max_failures=3) == "failed"
+    record = store.get("av-1", case_id)
+    assert (record.status, record.error, record.attempts, record.failures) == ("failed", "boom 3", 3, 3)
     assert store.claim("w1") is None
 
 
@@ -357,9 +359,9 @@ def test_requeue_worker_only_touches_that_workers_claims(store: CaseStore) -> No
     a1, a2, b1 = store.claim("a"), store.claim("a"), store.claim("b")
     assert store.requeue_worker("a") == 2
     assert store.requeue_worker("a") == 0
-    assert store.get(a1.case_id).status == "queued"
-    assert store.get(a2.case_id).worker is None
-    assert store.get(b1.case_id).worker == "b"
+    assert store.get("av-1", a1.case_id).status == "queued"
+    assert store.get("av-1", a2.case_id).worker is None
+    assert store.get("av-1", b1.case_id).worker == "b"
     assert store.counts() == {"queued": 3, "claimed": 1, "reasoned": 0, "failed": 0}
     # the requeued cases keep their place: the oldest goes out first again
     assert store.claim("c").case_id == a1.case_id
@@ -368,13 +370,13 @@ def test_requeue_worker_only_touches_that_workers_claims(store: CaseStore) -> No
 def test_leases_expire_and_renew_extends_them(store: CaseStore) -> None:
     fill(store, 2)
     short, renewed = store.claim("w1", lease_s=5.0), store.claim("w2", lease_s=5.0)
-    assert store.renew(renewed.case_id, "w2", lease_s=100.0)
-    assert store.renew(renewed.case_id, "w1", lease_s=100.0) is False
+    assert store.renew("av-1", renewed.case_id, "w2", lease_s=100.0)
+    assert store.renew("av-1", renewed.case_id, "w1", lease_s=100.0) is False
     assert store.requeue_expired(now=time.time()) == 0
     assert store.requeue_expired(now=time.time() + 50.0) == 1
-    assert store.get(short.case_id).status == "queued"
-    assert store.get(renewed.case_id).status == "claimed"
-    assert store.renew(short.case_id, "w1") is False
+    assert store.get("av-1", short.case_id).status == "queued"
+    assert store.get("av-1", renewed.case_id).status == "claimed"
+    assert store.renew("av-1", short.case_id, "w1") is False
 
 
 def _claim_until_empty(root: str, worker: str, barrier: object, out: object) -> None:
@@ -438,11 +440,11 @@ def test_list_and_count_filters(store: CaseStore) -> None:
     for i in range(2):
         store.put(blob(200 + i), meta(f"b-{i}", vehicle_id="av-b"))
     store.claim("w")  # a-0
-    store.complete("a-0", "w", "ood", REASON, "p")
+    store.complete("av-a", "a-0", "w", "ood", REASON, "p")
     store.claim("w")  # a-1
-    store.complete("a-1", "w", "casual", "{}", "p")
+    store.complete("av-a", "a-1", "w", "casual", "{}", "p")
     store.claim("w")  # a-2
-    store.fail("a-2", "w", "bad", max_attempts=1)
+    store.fail("av-a", "a-2", "w", "bad", max_failures=1)
     store.claim("w")  # b-0 stays claimed
     assert store.counts() == {"queued": 1, "claimed": 1, "reasoned": 2, "failed": 1}
     assert store.queue_length() == 1
@@ -493,18 +495,18 @@ def test_reconcile_repairs_what_a_crash_leaves(store: CaseStore) -> None:
     report = store.reconcile(read_meta, alive_workers=["alive-worker"])
     assert report == ReconcileReport(tmp_removed=1, indexed=1, quarantined=2, missing=1, requeued=1)
     assert list(store.tmp_dir.iterdir()) == []
-    record = store.get("orphan")
+    record = store.get("av-9", "orphan")
     assert (record.status, record.vehicle_id, record.sha256) == ("queued", "av-9", sha(orphan))
-    assert store.read_bytes("orphan") == orphan
+    assert store.read_bytes("av-9", "orphan") == orphan
     quarantined = sorted(p.name for p in store.quarantine_dir.iterdir())
     assert quarantined == sorted([misnamed.name, f"{sha(unreadable)}.mcap"])
     assert (store.quarantine_dir / misnamed.name).read_bytes() == blob(16)
     assert not misnamed.exists()
-    lost = store.get("lost-file")
+    lost = store.get("av-1", "lost-file")
     assert (lost.status, lost.error) == ("failed", FILE_MISSING)
-    dead = store.get("dead-claim")
-    assert (dead.status, dead.worker) == ("queued", None)
-    alive = store.get("alive-claim")
+    dead = store.get("av-1", "dead-claim")
+    assert (dead.status, dead.worker, dead.failures) == ("queued", None, 0)  # a crash is not the case's
+    alive = store.get("av-1", "alive-claim")
     assert (alive.status, alive.worker) == ("claimed", "alive-worker")
     # a second run finds nothing left to do
     assert store.reconcile(read_meta, alive_workers=["alive-worker"]) == ReconcileReport()
@@ -518,23 +520,118 @@ def test_reconcile_quarantines_a_file_whose_case_id_is_taken(store: CaseStore) -
     path.write_bytes(stray)
     report = store.reconcile(lambda data: meta("taken"))
     assert (report.indexed, report.quarantined) == (0, 1)
-    assert store.get("taken").sha256 == sha(blob(20))
+    assert store.get("av-1", "taken").sha256 == sha(blob(20))
     assert not path.exists()
 
 
-def test_a_case_that_kills_its_workers_fails_after_max_attempts(store: CaseStore) -> None:
-    from drarl_sumo.service.store import MAX_ATTEMPTS
+def test_claims_given_back_count_no_failure_but_are_capped(store: CaseStore) -> None:
+    # a kill -9 of the whole service, a lost reasoner or a lapsed lease says nothing about the
+    # case (before: three of them failed an innocent case for good); a case that takes the whole
+    # host down every time still stops after MAX_CLAIMS claims
+    from drarl_sumo.service.store import MAX_CLAIMS
 
     store.put(blob(77), meta("poison"))
-    for attempt in range(1, MAX_ATTEMPTS + 1):
+    for attempt in range(1, MAX_CLAIMS + 1):
         claim = store.claim(f"w{attempt}")
         assert claim is not None
-        assert claim.attempts == attempt
+        assert (claim.attempts, claim.failures) == (attempt, 0)
         assert store.requeue_worker(f"w{attempt}") == 1
-    record = store.get("poison")
-    assert record.status == "failed"
-    assert "3 attempts" in record.error
-    assert store.claim("w9") is None
+        if attempt == 3:
+            assert store.get("av-1", "poison").status == "queued"
+    record = store.get("av-1", "poison")
+    assert (record.status, record.failures) == ("failed", 0)
+    assert f"claimed {MAX_CLAIMS} times and never reasoned" in record.error
+    assert store.claim("w99") is None
+
+
+def test_a_failed_case_is_retried_by_an_operator_and_a_reupload_says_why(store: CaseStore) -> None:
+    data = blob(78)
+    store.put(data, meta("bad-one"))
+    store.claim("w")
+    assert (
+        store.fail("av-1", "bad-one", "w", "MemoryError: worker exceeded 2048 MB", max_failures=1) == "failed"
+    )
+    again = store.put(data, meta("bad-one"))
+    assert (again.status, again.state, again.error) == (
+        "duplicate",
+        "failed",
+        "MemoryError: worker exceeded 2048 MB",
+    )
+    record = store.retry("av-1", "bad-one")
+    assert (record.status, record.attempts, record.failures, record.retries) == ("queued", 0, 0, 1)
+    assert store.claim("w").case_id == "bad-one"
+    with pytest.raises(StoreError, match="not failed: av-1/bad-one is claimed"):
+        store.retry("av-1", "bad-one")
+    with pytest.raises(StoreError, match="unknown case: av-1/nope"):
+        store.retry("av-1", "nope")
+
+
+def test_case_ids_are_unique_per_vehicle(store: CaseStore) -> None:
+    # vehicle A taking B's case id first must neither block nor overwrite B's case
+    assert store.put(blob(80), meta("x-1", vehicle_id="av-a")).status == "stored"
+    assert store.put(blob(81), meta("x-1", vehicle_id="av-b")).status == "stored"
+    with pytest.raises(StoreConflict, match="vehicle 'av-a' already stored case_id = 'x-1'"):
+        store.put(blob(82), meta("x-1", vehicle_id="av-a"))
+    assert store.read_bytes("av-a", "x-1") == blob(80)
+    assert store.read_bytes("av-b", "x-1") == blob(81)
+    assert [r.vehicle_id for r in store.find("x-1")] == ["av-a", "av-b"]
+    a, b = store.claim("w"), store.claim("w")
+    assert {(a.vehicle_id, a.case_id), (b.vehicle_id, b.case_id)} == {("av-a", "x-1"), ("av-b", "x-1")}
+    assert store.complete("av-b", "x-1", "w", "casual", "{}", "p")
+    assert store.reason_json("av-a", "x-1") is None
+    assert store.get("av-b", "x-1").verdict == "casual"
+
+
+#: The version-1 schema, as the service wrote it before cases were named per vehicle.
+_V1 = (
+    "CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)",
+    """CREATE TABLE cases (case_id TEXT PRIMARY KEY, sha256 TEXT NOT NULL UNIQUE,
+        vehicle_id TEXT NOT NULL, net TEXT NOT NULL, t_start REAL NOT NULL, t_end REAL NOT NULL,
+        d_time REAL NOT NULL, created_at TEXT NOT NULL, size_bytes INTEGER NOT NULL,
+        received_at REAL NOT NULL, status TEXT NOT NULL DEFAULT 'queued', worker TEXT,
+        claimed_at REAL, lease_until REAL, attempts INTEGER NOT NULL DEFAULT 0, error TEXT)""",
+    "CREATE INDEX cases_by_status ON cases (status, received_at)",
+    "CREATE INDEX cases_by_vehicle ON cases (vehicle_id)",
+    """CREATE TABLE reasons (case_id TEXT PRIMARY KEY REFERENCES cases (case_id),
+        verdict TEXT NOT NULL, reason_json TEXT NOT NULL, worker TEXT NOT NULL,
+        reasoned_at REAL NOT NULL, predictor TEXT NOT NULL)""",
+    "CREATE INDEX reasons_by_verdict ON reasons (verdict)",
+    "INSERT INTO meta VALUES ('schema_version', '1')",
+)
+
+
+def test_a_version_1_store_is_migrated_and_its_crash_failed_cases_queued(tmp_path: Path) -> None:
+    import sqlite3
+
+    root = tmp_path / "old"
+    root.mkdir()
+    conn = sqlite3.connect(root / "index.sqlite")
+    for statement in _V1:
+        conn.execute(statement)
+    rows = [
+        ("c-reasoned", "reasoned", 1, None),
+        ("c-crashed", "failed", 3, "its worker died or lost the lease on each of 3 attempts"),
+        ("c-raised", "failed", 3, "ValueError: bad"),
+        ("c-queued", "queued", 0, None),
+    ]
+    for i, (case_id, status, attempts, error) in enumerate(rows):
+        conn.execute(
+            "INSERT INTO cases VALUES "
+            "(?, ?, 'av-1', 'intersection', 0, 1, 1, 'x', 10, ?, ?, NULL, NULL, NULL, ?, ?)",
+            (case_id, sha(blob(i)), float(i), status, attempts, error),
+        )
+    conn.execute("INSERT INTO reasons VALUES ('c-reasoned', 'casual', '{}', 'w', 5.0, 'p')")
+    conn.commit()
+    conn.close()
+    with CaseStore(root) as store:
+        assert store.get("av-1", "c-reasoned").reason_json == "{}"
+        assert store.get("av-1", "c-crashed").status == "queued"  # the old rule's victims
+        raised = store.get("av-1", "c-raised")
+        assert (raised.status, raised.error) == ("failed", "ValueError: bad")
+        assert store.counts() == {"queued": 2, "claimed": 0, "reasoned": 1, "failed": 1}
+        assert store.claim("w").case_id == "c-crashed"  # oldest first, as before
+    with CaseStore(root) as store:  # opening again changes nothing
+        assert store.counts() == {"queued": 1, "claimed": 1, "reasoned": 1, "failed": 1}
 
 
 def test_an_exclusive_store_has_one_owner(tmp_path: Path) -> None:

@@ -1,19 +1,25 @@
 """The zenoh side of the service: every key expression, and sessions opened from config files.
 
-Key space (``DESIGN.md``; the ``drarl/work/**`` and ``drarl/alive/**`` keys are the service's
-own, used between its roles):
+Key space (``DESIGN.md``; the ``drarl/work/**``, ``drarl/admin/**`` and ``drarl/alive/**`` keys
+are the service's own). A case is named by its vehicle and its id (ids are unique per vehicle),
+so every per-case key ends in ``{vehicle_id}/{case_id}``, like the upload's:
 
 * ``drarl/ingest/{vehicle_id}/{case_id}``: queryable (store role); payload = MCAP bytes;
-  reply JSON ``{"case_id", "status": "stored"|"duplicate"}`` or an error reply.
-* ``drarl/events/cases/{case_id}``, ``drarl/events/reasons/{case_id}``: puts after a step lands.
-* ``drarl/reasons/{case_id}``: queryable, the reason JSON or ``{"case_id", "state": "pending"}``
-  or an error reply ``unknown case``; ``drarl/reasons/*`` lists (selector parameters filter:
-  ``verdict``, ``vehicle``, ``state``, ``limit``).
+  reply JSON ``{"case_id", "vehicle_id", "status": "stored"|"duplicate", "sha256"}`` (a
+  duplicate of a failed case adds ``"state": "failed"`` and its ``"error"``) or an error reply.
+* ``drarl/events/cases/{vehicle_id}/{case_id}``, ``drarl/events/reasons/{vehicle_id}/{case_id}``:
+  puts after a step lands.
+* ``drarl/reasons/{vehicle_id}/{case_id}``: queryable, the reason JSON or ``{"case_id", "state":
+  "pending"}`` or an error reply ``unknown case``; a wildcard lists (``drarl/reasons/**`` all,
+  ``drarl/reasons/{vehicle_id}/*`` one vehicle's, ``drarl/reasons/*/{case_id}`` that id from any
+  vehicle; selector parameters filter: ``verdict``, ``vehicle``, ``state``, ``limit``).
 * ``drarl/status``: queryable, counts by state, queue length, versions, uptime.
+* ``drarl/admin/retry/{vehicle_id}/{case_id}``: queryable (store role): an operator queues a
+  failed case again.
 * ``drarl/work/claim``: queryable (store role): a reasoner asks for a case (parameter
   ``worker``); the reply is the MCAP bytes with the claim as JSON attachment, or no reply.
-* ``drarl/work/done/{case_id}``: queryable (store role): a reasoner hands in a reason
-  (payload JSON) or an error (parameter ``error``).
+* ``drarl/work/done/{vehicle_id}/{case_id}``: queryable (store role): a reasoner hands in a
+  reason (payload JSON) or an error pinned on the case (parameter ``error``).
 * ``drarl/alive/{role}/{name}``: liveliness tokens of every running role.
 
 Every key expression of the project is built here. Ids are checked (:func:`check_id`) before
@@ -38,12 +44,13 @@ from drarl_sumo.service.store import check_id
 
 PREFIX = "drarl"
 INGEST_ALL = f"{PREFIX}/ingest/*/*"
-CASE_EVENTS = f"{PREFIX}/events/cases/*"
-REASON_EVENTS = f"{PREFIX}/events/reasons/*"
-REASONS_ALL = f"{PREFIX}/reasons/*"
+CASE_EVENTS = f"{PREFIX}/events/cases/*/*"
+REASON_EVENTS = f"{PREFIX}/events/reasons/*/*"
+REASONS_ALL = f"{PREFIX}/reasons/*/*"
 STATUS = f"{PREFIX}/status"
+RETRY_ALL = f"{PREFIX}/admin/retry/*/*"
 WORK_CLAIM = f"{PREFIX}/work/claim"
-WORK_DONE_ALL = f"{PREFIX}/work/done/*"
+WORK_DONE_ALL = f"{PREFIX}/work/done/*/*"
 ALIVE_ALL = f"{PREFIX}/alive/**"
 ROLES = ("router", "ingest", "reasoner", "client")
 MODES = ("peer", "client", "router")
@@ -58,24 +65,43 @@ def ingest_key(vehicle_id: str, case_id: str) -> str:
     return f"{PREFIX}/ingest/{check_id('vehicle_id', vehicle_id)}/{check_id('case_id', case_id)}"
 
 
-def case_event_key(case_id: str) -> str:
-    """``drarl/events/cases/{case_id}``."""
-    return f"{PREFIX}/events/cases/{check_id('case_id', case_id)}"
+def _case_key(prefix: str, vehicle_id: str, case_id: str) -> str:
+    return f"{PREFIX}/{prefix}/{check_id('vehicle_id', vehicle_id)}/{check_id('case_id', case_id)}"
 
 
-def reason_event_key(case_id: str) -> str:
-    """``drarl/events/reasons/{case_id}``."""
-    return f"{PREFIX}/events/reasons/{check_id('case_id', case_id)}"
+def case_event_key(vehicle_id: str, case_id: str) -> str:
+    """``drarl/events/cases/{vehicle_id}/{case_id}``."""
+    return _case_key("events/cases", vehicle_id, case_id)
 
 
-def reason_key(case_id: str) -> str:
-    """``drarl/reasons/{case_id}``."""
-    return f"{PREFIX}/reasons/{check_id('case_id', case_id)}"
+def reason_event_key(vehicle_id: str, case_id: str) -> str:
+    """``drarl/events/reasons/{vehicle_id}/{case_id}``."""
+    return _case_key("events/reasons", vehicle_id, case_id)
 
 
-def work_done_key(case_id: str) -> str:
-    """``drarl/work/done/{case_id}``."""
-    return f"{PREFIX}/work/done/{check_id('case_id', case_id)}"
+def reason_key(vehicle_id: str, case_id: str) -> str:
+    """``drarl/reasons/{vehicle_id}/{case_id}``."""
+    return _case_key("reasons", vehicle_id, case_id)
+
+
+def reasons_of_case_id(case_id: str) -> str:
+    """``drarl/reasons/*/{case_id}``: the case of that id from any vehicle."""
+    return f"{PREFIX}/reasons/*/{check_id('case_id', case_id)}"
+
+
+def retry_key(vehicle_id: str, case_id: str) -> str:
+    """``drarl/admin/retry/{vehicle_id}/{case_id}``."""
+    return _case_key("admin/retry", vehicle_id, case_id)
+
+
+def retry_any_vehicle(case_id: str) -> str:
+    """``drarl/admin/retry/*/{case_id}``: the service finds the vehicle (if only one has the id)."""
+    return f"{PREFIX}/admin/retry/*/{check_id('case_id', case_id)}"
+
+
+def work_done_key(vehicle_id: str, case_id: str) -> str:
+    """``drarl/work/done/{vehicle_id}/{case_id}``."""
+    return _case_key("work/done", vehicle_id, case_id)
 
 
 def alive_key(role: str, name: str) -> str:
@@ -106,15 +132,20 @@ def parse_ingest_key(key: str) -> tuple[str, str]:
     return check_id("vehicle_id", parts[0]), check_id("case_id", parts[1])
 
 
-def parse_case_key(key: str, prefix: str) -> str | None:
-    """The case id of ``drarl/{prefix}/{case_id}`` (e.g. ``reasons``, ``work/done``), or None
-    when the last chunk is a wildcard (a listing). Raises as :func:`parse_ingest_key`."""
-    parts = _parts(key, prefix, 1)
+def parse_case_key(key: str, prefix: str) -> tuple[str | None, str | None]:
+    """``(vehicle_id, case_id)`` of ``drarl/{prefix}/{vehicle_id}/{case_id}`` (e.g. ``reasons``,
+    ``work/done``), each None where that chunk is a wildcard (a listing). Raises as
+    :func:`parse_ingest_key`."""
+    if key.startswith(f"{PREFIX}/{prefix}/") and "**" in key[len(prefix) + len(PREFIX) + 2 :]:
+        return None, None  # e.g. drarl/reasons/**: a listing (the caller filters by the key)
+    parts = _parts(key, prefix, 2)
     if parts is None:
-        raise ConfigError(f"key {key!r} is not drarl/{prefix}/{{case_id}}")
-    if "*" in parts[0] or "$" in parts[0]:
-        return None
-    return check_id("case_id", parts[0])
+        raise ConfigError(f"key {key!r} is not drarl/{prefix}/{{vehicle_id}}/{{case_id}}")
+    vehicle_id, case_id = (None if "*" in p or "$" in p else p for p in parts)
+    return (
+        None if vehicle_id is None else check_id("vehicle_id", vehicle_id),
+        None if case_id is None else check_id("case_id", case_id),
+    )
 
 
 def parse_alive_key(key: str) -> tuple[str, str] | None:
@@ -149,6 +180,9 @@ class BusConfig:
         user, password: zenoh user/password authentication; None reads ``DRARL_ZENOH_USER`` /
             ``DRARL_ZENOH_PASSWORD`` when set (credentials never sit in committed files).
         extra: more zenoh config ``{path: value}`` (JSON values), applied last.
+        fleet: a fleet registry (``/etc/drarl/fleet.json``, :mod:`~drarl_sumo.service.fleet`):
+            its vehicles' ACL entries are merged into the config's access control, when that is
+            enabled (with it off there is nothing to restrict). None: no fleet.
     """
 
     config_file: Path | None = None
@@ -159,6 +193,7 @@ class BusConfig:
     user: str | None = None
     password: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    fleet: Path | None = None
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in MODES:
@@ -191,10 +226,11 @@ class BusConfig:
         return None
 
     def zenoh_config(self):
-        """The ``zenoh.Config`` of this process.
+        """The ``zenoh.Config`` of this process (with the fleet's ACL entries, see ``fleet``).
 
         Raises:
-            ConfigError: the file is missing or zenoh refuses a setting (named).
+            ConfigError: the file is missing or zenoh refuses a setting (named); the fleet
+                registry is missing or bad, or clashes with the config's access control.
         """
         import zenoh
 
@@ -224,6 +260,11 @@ class BusConfig:
                 conf.insert_json5(path, json.dumps(value))
             except Exception as exc:
                 raise ConfigError(f"zenoh config: {path} = {value!r}: {exc}") from None
+        if self.fleet is not None:
+            from drarl_sumo.service import fleet
+
+            if fleet.acl_enabled(conf):  # a missing or bad registry is a ConfigError naming it
+                fleet.apply_fleet(conf, fleet.load_registry(Path(self.fleet)))
         return conf
 
     def open(self):

@@ -18,11 +18,16 @@ class ServiceError(DrarlError):
 
 @dataclass(frozen=True)
 class UploadResult:
-    """The service's answer to one upload: ``status`` is ``stored``, ``duplicate`` or ``error``."""
+    """The service's answer to one upload: ``status`` is ``stored``, ``duplicate`` or ``error``.
+
+    ``detail`` is the error; for a duplicate of a case the service gave up on it says so (its
+    ``state`` is then ``failed``), and why.
+    """
 
     case_id: str
     status: str
     detail: str = ""
+    state: str = ""
 
 
 def _answers(session, selector: str, payload: bytes | None = None, timeout: float = 10.0) -> list[Any]:
@@ -49,7 +54,12 @@ def upload_bytes(
     for reply in replies:
         if reply.ok is not None:
             body = json.loads(reply.ok.payload.to_bytes())
-            return UploadResult(str(body.get("case_id", case_id)), str(body["status"]))
+            stored_id, state = str(body.get("case_id", case_id)), str(body.get("state", ""))
+            detail = ""
+            if state == "failed":
+                retry_cmd = f"drarl case retry {stored_id} --vehicle {vehicle_id}"
+                detail = f"already stored and failed: {body.get('error')} (`{retry_cmd}` queues it again)"
+            return UploadResult(stored_id, str(body["status"]), detail, state)
     for reply in replies:
         if reply.err is not None:
             return UploadResult(case_id, "error", _error_text(reply))
@@ -79,20 +89,49 @@ def upload_file(session, path, vehicle_id: str | None = None, *, timeout: float 
     return upload_bytes(session, data, case_id, vehicle_id or vehicle, timeout=timeout)
 
 
-def reason(session, case_id: str, *, timeout: float = 10.0) -> dict[str, Any]:
-    """The reason JSON of a case, or ``{"case_id", "state": "pending"}``.
+def reason(session, case_id: str, vehicle_id: str | None = None, *, timeout: float = 10.0) -> dict[str, Any]:
+    """The reason JSON of a case, or ``{"case_id", "vehicle_id", "state": "pending"}``.
+
+    Args:
+        case_id: the case.
+        vehicle_id: its vehicle; None finds the case of that id whatever its vehicle (an error
+            if several vehicles have one).
 
     Raises:
-        ServiceError: ``unknown case`` (or another error reply), or no answer.
+        ServiceError: ``unknown case`` (or another error reply), an ambiguous id, or no answer.
     """
-    replies = _answers(session, bus.reason_key(case_id), timeout=timeout)
-    for reply in replies:
-        if reply.ok is not None:
-            return json.loads(reply.ok.payload.to_bytes())
+    key = bus.reasons_of_case_id(case_id) if vehicle_id is None else bus.reason_key(vehicle_id, case_id)
+    replies = _answers(session, key, timeout=timeout)
+    found = [json.loads(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+    if len(found) > 1:
+        vehicles = ", ".join(sorted(str(f.get("vehicle_id", "?")) for f in found))
+        raise ServiceError(
+            f"case {case_id!r}: stored for {len(found)} vehicles ({vehicles}): name the vehicle"
+        )
+    if found:
+        return found[0]
     for reply in replies:
         if reply.err is not None:
             raise ServiceError(f"case {case_id!r}: {_error_text(reply)}")
     raise ServiceError("no reasons service answered (is `drarl serve` running?)")
+
+
+def retry(session, case_id: str, vehicle_id: str | None = None, *, timeout: float = 10.0) -> dict[str, Any]:
+    """Ask the service to queue a failed case again (an operator's credential; the ACL decides).
+
+    Raises:
+        ServiceError: the case is unknown or not failed, or no service answered (a credential
+            the ACL refuses gets no answer at all).
+    """
+    key = bus.retry_key(vehicle_id, case_id) if vehicle_id else bus.retry_any_vehicle(case_id)
+    for reply in _answers(session, key, timeout=timeout):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())
+        if reply.err is not None:
+            raise ServiceError(f"case {case_id!r}: {_error_text(reply)}")
+    raise ServiceError(
+        "no service answered the retry (is `drarl serve` running, and may this credential retry?)"
+    )
 
 
 def reasons(
@@ -131,9 +170,15 @@ def status(session, *, timeout: float = 10.0) -> dict[str, Any]:
 
 
 def wait_for_reasons(
-    session, case_ids: Iterable[str], *, timeout: float = 300.0, poll_s: float = 0.5
+    session,
+    case_ids: Iterable[str],
+    vehicle_id: str | None = None,
+    *,
+    timeout: float = 300.0,
+    poll_s: float = 0.5,
 ) -> dict[str, dict[str, Any]]:
-    """Poll until every case has a reason (or ``timeout``); returns the answers so far."""
+    """Poll until every case (of ``vehicle_id``, or of whichever vehicle has that id) has a
+    reason or has failed (or ``timeout``); returns the answers so far by case id."""
     pending = list(case_ids)
     done: dict[str, dict[str, Any]] = {}
     deadline = time.monotonic() + timeout
@@ -141,7 +186,7 @@ def wait_for_reasons(
         still = []
         for case_id in pending:
             try:
-                answer = reason(session, case_id)
+                answer = reason(session, case_id, vehicle_id)
             except ServiceError as exc:
                 if "unknown case" not in str(exc):
                     raise

@@ -6,10 +6,12 @@
   ``drarl/reasons/*``, ``drarl/status`` and the reasoners' ``drarl/work/**`` queries. It watches
   the reasoners' liveliness tokens: the claims of a reasoner whose token goes away go back to
   the queue at once (and a claim whose lease runs out, too).
-* **reasoner** loads the predictor once, then loops: claim a case over zenoh, reason it
-  (:func:`~drarl_sumo.reasoning.reason.reason_case`), hand the result in. The store decides who
-  gets which case in one SQLite transaction, so two reasoners never get the same case; a
-  result from a reasoner that lost its claim is dropped.
+* **reasoner** keeps one reasoning subprocess (:mod:`~drarl_sumo.service.worker`, which loads
+  the predictor once) and loops: claim a case over zenoh, reason it in the subprocess, hand the
+  result in. A case that crashes the subprocess or exhausts its memory or time limit is handed
+  in as failed with the cause (it counts against that case only); the reasoner itself stays up.
+  The store decides who gets which case in one SQLite transaction, so two reasoners never get
+  the same case; a result from a reasoner that lost its claim is dropped.
 * **router**: a zenoh router and nothing else (a Python process can be one; ``zenohd`` is not
   needed).
 
@@ -17,11 +19,17 @@ Queries are answered on zenoh's threads; the work they do (a SQLite transaction,
 MCAP validation) takes milliseconds, and ingest runs on its own small thread pool so a burst of
 uploads never blocks the other queryables. Every handler answers every query: an error reply
 names the problem, and the service keeps serving.
+
+Memory of the ingest role is bounded: an upload is validated within the case limits' bound
+(``mcap_io``: at most ~260 MB for the largest valid case, ~60 MB for any bomb), at most two at
+once, and the uploads waiting for them hold at most :data:`MAX_BACKLOG_BYTES` of payload (more
+get a ``busy, retry`` reply at once, which frees zenoh's buffer).
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 import logging
@@ -41,11 +49,14 @@ from drarl_sumo.cases import DEFAULT_LIMITS, CaseLimits
 from drarl_sumo.errors import ConfigError, DrarlError
 from drarl_sumo.service import bus
 from drarl_sumo.service.store import STATUSES, CaseMeta, CaseStore, meta_from_bytes
+from drarl_sumo.service.worker import ReasoningWorker, WorkerLimits
 
 #: Largest upload accepted by default [bytes].
 DEFAULT_MAX_UPLOAD = 64 * 2**20
 #: Uploads validated or waiting at once; more get a "busy, retry" error reply (bounded memory).
 MAX_INGEST_BACKLOG = 32
+#: Payload bytes of the uploads validated or waiting at once (one upload is always admitted).
+MAX_BACKLOG_BYTES = 4 * DEFAULT_MAX_UPLOAD
 #: How long a reasoner may hold a case before it goes back to the queue [s].
 DEFAULT_LEASE_S = 600.0
 log = logging.getLogger("drarl.service")
@@ -115,6 +126,7 @@ class IngestRole:
         limits: the case limits of the validation.
         lease_s: reasoner claim lease.
         name: this process's name (liveliness token).
+        max_backlog_bytes: payload bytes of the uploads in flight (validated or waiting).
     """
 
     session: Any
@@ -123,6 +135,7 @@ class IngestRole:
     limits: CaseLimits = DEFAULT_LIMITS
     lease_s: float = DEFAULT_LEASE_S
     name: str = field(default_factory=worker_name)
+    max_backlog_bytes: int = MAX_BACKLOG_BYTES
 
     def __post_init__(self) -> None:
         self.started = time.time()
@@ -131,7 +144,8 @@ class IngestRole:
         alive = {name for role, name in self._alive() if role == "reasoner"}
         self.reconciled = self.store.reconcile(meta_from_bytes, alive_workers=alive)
         self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="ingest")
-        self._backlog = threading.BoundedSemaphore(MAX_INGEST_BACKLOG)
+        self._backlog_lock = threading.Lock()
+        self._backlog = [0, 0]  # uploads in flight, their payload bytes
         self._stop = threading.Event()
         s = self.session
         self._handles = [
@@ -140,6 +154,7 @@ class IngestRole:
             s.declare_queryable(bus.STATUS, self._on_status),
             s.declare_queryable(bus.WORK_CLAIM, self._on_claim),
             s.declare_queryable(bus.WORK_DONE_ALL, self._on_done),
+            s.declare_queryable(bus.RETRY_ALL, self._on_retry),
             s.liveliness().declare_subscriber(f"{bus.PREFIX}/alive/reasoner/*", self._on_liveliness),
             s.liveliness().declare_token(bus.alive_key("ingest", self.name)),
         ]
@@ -173,23 +188,38 @@ class IngestRole:
         self.store.close()
 
     # ---------------------------------------------------------------------------- ingest
+    def _admit(self, size: int) -> bool:
+        """Take a backlog slot for an upload of ``size`` payload bytes (False: busy)."""
+        with self._backlog_lock:
+            count, held = self._backlog
+            if count >= MAX_INGEST_BACKLOG or (count and held + size > self.max_backlog_bytes):
+                return False
+            self._backlog[:] = [count + 1, held + size]
+            return True
+
+    def _release(self, size: int) -> None:
+        with self._backlog_lock:
+            self._backlog[0] -= 1
+            self._backlog[1] -= size
+
     def _on_ingest(self, query) -> None:
-        if not self._backlog.acquire(blocking=False):
-            with query:
-                _reply_error(query, f"busy: {MAX_INGEST_BACKLOG} uploads in progress, retry shortly")
+        size = 0 if query.payload is None else len(query.payload)
+        if not self._admit(size):
+            with query:  # answered at once: zenoh frees the payload
+                _reply_error(query, "busy: too many uploads in progress, retry shortly")
             return
         try:
-            self._pool.submit(self._ingest_one, query)
+            self._pool.submit(self._ingest_one, query, size)
         except RuntimeError:  # shutting down
-            self._backlog.release()
+            self._release(size)
             with query:
                 _reply_error(query, "service is shutting down")
 
-    def _ingest_one(self, query) -> None:
+    def _ingest_one(self, query, size: int) -> None:
         try:
             self._ingest(query)
         finally:
-            self._backlog.release()
+            self._release(size)
 
     def _ingest(self, query) -> None:
         from drarl_sumo.mcap_io import case_from_bytes
@@ -225,37 +255,59 @@ class IngestRole:
                 log.exception("ingest %s: internal error", key)
                 _reply_error(query, f"internal error: {type(exc).__name__}: {exc}", key=key)
                 return
-            _reply_json(
-                query, key, {"case_id": result.case_id, "status": result.status, "sha256": result.sha256}
-            )
+            answer = {
+                "case_id": result.case_id,
+                "vehicle_id": result.vehicle_id,
+                "status": result.status,
+                "sha256": result.sha256,
+            }
+            if result.status == "duplicate" and result.state == "failed":
+                answer.update(state="failed", error=result.error)  # it will not be reasoned by itself
+            _reply_json(query, key, answer)
         log.info("ingest %s from %s: %s", result.case_id, vehicle_id, result.status)
         if result.status == "stored":
-            self.session.put(bus.case_event_key(result.case_id), _json_bytes({"case_id": result.case_id}))
+            event = {"case_id": result.case_id, "vehicle_id": result.vehicle_id}
+            self.session.put(bus.case_event_key(result.vehicle_id, result.case_id), _json_bytes(event))
 
     # --------------------------------------------------------------------------- reasons
     def _on_reasons(self, query) -> None:
         with query:
             key = str(query.key_expr)
             try:
-                case_id = bus.parse_case_key(key, "reasons")
-                if case_id is None:
-                    self._list(query, bus.parse_parameters(str(query.parameters)))
-                    return
-                record = self.store.get(case_id)
-                if record is None:
-                    _reply_error(query, "unknown case", case_id=case_id)
-                elif record.reason_json is not None:
-                    query.reply(key, record.reason_json.encode())
+                vehicle_id, case_id = bus.parse_case_key(key, "reasons")
+                if vehicle_id is not None and case_id is not None:
+                    record = self.store.get(vehicle_id, case_id)
+                    records = [] if record is None else [record]
+                elif case_id is not None:  # drarl/reasons/*/{case_id}: that id, any vehicle
+                    records = self.store.find(case_id)
                 else:
-                    _reply_json(
-                        query,
-                        key,
-                        {"case_id": case_id, "state": _state(record.status), "error": record.error},
-                    )
+                    self._list(query, bus.parse_parameters(str(query.parameters)), vehicle_id)
+                    return
+                if not records:
+                    _reply_error(query, "unknown case", case_id=case_id, vehicle_id=vehicle_id)
+                for record in records:
+                    self._reply_record(query, record)
             except Exception as exc:
                 _reply_failure(query, exc, key)
 
-    def _list(self, query, params: dict[str, str]) -> None:
+    @staticmethod
+    def _reply_record(query, record) -> None:
+        rkey = bus.reason_key(record.vehicle_id, record.case_id)
+        if record.reason_json is not None:
+            query.reply(rkey, record.reason_json.encode())
+        else:
+            _reply_json(
+                query,
+                rkey,
+                {
+                    "case_id": record.case_id,
+                    "vehicle_id": record.vehicle_id,
+                    "state": _state(record.status),
+                    "error": record.error,
+                },
+            )
+
+    def _list(self, query, params: dict[str, str], vehicle_id: str | None = None) -> None:
         import zenoh
 
         asked = zenoh.KeyExpr(str(query.key_expr))
@@ -272,16 +324,15 @@ class IngestRole:
             if status is not None and status not in STATUSES:
                 raise ConfigError(f"state = {state!r} (one of pending, all, {', '.join(STATUSES)})")
             records = self.store.list_cases(
-                status=status, verdict=params.get("verdict"), vehicle_id=params.get("vehicle"), limit=limit
+                status=status,
+                verdict=params.get("verdict"),
+                vehicle_id=vehicle_id or params.get("vehicle"),
+                limit=limit,
             )
             for record in records:
-                rkey = bus.reason_key(record.case_id)
-                if not asked.intersects(zenoh.KeyExpr(rkey)):  # e.g. drarl/reasons/case-1*
-                    continue
-                if record.reason_json is not None:
-                    query.reply(rkey, record.reason_json.encode())
-                else:
-                    _reply_json(query, rkey, {"case_id": record.case_id, "state": _state(record.status)})
+                rkey = bus.reason_key(record.vehicle_id, record.case_id)
+                if asked.intersects(zenoh.KeyExpr(rkey)):  # e.g. drarl/reasons/av-1/case-1*
+                    self._reply_record(query, record)
 
     def _on_status(self, query) -> None:
         with query:
@@ -314,14 +365,20 @@ class IngestRole:
                     query.reply(bus.WORK_CLAIM, b"", attachment=_json_bytes({"case_id": None}))
                     return
                 try:
-                    data = self.store.read_bytes(claim.case_id)
+                    data = self.store.read_bytes(claim.vehicle_id, claim.case_id)
                 except (DrarlError, OSError) as exc:  # its file is gone or unreadable: no reasoner can help
-                    self.store.fail(claim.case_id, worker, str(exc), max_attempts=1)
-                    log.error("case %s failed: %s", claim.case_id, exc)
+                    self.store.fail(claim.vehicle_id, claim.case_id, worker, str(exc), max_failures=1)
+                    log.error("case %s/%s failed: %s", claim.vehicle_id, claim.case_id, exc)
                     claim = None
                     query.reply(bus.WORK_CLAIM, b"", attachment=_json_bytes({"case_id": None}))
                     return
-                head = {"case_id": claim.case_id, "attempts": claim.attempts, "lease_s": self.lease_s}
+                head = {
+                    "case_id": claim.case_id,
+                    "vehicle_id": claim.vehicle_id,
+                    "attempts": claim.attempts,
+                    "failures": claim.failures,
+                    "lease_s": self.lease_s,
+                }
                 query.reply(bus.WORK_CLAIM, data, attachment=_json_bytes(head))
             except Exception as exc:
                 if claim is not None:  # the worker never got it: back to the queue at once
@@ -333,20 +390,23 @@ class IngestRole:
         with query:
             key = str(query.key_expr)
             try:
-                case_id = bus.parse_case_key(key, "work/done")
-                if case_id is None:
-                    raise ConfigError(f"key {key!r}: a case id, not a wildcard")
+                vehicle_id, case_id = bus.parse_case_key(key, "work/done")
+                if vehicle_id is None or case_id is None:
+                    raise ConfigError(f"key {key!r}: a vehicle id and a case id, not a wildcard")
                 params = bus.parse_parameters(str(query.parameters))
                 worker = params.get("worker", "")
                 if "error" in params:
                     body = query.payload.to_string() if query.payload is not None else params["error"]
-                    status = self.store.fail(case_id, worker, body or "reasoning failed")
+                    status = self.store.fail(vehicle_id, case_id, worker, body or "reasoning failed")
+                    if status == "failed":
+                        log.error("case %s/%s failed: %s", vehicle_id, case_id, body)
                     _reply_json(query, key, {"accepted": status is not None, "status": status})
                     return
                 reason_json = query.payload.to_string() if query.payload is not None else ""
                 reason = json.loads(reason_json)
+                predictor = params.get("predictor", "unknown")
                 ok = self.store.complete(
-                    case_id, worker, str(reason["verdict"]), reason_json, params.get("predictor", "unknown")
+                    vehicle_id, case_id, worker, str(reason["verdict"]), reason_json, predictor
                 )
                 _reply_json(query, key, {"accepted": ok})
             except (ValueError, KeyError, TypeError) as exc:  # a malformed reason
@@ -356,7 +416,41 @@ class IngestRole:
                 _reply_failure(query, exc, key)
                 return
         if ok:
-            self.session.put(bus.reason_event_key(case_id), reason_json.encode())
+            self.session.put(bus.reason_event_key(vehicle_id, case_id), reason_json.encode())
+
+    def _on_retry(self, query) -> None:
+        """An operator queues a failed case again (``drarl case retry``); the ACL decides who may."""
+        with query:
+            key = str(query.key_expr)
+            try:
+                vehicle_id, case_id = bus.parse_case_key(key, "admin/retry")
+                if case_id is None:
+                    raise ConfigError(f"key {key!r}: name the case (the vehicle may be *)")
+                if vehicle_id is None:
+                    found = self.store.find(case_id)
+                    if len(found) != 1:
+                        vehicles = ", ".join(r.vehicle_id for r in found) or "none"
+                        raise ConfigError(
+                            f"case {case_id!r} is stored for {len(found)} vehicles ({vehicles}): "
+                            "name the vehicle"
+                        )
+                    vehicle_id = found[0].vehicle_id
+                record = self.store.retry(vehicle_id, case_id)
+                log.warning(
+                    "case %s/%s queued again by an operator (retry %d)", vehicle_id, case_id, record.retries
+                )
+                rkey = bus.retry_key(vehicle_id, case_id)
+                answer = {
+                    "case_id": case_id,
+                    "vehicle_id": vehicle_id,
+                    "state": "pending",
+                    "retries": record.retries,
+                }
+                _reply_json(query, rkey, answer)
+            except Exception as exc:
+                _reply_failure(query, exc, key)
+                return
+        self.session.put(bus.case_event_key(vehicle_id, case_id), _json_bytes(answer))
 
     def _on_liveliness(self, sample) -> None:
         import zenoh
@@ -376,32 +470,29 @@ class IngestRole:
 
 @dataclass
 class ReasonerRole:
-    """A reasoning worker: claims cases over zenoh and hands in their reasons.
+    """A reasoning worker: claims cases over zenoh, reasons them in its subprocess
+    (:class:`~drarl_sumo.service.worker.ReasoningWorker`) and hands in their reasons.
 
     Args:
         session: an open zenoh session (reaching an ingest role).
-        predictor: predictor.pt path; loaded once.
-        config: the reasoning settings (default ``ReasonConfig()``).
+        predictor: predictor.pt path; loaded once by the subprocess.
+        config: ``ReasonConfig`` fields (default: the calibrated defaults).
         name: this worker's name (unique on the network).
         idle_s: longest pause between claims when the queue is empty.
+        limits: memory and time limits of one case in the subprocess.
     """
 
     session: Any
     predictor: Path
-    config: Any = None
+    config: dict[str, Any] = field(default_factory=dict)
     name: str = field(default_factory=worker_name)
     idle_s: float = 1.0
+    limits: WorkerLimits = field(default_factory=WorkerLimits)
 
     def __post_init__(self) -> None:
-        import torch
-
-        from drarl_sumo.reasoning.cvae import load_predictor
-        from drarl_sumo.reasoning.reason import ReasonConfig
-
-        torch.set_num_threads(1)
-        self.model = load_predictor(self.predictor)
         self.predictor_id = hashlib.sha256(Path(self.predictor).read_bytes()).hexdigest()[:16]
-        self.config = ReasonConfig() if self.config is None else self.config
+        self.worker = ReasoningWorker(Path(self.predictor), dict(self.config or {}), self.limits)
+        self.worker.start()  # a predictor that cannot load stops the role here, not on a case
         self.reasoned = 0
         self.failed = 0
         self._wake = threading.Event()
@@ -419,6 +510,7 @@ class ReasonerRole:
     def close(self) -> None:
         for handle in self._handles:
             handle.undeclare()
+        self.worker.close()
 
     def _claim(self) -> tuple[dict[str, Any], bytes] | None:
         for reply in self.session.get(f"{bus.WORK_CLAIM}?worker={self.name}", timeout=10.0):
@@ -429,14 +521,14 @@ class ReasonerRole:
                 return head, reply.ok.payload.to_bytes()
         return None
 
-    def _hand_in(self, case_id: str, body: bytes, error: bool, lease_s: float) -> None:
+    def _hand_in(self, vehicle_id: str, case_id: str, body: bytes, error: bool, lease_s: float) -> None:
         """Hand a result in; while the ingest role is away (restarting), retry until the claim's
         lease runs out (after that the case is someone else's: the result would be dropped)."""
         params = f"worker={self.name};predictor={self.predictor_id}" + (";error" if error else "")
         deadline = time.monotonic() + lease_s
         while time.monotonic() < deadline:
             for reply in self.session.get(
-                f"{bus.work_done_key(case_id)}?{params}", payload=body, timeout=10.0
+                f"{bus.work_done_key(vehicle_id, case_id)}?{params}", payload=body, timeout=10.0
             ):
                 if reply.ok is not None:
                     return
@@ -451,28 +543,24 @@ class ReasonerRole:
 
     def work_one(self) -> bool:
         """Claim, reason and hand in one case; False when the queue was empty."""
-        from drarl_sumo.mcap_io import case_from_bytes
-        from drarl_sumo.reasoning.reason import reason_case
-
         got = self._claim()
         if got is None:
             return False
         head, data = got
-        case_id = str(head["case_id"])
-        try:
-            reason = reason_case(case_from_bytes(data), self.model, self.config)
-            body = _json_bytes(reason.to_json())
-            error = False
-        except Exception as exc:  # a case that cannot be reasoned is reported, not retried forever
-            body = f"{type(exc).__name__}: {exc}".encode()
-            error = True
-        self._hand_in(case_id, body, error, float(head.get("lease_s", DEFAULT_LEASE_S)))
-        if error:
-            self.failed += 1
-            log.warning("reasoner %s: case %s failed: %s", self.name, case_id, body.decode(errors="replace"))
-        else:
+        case_id, vehicle_id = str(head["case_id"]), str(head["vehicle_id"])
+        ok, text = self.worker.reason_case(data)
+        if not ok and self._stop.is_set():
+            # stopping (SIGTERM to the process group, say): whatever ended the subprocess is not
+            # the case's fault; the claim goes back to the queue when this role's token goes
+            log.warning("reasoner %s: stopped while reasoning %s/%s", self.name, vehicle_id, case_id)
+            return True
+        self._hand_in(vehicle_id, case_id, text.encode(), not ok, float(head.get("lease_s", DEFAULT_LEASE_S)))
+        if ok:
             self.reasoned += 1
-            log.info("reasoned %s by %s: %s", case_id, self.name, reason.verdict)
+            log.info("reasoned %s/%s by %s: %s", vehicle_id, case_id, self.name, json.loads(text)["verdict"])
+        else:
+            self.failed += 1
+            log.warning("reasoner %s: case %s/%s failed: %s", self.name, vehicle_id, case_id, text)
         return True
 
     def run(self, until: Callable[[], bool] | None = None) -> None:
@@ -499,6 +587,8 @@ class ServeConfig:
         predictor: reasoner predictor (None: the shipped one).
         reason: ``ReasonConfig`` fields for the reasoner.
         lease_s: reasoner claim lease.
+        allow_no_crc: accept uploads written without MCAP CRCs (ingest).
+        worker: memory and time limits of the reasoner's subprocess.
     """
 
     role: str = "all"
@@ -508,6 +598,8 @@ class ServeConfig:
     predictor: Path | None = None
     reason: dict[str, Any] = field(default_factory=dict)
     lease_s: float = DEFAULT_LEASE_S
+    allow_no_crc: bool = False
+    worker: WorkerLimits = field(default_factory=WorkerLimits)
 
 
 SERVE_ROLES = ("all", "router", "ingest", "reasoner")
@@ -538,14 +630,16 @@ class _Running:
 
 
 def _start(config: ServeConfig, session, running: _Running) -> None:
-    from drarl_sumo.reasoning.reason import ReasonConfig
     from drarl_sumo.reasoning.shipped import resolve_predictor
 
     if config.role == "router":
         running.token = session.liveliness().declare_token(bus.alive_key("router", worker_name()))
     if config.role in ("all", "ingest"):
+        limits = dataclasses.replace(
+            DEFAULT_LIMITS, max_bytes=config.max_upload_bytes, require_crcs=not config.allow_no_crc
+        )
         running.ingest = IngestRole(
-            session, Path(config.data), config.max_upload_bytes, lease_s=config.lease_s
+            session, Path(config.data), config.max_upload_bytes, limits=limits, lease_s=config.lease_s
         )
         log.info(
             "store %s: %s at start; %s",
@@ -555,7 +649,7 @@ def _start(config: ServeConfig, session, running: _Running) -> None:
         )
     if config.role in ("all", "reasoner"):
         running.reasoner = ReasonerRole(
-            session, resolve_predictor(config.predictor), ReasonConfig(**config.reason)
+            session, resolve_predictor(config.predictor), dict(config.reason), limits=config.worker
         )
 
 

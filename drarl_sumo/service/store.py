@@ -11,6 +11,9 @@ Layout under ``root``:
   ``reasons`` (one row per reasoned case) and ``meta`` (the schema version), in WAL mode with
   ``synchronous=FULL`` so that a committed transaction survives a power cut.
 
+A case is named by its vehicle and its id, ``(vehicle_id, case_id)``: case ids are unique per
+vehicle, so one vehicle can neither overwrite nor block (by taking the id first) another's case.
+
 Durability (DESIGN.md: nothing stored is ever lost or half-written): :meth:`CaseStore.put`
 writes the bytes to a temp file, fsyncs it, renames it into place, fsyncs the folder, and only
 then commits the index row; it returns only after the commit, so a ``"stored"`` reply means the
@@ -21,8 +24,13 @@ indexes.
 Queue: a case is ``queued`` when stored; :meth:`CaseStore.claim` hands the oldest queued case to
 one worker under a lease (one ``BEGIN IMMEDIATE`` transaction, so two processes never claim the
 same case); the worker then calls :meth:`~CaseStore.complete` (``reasoned``) or
-:meth:`~CaseStore.fail` (back to ``queued``, or ``failed`` after ``max_attempts``). Claims of dead
-workers or with expired leases go back to ``queued``.
+:meth:`~CaseStore.fail`. Only a failure the evidence pins on the case counts against it: the
+reasoning raised, or its worker subprocess died, ran out of memory or time while the rest of the
+service stayed up (``failures``; ``failed`` after :data:`MAX_FAILURES`). A claim given back
+without a result (its reasoner process died, the whole service was killed or lost power, a lease
+lapsed) counts nothing: the case is queued again, up to :data:`MAX_CLAIMS` claims in all (a case
+that takes the whole host down each time must not loop for ever). An operator can
+:meth:`~CaseStore.retry` a failed case.
 
 Several :class:`CaseStore` objects (threads or processes) may share one ``root``; each holds one
 SQLite connection guarded by a lock, because the service calls it from zenoh callback threads.
@@ -52,8 +60,8 @@ from drarl_sumo.errors import CaseFormatError, ConfigError, DrarlError
 if TYPE_CHECKING:
     from drarl_sumo.cases import Case
 
-#: Version of the SQLite schema; a store written with another version is refused.
-SCHEMA_VERSION = 1
+#: Version of the SQLite schema; a store of version 1 is migrated, a newer one is refused.
+SCHEMA_VERSION = 2
 #: Every queue status of a case, in the order of its life.
 STATUSES = ("queued", "claimed", "reasoned", "failed")
 #: What a case id or a vehicle id may look like: no slashes, cannot start with a dot, bounded.
@@ -63,23 +71,27 @@ FILE_MISSING = "file missing"
 
 _SHA256_HEX = re.compile(r"[0-9a-f]{64}")
 _SUFFIX = ".mcap"
-#: Claims given back without a result (dead worker, lapsed lease): queued again, unless the case
-#: has already been claimed MAX_ATTEMPTS times (it may be what kills its workers): then failed.
-MAX_ATTEMPTS = 3
+#: Failures pinned on a case (it raised, or killed / exhausted its worker) before it is failed.
+MAX_FAILURES = 3
+#: Claims of a case in all (results never handed in: dead reasoners, service crashes, lapsed
+#: leases) before it is failed: far above what crashes of an innocent case's service cause.
+MAX_CLAIMS = 10
 _REQUEUE = (
     "UPDATE cases SET "
-    f"status = CASE WHEN attempts < {MAX_ATTEMPTS} THEN 'queued' ELSE 'failed' END, "
-    f"error = CASE WHEN attempts < {MAX_ATTEMPTS} THEN error "
-    "ELSE 'its worker died or lost the lease on each of ' || attempts || ' attempts' END, "
+    f"status = CASE WHEN attempts < {MAX_CLAIMS} THEN 'queued' ELSE 'failed' END, "
+    f"error = CASE WHEN attempts < {MAX_CLAIMS} THEN error "
+    "ELSE 'claimed ' || attempts || ' times and never reasoned (its workers died or lost the "
+    "lease each time)' END, "
     "worker = NULL, claimed_at = NULL, lease_until = NULL"
 )
+#: The error the version-1 rule wrote on a case whose claims were given back three times (by any
+#: crash, the service's own included); the migration to version 2 queues such cases again.
+_V1_DEATH_ERROR = "its worker died or lost the lease on each of "
 
-_SCHEMA = (
-    "CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)",
-    """CREATE TABLE IF NOT EXISTS cases (
-        case_id TEXT PRIMARY KEY,
-        sha256 TEXT NOT NULL UNIQUE,
+_CASES_TABLE = """CREATE TABLE IF NOT EXISTS cases (
         vehicle_id TEXT NOT NULL,
+        case_id TEXT NOT NULL,
+        sha256 TEXT NOT NULL UNIQUE,
         net TEXT NOT NULL,
         t_start REAL NOT NULL,
         t_end REAL NOT NULL,
@@ -93,25 +105,59 @@ _SCHEMA = (
         claimed_at REAL,
         lease_until REAL,
         attempts INTEGER NOT NULL DEFAULT 0,
-        error TEXT
-    )""",
-    "CREATE INDEX IF NOT EXISTS cases_by_status ON cases (status, received_at)",
-    "CREATE INDEX IF NOT EXISTS cases_by_vehicle ON cases (vehicle_id)",
-    """CREATE TABLE IF NOT EXISTS reasons (
-        case_id TEXT PRIMARY KEY REFERENCES cases (case_id),
+        failures INTEGER NOT NULL DEFAULT 0,
+        retries INTEGER NOT NULL DEFAULT 0,
+        error TEXT,
+        PRIMARY KEY (vehicle_id, case_id)
+    )"""
+_REASONS_TABLE = """CREATE TABLE IF NOT EXISTS reasons (
+        vehicle_id TEXT NOT NULL,
+        case_id TEXT NOT NULL,
         verdict TEXT NOT NULL,
         reason_json TEXT NOT NULL,
         worker TEXT NOT NULL,
         reasoned_at REAL NOT NULL,
-        predictor TEXT NOT NULL
-    )""",
+        predictor TEXT NOT NULL,
+        PRIMARY KEY (vehicle_id, case_id),
+        FOREIGN KEY (vehicle_id, case_id) REFERENCES cases (vehicle_id, case_id)
+    )"""
+_SCHEMA = (
+    "CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)",
+    _CASES_TABLE,
+    "CREATE INDEX IF NOT EXISTS cases_by_status ON cases (status, received_at)",
+    "CREATE INDEX IF NOT EXISTS cases_by_case_id ON cases (case_id)",
+    _REASONS_TABLE,
     "CREATE INDEX IF NOT EXISTS reasons_by_verdict ON reasons (verdict)",
+)
+#: Version 1 -> 2: cases keyed by (vehicle_id, case_id) instead of case_id, and the failure /
+#: retry counters; cases failed by the version-1 death rule go back to the queue.
+_MIGRATE_V1 = (
+    "DROP INDEX IF EXISTS cases_by_status",
+    "DROP INDEX IF EXISTS cases_by_vehicle",
+    "DROP INDEX IF EXISTS reasons_by_verdict",
+    "ALTER TABLE reasons RENAME TO reasons_v1",
+    "ALTER TABLE cases RENAME TO cases_v1",
+    *_SCHEMA[1:],
+    """INSERT INTO cases (vehicle_id, case_id, sha256, net, t_start, t_end, d_time, created_at,
+        size_bytes, received_at, status, worker, claimed_at, lease_until, attempts, error)
+    SELECT vehicle_id, case_id, sha256, net, t_start, t_end, d_time, created_at, size_bytes,
+        received_at, status, worker, claimed_at, lease_until, attempts, error
+    FROM cases_v1 ORDER BY rowid""",
+    """INSERT INTO reasons (vehicle_id, case_id, verdict, reason_json, worker, reasoned_at, predictor)
+    SELECT c.vehicle_id, r.case_id, r.verdict, r.reason_json, r.worker, r.reasoned_at, r.predictor
+    FROM reasons_v1 AS r JOIN cases_v1 AS c ON c.case_id = r.case_id""",
+    f"""UPDATE cases SET status = 'queued', error = NULL
+    WHERE status = 'failed' AND error LIKE '{_V1_DEATH_ERROR}%'""",
+    "DROP TABLE reasons_v1",
+    "DROP TABLE cases_v1",
+    "UPDATE meta SET value = '2' WHERE key = 'schema_version'",
 )
 
 _RECORD_SELECT = """SELECT c.case_id, c.sha256, c.vehicle_id, c.net, c.t_start, c.t_end, c.d_time,
     c.created_at, c.size_bytes, c.received_at, c.status, c.worker, c.claimed_at, c.lease_until,
-    c.attempts, c.error, r.verdict, r.reason_json, r.worker, r.reasoned_at, r.predictor
-    FROM cases AS c LEFT JOIN reasons AS r ON r.case_id = c.case_id"""
+    c.attempts, c.failures, c.retries, c.error,
+    r.verdict, r.reason_json, r.worker, r.reasoned_at, r.predictor
+    FROM cases AS c LEFT JOIN reasons AS r ON r.vehicle_id = c.vehicle_id AND r.case_id = c.case_id"""
 
 
 class StoreError(DrarlError):
@@ -119,7 +165,7 @@ class StoreError(DrarlError):
 
 
 class StoreConflict(StoreError):  # noqa: N818 (the service's name for it)
-    """A case id is already stored with different bytes (ids are immutable once stored)."""
+    """A vehicle's case id is already stored with different bytes (ids are immutable once stored)."""
 
 
 def _show(value: object) -> str:
@@ -247,11 +293,18 @@ class PutResult:
         case_id: the stored case (for a duplicate: the id the bytes were first stored under).
         status: ``"stored"`` (new and durable) or ``"duplicate"`` (these bytes were already stored).
         sha256: hash of the bytes, the file's name.
+        vehicle_id: the case's vehicle.
+        state: for a duplicate, the stored case's queue status (``"failed"``: it will not be
+            reasoned unless an operator retries it).
+        error: for a duplicate, the stored case's last error (why it failed).
     """
 
     case_id: str
     status: Literal["stored", "duplicate"]
     sha256: str
+    vehicle_id: str = ""
+    state: str = "queued"
+    error: str | None = None
 
 
 @dataclass(frozen=True)
@@ -263,12 +316,16 @@ class Claim:
         sha256: hash of its bytes.
         path: its MCAP file.
         attempts: how many times it has been claimed, this claim included.
+        vehicle_id: its vehicle.
+        failures: how many earlier attempts failed by the case's fault.
     """
 
     case_id: str
     sha256: str
     path: Path
     attempts: int
+    vehicle_id: str = ""
+    failures: int = 0
 
 
 @dataclass(frozen=True)
@@ -293,6 +350,8 @@ class CaseRecord:
     claimed_at: float | None
     lease_until: float | None
     attempts: int
+    failures: int
+    retries: int
     error: str | None
     verdict: str | None
     reason_json: str | None
@@ -315,7 +374,8 @@ class ReconcileReport:
         quarantined: files moved to ``quarantine/`` (name does not match content, unreadable,
             or their case id is stored with other bytes).
         missing: rows whose file is missing, marked ``failed`` with error ``"file missing"``.
-        requeued: claims of workers not alive that went back to ``queued``.
+        requeued: claims of workers not alive that went back to ``queued`` (counted against no
+            case: a service that was killed or lost power says nothing about its cases).
     """
 
     tmp_removed: int = 0
@@ -424,9 +484,15 @@ class CaseStore:
 
     def _init_schema(self) -> None:
         with self._tx() as conn:
+            conn.execute(_SCHEMA[0])
+            row = conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+            if row is not None and row[0] == "1":
+                # foreign keys are checked per statement: the renamed tables still satisfy them
+                for statement in _MIGRATE_V1:
+                    conn.execute(statement)
+                row = ("2",)
             for statement in _SCHEMA:
                 conn.execute(statement)
-            row = conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
             if row is None:
                 conn.execute(
                     "INSERT INTO meta (key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),)
@@ -474,16 +540,31 @@ class CaseStore:
     # ---------------------------------------------------------------------------------- put
 
     @staticmethod
-    def _existing(conn: sqlite3.Connection, sha256: str, case_id: str) -> PutResult | None:
-        """The answer to a put that the index already decides: duplicate, conflict, or None (new)."""
-        row = conn.execute("SELECT case_id FROM cases WHERE sha256 = ?", (sha256,)).fetchone()
+    def _existing(conn: sqlite3.Connection, sha256: str, meta: CaseMeta) -> PutResult | None:
+        """The answer to a put that the index already decides: duplicate, conflict, or None (new).
+
+        Only the same vehicle's case of the same id conflicts: another vehicle's case of that id
+        is another case.
+        """
+        row = conn.execute(
+            "SELECT case_id, vehicle_id, status, error FROM cases WHERE sha256 = ?", (sha256,)
+        ).fetchone()
         if row is not None:
-            return PutResult(case_id=row[0], status="duplicate", sha256=sha256)
-        row = conn.execute("SELECT sha256 FROM cases WHERE case_id = ?", (case_id,)).fetchone()
+            return PutResult(
+                case_id=row[0],
+                status="duplicate",
+                sha256=sha256,
+                vehicle_id=row[1],
+                state=row[2],
+                error=row[3],
+            )
+        row = conn.execute(
+            "SELECT sha256 FROM cases WHERE vehicle_id = ? AND case_id = ?", (meta.vehicle_id, meta.case_id)
+        ).fetchone()
         if row is not None:
             raise StoreConflict(
-                f"case id conflict: case_id = {case_id!r} is stored with sha256 {row[0]}, "
-                f"the new bytes have sha256 {sha256}"
+                f"case id conflict: vehicle {meta.vehicle_id!r} already stored case_id = "
+                f"{meta.case_id!r} with sha256 {row[0]}, the new bytes have sha256 {sha256}"
             )
         return None
 
@@ -514,24 +595,24 @@ class CaseStore:
         bytes and passes their metadata (the store does not parse MCAP).
 
         Raises:
-            StoreConflict: ``meta.case_id`` is already stored with other bytes.
+            StoreConflict: the vehicle's ``meta.case_id`` is already stored with other bytes.
         """
         if not isinstance(meta, CaseMeta):
             raise TypeError(f"meta must be a CaseMeta, not {type(meta).__name__}")
         data = bytes(data)
         sha256 = hashlib.sha256(data).hexdigest()
         with self._lock:
-            early = self._existing(self._connection(), sha256, meta.case_id)
+            early = self._existing(self._connection(), sha256, meta)
         if early is not None:
             return early
         self._write_file(sha256, data)  # outside the lock: fsyncs must not block other threads
         with self._tx() as conn:
             # Checked again: another thread or process may have stored the same case meanwhile.
-            late = self._existing(conn, sha256, meta.case_id)
+            late = self._existing(conn, sha256, meta)
             if late is not None:
                 return late
             self._insert(conn, sha256, len(data), meta, time.time())
-        return PutResult(case_id=meta.case_id, status="stored", sha256=sha256)
+        return PutResult(case_id=meta.case_id, status="stored", sha256=sha256, vehicle_id=meta.vehicle_id)
 
     # -------------------------------------------------------------------------------- queue
 
@@ -548,26 +629,36 @@ class CaseStore:
             row = conn.execute(
                 """UPDATE cases SET status = 'claimed', worker = ?, claimed_at = ?, lease_until = ?,
                     attempts = attempts + 1
-                WHERE case_id = (SELECT case_id FROM cases WHERE status = 'queued'
-                                 ORDER BY received_at, rowid LIMIT 1)
-                RETURNING case_id, sha256, attempts""",
+                WHERE rowid = (SELECT rowid FROM cases WHERE status = 'queued'
+                               ORDER BY received_at, rowid LIMIT 1)
+                RETURNING case_id, sha256, attempts, vehicle_id, failures""",
                 (worker, now, now + lease),
             ).fetchone()
         if row is None:
             return None
-        return Claim(case_id=row[0], sha256=row[1], path=self.path_of(row[1]), attempts=int(row[2]))
+        return Claim(
+            case_id=row[0],
+            sha256=row[1],
+            path=self.path_of(row[1]),
+            attempts=int(row[2]),
+            vehicle_id=row[3],
+            failures=int(row[4]),
+        )
 
-    def renew(self, case_id: str, worker: str, lease_s: float = 300.0) -> bool:
-        """Extend ``worker``'s lease on ``case_id`` to ``lease_s`` from now; False if it lost the claim."""
+    def renew(self, vehicle_id: str, case_id: str, worker: str, lease_s: float = 300.0) -> bool:
+        """Extend ``worker``'s lease on the case to ``lease_s`` from now; False if it lost the claim."""
         lease = _check_positive("lease_s", lease_s)
         with self._tx() as conn:
             cur = conn.execute(
-                "UPDATE cases SET lease_until = ? WHERE case_id = ? AND status = 'claimed' AND worker = ?",
-                (time.time() + lease, case_id, worker),
+                """UPDATE cases SET lease_until = ?
+                WHERE vehicle_id = ? AND case_id = ? AND status = 'claimed' AND worker = ?""",
+                (time.time() + lease, vehicle_id, case_id, worker),
             )
             return cur.rowcount == 1
 
-    def complete(self, case_id: str, worker: str, verdict: str, reason_json: str, predictor: str) -> bool:
+    def complete(
+        self, vehicle_id: str, case_id: str, worker: str, verdict: str, reason_json: str, predictor: str
+    ) -> bool:
         """Record the reason of a claimed case and mark it ``reasoned`` (one transaction).
 
         A result for a case that was requeued (its worker's token went away in a network blip
@@ -590,39 +681,70 @@ class CaseStore:
         with self._tx() as conn:
             cur = conn.execute(
                 """UPDATE cases SET status = 'reasoned', worker = ?, lease_until = NULL, error = NULL
-                WHERE case_id = ? AND ((status = 'claimed' AND worker = ?) OR status = 'queued')""",
-                (worker, case_id, worker),
+                WHERE vehicle_id = ? AND case_id = ?
+                    AND ((status = 'claimed' AND worker = ?) OR status = 'queued')""",
+                (worker, vehicle_id, case_id, worker),
             )
             if cur.rowcount != 1:
                 return False
             conn.execute(
                 """INSERT OR REPLACE INTO reasons
-                    (case_id, verdict, reason_json, worker, reasoned_at, predictor)
-                VALUES (?, ?, ?, ?, ?, ?)""",
-                (case_id, verdict, reason_json, worker, now, predictor),
+                    (vehicle_id, case_id, verdict, reason_json, worker, reasoned_at, predictor)
+                VALUES (?, ?, ?, ?, ?, ?, ?)""",
+                (vehicle_id, case_id, verdict, reason_json, worker, now, predictor),
             )
         return True
 
-    def fail(self, case_id: str, worker: str, error: str, max_attempts: int = 3) -> str | None:
-        """Give up ``worker``'s claim on ``case_id`` after an error.
+    def fail(
+        self, vehicle_id: str, case_id: str, worker: str, error: str, max_failures: int = MAX_FAILURES
+    ) -> str | None:
+        """Give up ``worker``'s claim on the case after an error pinned on the case (the reasoning
+        raised, or the worker subprocess died or exceeded its limits on it).
 
-        The case goes back to ``queued`` while it has been claimed fewer than ``max_attempts``
-        times, else to ``failed``; ``error`` is recorded either way.
+        The failure is counted; the case goes back to ``queued`` while it has failed fewer than
+        ``max_failures`` times, else to ``failed``; ``error`` is recorded either way.
 
         Returns:
             The new status, or None (nothing changed) if ``worker`` does not hold the claim.
         """
-        if not (isinstance(max_attempts, int) and max_attempts >= 1):
-            raise ConfigError(f"bad argument: max_attempts = {max_attempts!r} must be an integer >= 1")
+        if not (isinstance(max_failures, int) and max_failures >= 1):
+            raise ConfigError(f"bad argument: max_failures = {max_failures!r} must be an integer >= 1")
         with self._tx() as conn:
             row = conn.execute(
-                """UPDATE cases SET status = CASE WHEN attempts < ? THEN 'queued' ELSE 'failed' END,
+                """UPDATE cases SET failures = failures + 1,
+                    status = CASE WHEN failures + 1 < ? THEN 'queued' ELSE 'failed' END,
                     worker = NULL, claimed_at = NULL, lease_until = NULL, error = ?
-                WHERE case_id = ? AND status = 'claimed' AND worker = ?
+                WHERE vehicle_id = ? AND case_id = ? AND status = 'claimed' AND worker = ?
                 RETURNING status""",
-                (max_attempts, str(error), case_id, worker),
+                (max_failures, str(error), vehicle_id, case_id, worker),
             ).fetchone()
         return None if row is None else str(row[0])
+
+    def retry(self, vehicle_id: str, case_id: str) -> CaseRecord:
+        """Queue a ``failed`` case again (an operator's decision), with its counters reset; its
+        last error is kept until it is reasoned, and the retry is counted (``retries``).
+
+        Raises:
+            StoreError: the case is unknown, or not failed (naming its state).
+        """
+        with self._tx() as conn:
+            row = conn.execute(
+                "SELECT status FROM cases WHERE vehicle_id = ? AND case_id = ?", (vehicle_id, case_id)
+            ).fetchone()
+            if row is None:
+                raise StoreError(f"unknown case: {vehicle_id}/{case_id} is not stored")
+            if row[0] != "failed":
+                raise StoreError(
+                    f"not failed: {vehicle_id}/{case_id} is {row[0]} (only a failed case is retried)"
+                )
+            conn.execute(
+                """UPDATE cases SET status = 'queued', attempts = 0, failures = 0, retries = retries + 1,
+                    received_at = ? WHERE vehicle_id = ? AND case_id = ?""",
+                (time.time(), vehicle_id, case_id),
+            )
+        record = self.get(vehicle_id, case_id)
+        assert record is not None
+        return record
 
     def requeue_worker(self, worker: str) -> int:
         """Put every claim of ``worker`` (e.g. a worker that died) back in the queue; returns how many."""
@@ -637,14 +759,25 @@ class CaseStore:
 
     # ------------------------------------------------------------------------------ queries
 
-    def get(self, case_id: str) -> CaseRecord | None:
-        """The record of ``case_id`` (with its reason, if reasoned), or None if it is not stored."""
-        rows = self._query(f"{_RECORD_SELECT} WHERE c.case_id = ?", (case_id,))
+    def get(self, vehicle_id: str, case_id: str) -> CaseRecord | None:
+        """The record of a vehicle's case (with its reason, if reasoned), or None if not stored."""
+        rows = self._query(
+            f"{_RECORD_SELECT} WHERE c.vehicle_id = ? AND c.case_id = ?", (vehicle_id, case_id)
+        )
         return CaseRecord(*rows[0]) if rows else None
 
-    def reason_json(self, case_id: str) -> str | None:
-        """The reason of ``case_id`` as JSON text, or None if it is not (yet) reasoned."""
-        rows = self._query("SELECT reason_json FROM reasons WHERE case_id = ?", (case_id,))
+    def find(self, case_id: str) -> list[CaseRecord]:
+        """The records of every vehicle's case named ``case_id`` (usually one), oldest first."""
+        rows = self._query(
+            f"{_RECORD_SELECT} WHERE c.case_id = ? ORDER BY c.received_at, c.rowid", (case_id,)
+        )
+        return [CaseRecord(*row) for row in rows]
+
+    def reason_json(self, vehicle_id: str, case_id: str) -> str | None:
+        """The reason of a vehicle's case as JSON text, or None if it is not (yet) reasoned."""
+        rows = self._query(
+            "SELECT reason_json FROM reasons WHERE vehicle_id = ? AND case_id = ?", (vehicle_id, case_id)
+        )
         return rows[0][0] if rows else None
 
     def list_cases(
@@ -679,16 +812,18 @@ class CaseStore:
         """Number of queued cases."""
         return int(self._query("SELECT COUNT(*) FROM cases WHERE status = 'queued'")[0][0])
 
-    def read_bytes(self, case_id: str) -> bytes:
-        """The stored bytes of ``case_id``, checked against their hash.
+    def read_bytes(self, vehicle_id: str, case_id: str) -> bytes:
+        """The stored bytes of a vehicle's case, checked against their hash.
 
         Raises:
             StoreError: the case is unknown, its file is missing, or the file's content no longer
                 matches its hash.
         """
-        rows = self._query("SELECT sha256 FROM cases WHERE case_id = ?", (case_id,))
+        rows = self._query(
+            "SELECT sha256 FROM cases WHERE vehicle_id = ? AND case_id = ?", (vehicle_id, case_id)
+        )
         if not rows:
-            raise StoreError(f"unknown case: case_id = {case_id!r} is not stored")
+            raise StoreError(f"unknown case: {vehicle_id}/{case_id} is not stored")
         sha256 = rows[0][0]
         path = self.path_of(sha256)
         try:
@@ -713,7 +848,7 @@ class CaseStore:
           :class:`~drarl_sumo.errors.DrarlError` or its case id is stored with other bytes;
         * rows whose file is missing become ``failed`` with error ``"file missing"`` (kept, not
           dropped, so the loss is visible);
-        * claims of workers not in ``alive_workers`` go back to ``queued``.
+        * claims of workers not in ``alive_workers`` go back to ``queued`` (no failure counted).
 
         Removing ``tmp/`` would break a :meth:`put` running at the same time in another process,
         hence "at start-up".
@@ -723,10 +858,10 @@ class CaseStore:
         indexed, quarantined = self._index_orphans(read_meta)
         missing = self._mark_missing()
         with self._tx() as conn:
-            claims = conn.execute("SELECT case_id, worker FROM cases WHERE status = 'claimed'").fetchall()
-            dead = [case_id for case_id, worker in claims if worker not in alive]
-            for case_id in dead:
-                conn.execute(f"{_REQUEUE} WHERE case_id = ?", (case_id,))
+            claims = conn.execute("SELECT rowid, worker FROM cases WHERE status = 'claimed'").fetchall()
+            dead = [rowid for rowid, worker in claims if worker not in alive]
+            for rowid in dead:
+                conn.execute(f"{_REQUEUE} WHERE rowid = ?", (rowid,))
         return ReconcileReport(
             tmp_removed=tmp_removed,
             indexed=indexed,
@@ -778,7 +913,7 @@ class CaseStore:
             return False
         try:
             with self._tx() as conn:
-                if self._existing(conn, sha256, meta.case_id) is None:
+                if self._existing(conn, sha256, meta) is None:
                     self._insert(conn, sha256, len(data), meta, path.stat().st_mtime)
         except StoreConflict:
             return False
@@ -787,16 +922,16 @@ class CaseStore:
     def _mark_missing(self) -> int:
         """Mark every row whose file is gone ``failed`` / ``"file missing"``; returns how many changed."""
         with self._tx() as conn:
-            rows = conn.execute("SELECT case_id, sha256, status, error FROM cases").fetchall()
+            rows = conn.execute("SELECT sha256, status, error FROM cases").fetchall()
             lost = [
-                case_id
-                for case_id, sha256, status, error in rows
+                sha256
+                for sha256, status, error in rows
                 if not (status == "failed" and error == FILE_MISSING) and not self.path_of(sha256).exists()
             ]
-            for case_id in lost:
+            for sha256 in lost:
                 conn.execute(
                     """UPDATE cases SET status = 'failed', worker = NULL, claimed_at = NULL,
-                        lease_until = NULL, error = ? WHERE case_id = ?""",
-                    (FILE_MISSING, case_id),
+                        lease_until = NULL, error = ? WHERE sha256 = ?""",
+                    (FILE_MISSING, sha256),
                 )
         return len(lost)
