@@ -109,7 +109,7 @@ def serve_config(args: argparse.Namespace):
         multicast_scouting=bool(zenoh.get("multicast_scouting", False)),
         extra=extra,
         # the router (role all or router) merges the fleet into its ACL; its clients have none
-        fleet=zenoh.get("fleet") if ROLE_MODES[role] == "router" else None,
+        fleet=Path(zenoh["fleet"]) if zenoh.get("fleet") and ROLE_MODES[role] == "router" else None,
     )
     reasoner = _table(data, "reasoner", _REASONER_KEYS, where)
     return ServeConfig(
@@ -248,7 +248,8 @@ def cmd_fleet_add(args: argparse.Namespace) -> int:
         if args.credentials_dir is None:
             print(f"DRARL_ZENOH_USER={vehicle_id} DRARL_ZENOH_PASSWORD={password}", flush=True)
         else:
-            print(f"{vehicle_id}: credentials in {Path(args.credentials_dir) / f'{vehicle_id}.env'}", flush=True)
+            env_file = Path(args.credentials_dir) / f"{vehicle_id}.env"
+            print(f"{vehicle_id}: credentials in {env_file}", flush=True)
     shown = "" if args.credentials_dir else "; each password is shown only here: hand it to its vehicle"
     print(f"drarl fleet: added {len(passwords)} to {args.registry} and {args.users}{shown}", file=sys.stderr)
     print(f"drarl fleet: {_RESTART_NOTE}", file=sys.stderr)
@@ -283,6 +284,41 @@ def cmd_fleet_render(args: argparse.Namespace) -> int:
     out = fleet.write_rendered(args.output, fleet.render(args.zenoh_config, args.registry))
     print(f"{out}: {args.zenoh_config} with the fleet of {args.registry}; restart the router", flush=True)
     return 0
+
+
+def _add_fleet_parsers(fleet_p: argparse.ArgumentParser) -> None:
+    """``drarl fleet add|remove|list|render`` (:mod:`drarl_sumo.service.fleet`)."""
+    from drarl_sumo.cli import _Parser
+    from drarl_sumo.service.fleet import DEFAULT_REGISTRY, DEFAULT_USERS
+
+    f = fleet_p.add_subparsers(dest="fleet_command", required=True, parser_class=_Parser)
+    registry_help = f"fleet registry (default {DEFAULT_REGISTRY})"
+    users_help = f"the router's zenoh users file (default {DEFAULT_USERS})"
+    p = f.add_parser("add", help="new vehicles: a password each, and upload rights under their own ids")
+    p.add_argument("vehicle_ids", nargs="+", metavar="VEHICLE_ID", help="= the vehicle's zenoh username")
+    p.add_argument("--registry", type=Path, default=DEFAULT_REGISTRY, help=registry_help)
+    p.add_argument("--users", type=Path, default=DEFAULT_USERS, help=users_help)
+    p.add_argument(
+        "--credentials-dir",
+        type=Path,
+        default=None,
+        help="write DIR/VEHICLE_ID.env (mode 0600) instead of printing the passwords",
+    )
+    p.set_defaults(func=cmd_fleet_add)
+    p = f.add_parser("remove", help="revoke vehicles (registry entry and users-file line)")
+    p.add_argument("vehicle_ids", nargs="+", metavar="VEHICLE_ID")
+    p.add_argument("--registry", type=Path, default=DEFAULT_REGISTRY, help=registry_help)
+    p.add_argument("--users", type=Path, default=DEFAULT_USERS, help=users_help)
+    p.set_defaults(func=cmd_fleet_remove)
+    p = f.add_parser("list", help="the vehicles of the registry")
+    p.add_argument("--registry", type=Path, default=DEFAULT_REGISTRY, help=registry_help)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_fleet_list)
+    p = f.add_parser("render", help="a zenoh router config with the fleet merged in (for zenohd)")
+    p.add_argument("--zenoh-config", type=Path, required=True, help="the template (router.json5)")
+    p.add_argument("--registry", type=Path, default=DEFAULT_REGISTRY, help=registry_help)
+    p.add_argument("-o", "--output", type=Path, required=True, help="the rendered JSON5 file")
+    p.set_defaults(func=cmd_fleet_render)
 
 
 def _add_client_args(p: argparse.ArgumentParser) -> None:
@@ -341,35 +377,4 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     _add_client_args(p)
     p.set_defaults(func=cmd_query_status)
 
-    from drarl_sumo.service.fleet import DEFAULT_REGISTRY, DEFAULT_USERS
-
-    f = sub.add_parser("fleet", help="the vehicles allowed to upload (router ACL + users file)").add_subparsers(
-        dest="fleet_command", required=True, parser_class=_Parser
-    )
-    registry_help = f"fleet registry (default {DEFAULT_REGISTRY})"
-    users_help = f"the router's zenoh users file (default {DEFAULT_USERS})"
-    p = f.add_parser("add", help="new vehicles: a password each, and upload rights under their own ids")
-    p.add_argument("vehicle_ids", nargs="+", metavar="VEHICLE_ID", help="= the vehicle's zenoh username")
-    p.add_argument("--registry", type=Path, default=DEFAULT_REGISTRY, help=registry_help)
-    p.add_argument("--users", type=Path, default=DEFAULT_USERS, help=users_help)
-    p.add_argument(
-        "--credentials-dir",
-        type=Path,
-        default=None,
-        help="write DIR/VEHICLE_ID.env (mode 0600) instead of printing the passwords",
-    )
-    p.set_defaults(func=cmd_fleet_add)
-    p = f.add_parser("remove", help="revoke vehicles (registry entry and users-file line)")
-    p.add_argument("vehicle_ids", nargs="+", metavar="VEHICLE_ID")
-    p.add_argument("--registry", type=Path, default=DEFAULT_REGISTRY, help=registry_help)
-    p.add_argument("--users", type=Path, default=DEFAULT_USERS, help=users_help)
-    p.set_defaults(func=cmd_fleet_remove)
-    p = f.add_parser("list", help="the vehicles of the registry")
-    p.add_argument("--registry", type=Path, default=DEFAULT_REGISTRY, help=registry_help)
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_fleet_list)
-    p = f.add_parser("render", help="a zenoh router config with the fleet merged in (for zenohd)")
-    p.add_argument("--zenoh-config", type=Path, required=True, help="the template (services/zenoh/router.json5)")
-    p.add_argument("--registry", type=Path, default=DEFAULT_REGISTRY, help=registry_help)
-    p.add_argument("-o", "--output", type=Path, required=True, help="the rendered JSON5 file")
-    p.set_defaults(func=cmd_fleet_render)
+    _add_fleet_parsers(sub.add_parser("fleet", help="the vehicles allowed to upload (ACL, users file)"))

@@ -21,19 +21,35 @@ def fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def write_bytes_atomic(path: Path, data: bytes, *, tmp_dir: Path | None = None) -> Path:
+def write_bytes_atomic(
+    path: Path,
+    data: bytes,
+    *,
+    tmp_dir: Path | None = None,
+    mode: int | None = None,
+    owner: tuple[int, int] | None = None,
+) -> Path:
     """Write ``data`` to ``path`` so that readers see the old file or the whole new one.
 
     The bytes go to a uniquely named temporary file in the same folder (which must exist; or in
     ``tmp_dir``, which must be on the same filesystem), are flushed and fsynced, and the file is
     renamed over ``path``; on any failure the temporary file is removed and an existing ``path``
     is left untouched.
+
+    ``mode`` (e.g. ``0o640``) is set exactly, whatever the umask, and ``owner`` ``(uid, gid)`` is
+    given to the temporary file before a byte is written: a secret is never readable by others,
+    not even for a moment, and a rewritten file keeps the group its reader needs. Without them
+    the file gets ``0o666`` minus the umask and the writer's owner.
     """
     path = Path(path)
     tmp = (path.parent if tmp_dir is None else Path(tmp_dir)) / f".{path.name}.{secrets.token_hex(6)}.tmp"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666 if mode is None else 0o600)
     try:
         with os.fdopen(fd, "wb") as f:
+            if owner is not None:
+                os.fchown(f.fileno(), *owner)
+            if mode is not None:
+                os.fchmod(f.fileno(), mode)
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
@@ -46,6 +62,8 @@ def write_bytes_atomic(path: Path, data: bytes, *, tmp_dir: Path | None = None) 
     return path
 
 
-def write_text_atomic(path: Path, text: str) -> Path:
+def write_text_atomic(
+    path: Path, text: str, *, mode: int | None = None, owner: tuple[int, int] | None = None
+) -> Path:
     """:func:`write_bytes_atomic` of UTF-8 text."""
-    return write_bytes_atomic(path, text.encode("utf-8"))
+    return write_bytes_atomic(path, text.encode("utf-8"), mode=mode, owner=owner)
