@@ -2,12 +2,16 @@
 # two reasoners. Every container reads the same services/ configs (mounted read-only).
 #
 #   services/tls/make-certs.sh /etc/drarl/tls drarl.example.org      # once, see services/README.md
+#   drarl fleet add vehicle-0001 vehicle-0002                         # the vehicles (users.txt, fleet.json)
+#   drarl fleet render --zenoh-config services/zenoh/router.json5 -o /etc/drarl/router.json5
 #   docker compose -f docker/compose.yaml up -d --build
 #   docker compose -f docker/compose.yaml logs -f ingest
 #
 # Secrets stay on the host, outside the repository: ${DRARL_ETC} (default /etc/drarl) holds
 # users.txt (the router's user:password dictionary), credentials.env (DRARL_ZENOH_USER /
-# DRARL_ZENOH_PASSWORD of the `service` user) and tls/ (router.key, router.crt, ca.crt).
+# DRARL_ZENOH_PASSWORD of the `service` user), tls/ (router.key, router.crt, ca.crt), fleet.json
+# (the vehicles) and router.json5 (services/zenoh/router.json5 with one ACL entry per vehicle
+# merged in, made by `drarl fleet render`: zenohd cannot merge the fleet itself).
 name: drarl
 
 x-drarl: &drarl
@@ -36,10 +40,14 @@ services:
     image: eclipse/zenoh:1.10.2
     # a tiny init as PID 1 forwards docker stop's SIGTERM to zenohd and reaps its children
     init: true
-    # zenohd with the production router config: TLS 7448, usrpwd, access control.
+    # zenohd with the production router config: TLS 7448, usrpwd, access control. It is the
+    # RENDERED file (`drarl fleet render`, see the top): services/zenoh/router.json5 plus each
+    # vehicle's ACL entries, so a vehicle may upload only under its own id. Render it before the
+    # first `up` (a missing file would be mounted as an empty folder and zenohd would not start),
+    # and again after every `drarl fleet add|remove`, then `docker compose restart router`.
     command: ["-c", "/etc/zenoh/router.json5"]
     volumes:
-      - ../services/zenoh/router.json5:/etc/zenoh/router.json5:ro
+      - ${DRARL_ETC:-/etc/drarl}/router.json5:/etc/zenoh/router.json5:ro
       - ${DRARL_ETC:-/etc/drarl}/users.txt:/etc/drarl/users.txt:ro
       - ${DRARL_ETC:-/etc/drarl}/tls:/etc/drarl/tls:ro
     ports:
