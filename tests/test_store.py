@@ -354,6 +354,17 @@ def test_fail_requeues_until_max_failures_then_fails(store: CaseStore) -> None:
     assert store.claim("w1") is None
 
 
+def test_a_failed_attempt_goes_to_the_back_of_the_queue(store: CaseStore) -> None:
+    # a case that keeps killing its worker must not hold up the cases behind it
+    first, second, third = fill(store, 3)
+    assert store.claim("w").case_id == first
+    assert store.fail("av-1", first, "w", "worker died") == "queued"
+    assert [store.claim("w").case_id for _ in range(3)] == [second, third, first]
+    # a claim given back without a result (a crash) keeps its place at the front
+    store.requeue_worker("w")
+    assert store.claim("w").case_id == second
+
+
 def test_requeue_worker_only_touches_that_workers_claims(store: CaseStore) -> None:
     fill(store, 4)
     a1, a2, b1 = store.claim("a"), store.claim("a"), store.claim("b")

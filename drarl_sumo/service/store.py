@@ -99,6 +99,7 @@ _CASES_TABLE = """CREATE TABLE IF NOT EXISTS cases (
         created_at TEXT NOT NULL,
         size_bytes INTEGER NOT NULL,
         received_at REAL NOT NULL,
+        queued_at REAL NOT NULL,
         status TEXT NOT NULL DEFAULT 'queued'
             CHECK (status IN ('queued', 'claimed', 'reasoned', 'failed')),
         worker TEXT,
@@ -124,7 +125,7 @@ _REASONS_TABLE = """CREATE TABLE IF NOT EXISTS reasons (
 _SCHEMA = (
     "CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)",
     _CASES_TABLE,
-    "CREATE INDEX IF NOT EXISTS cases_by_status ON cases (status, received_at)",
+    "CREATE INDEX IF NOT EXISTS cases_by_status ON cases (status, queued_at)",
     "CREATE INDEX IF NOT EXISTS cases_by_case_id ON cases (case_id)",
     _REASONS_TABLE,
     "CREATE INDEX IF NOT EXISTS reasons_by_verdict ON reasons (verdict)",
@@ -139,9 +140,9 @@ _MIGRATE_V1 = (
     "ALTER TABLE cases RENAME TO cases_v1",
     *_SCHEMA[1:],
     """INSERT INTO cases (vehicle_id, case_id, sha256, net, t_start, t_end, d_time, created_at,
-        size_bytes, received_at, status, worker, claimed_at, lease_until, attempts, error)
+        size_bytes, received_at, queued_at, status, worker, claimed_at, lease_until, attempts, error)
     SELECT vehicle_id, case_id, sha256, net, t_start, t_end, d_time, created_at, size_bytes,
-        received_at, status, worker, claimed_at, lease_until, attempts, error
+        received_at, received_at, status, worker, claimed_at, lease_until, attempts, error
     FROM cases_v1 ORDER BY rowid""",
     """INSERT INTO reasons (vehicle_id, case_id, verdict, reason_json, worker, reasoned_at, predictor)
     SELECT c.vehicle_id, r.case_id, r.verdict, r.reason_json, r.worker, r.reasoned_at, r.predictor
@@ -572,8 +573,8 @@ class CaseStore:
     def _insert(conn: sqlite3.Connection, sha256: str, size: int, meta: CaseMeta, received_at: float) -> None:
         conn.execute(
             """INSERT INTO cases (case_id, sha256, vehicle_id, net, t_start, t_end, d_time, created_at,
-                size_bytes, received_at, status, attempts)
-            VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'queued', 0)""",
+                size_bytes, received_at, queued_at, status, attempts)
+            VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 'queued', 0)""",
             (
                 meta.case_id,
                 sha256,
@@ -584,6 +585,7 @@ class CaseStore:
                 meta.d_time,
                 meta.created_at,
                 size,
+                received_at,
                 received_at,
             ),
         )
@@ -630,7 +632,7 @@ class CaseStore:
                 """UPDATE cases SET status = 'claimed', worker = ?, claimed_at = ?, lease_until = ?,
                     attempts = attempts + 1
                 WHERE rowid = (SELECT rowid FROM cases WHERE status = 'queued'
-                               ORDER BY received_at, rowid LIMIT 1)
+                               ORDER BY queued_at, rowid LIMIT 1)
                 RETURNING case_id, sha256, attempts, vehicle_id, failures""",
                 (worker, now, now + lease),
             ).fetchone()
@@ -701,7 +703,8 @@ class CaseStore:
         """Give up ``worker``'s claim on the case after an error pinned on the case (the reasoning
         raised, or the worker subprocess died or exceeded its limits on it).
 
-        The failure is counted; the case goes back to ``queued`` while it has failed fewer than
+        The failure is counted; the case goes back to ``queued`` (at the back of the queue, so a
+        case that keeps failing never holds up the others) while it has failed fewer than
         ``max_failures`` times, else to ``failed``; ``error`` is recorded either way.
 
         Returns:
@@ -713,10 +716,10 @@ class CaseStore:
             row = conn.execute(
                 """UPDATE cases SET failures = failures + 1,
                     status = CASE WHEN failures + 1 < ? THEN 'queued' ELSE 'failed' END,
-                    worker = NULL, claimed_at = NULL, lease_until = NULL, error = ?
+                    worker = NULL, claimed_at = NULL, lease_until = NULL, error = ?, queued_at = ?
                 WHERE vehicle_id = ? AND case_id = ? AND status = 'claimed' AND worker = ?
                 RETURNING status""",
-                (max_failures, str(error), vehicle_id, case_id, worker),
+                (max_failures, str(error), time.time(), vehicle_id, case_id, worker),
             ).fetchone()
         return None if row is None else str(row[0])
 
@@ -739,7 +742,7 @@ class CaseStore:
                 )
             conn.execute(
                 """UPDATE cases SET status = 'queued', attempts = 0, failures = 0, retries = retries + 1,
-                    received_at = ? WHERE vehicle_id = ? AND case_id = ?""",
+                    queued_at = ? WHERE vehicle_id = ? AND case_id = ?""",
                 (time.time(), vehicle_id, case_id),
             )
         record = self.get(vehicle_id, case_id)

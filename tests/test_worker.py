@@ -1,0 +1,129 @@
+"""The reasoning subprocess: a case that crashes or exhausts it costs only itself.
+
+Real subprocesses with the shipped predictor: one worker is shared by the module (a start loads
+torch and the predictor, ~3 s), and each test that kills it checks that the next case gets a
+fresh one.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from badcases import make_case
+
+from drarl_sumo.errors import ConfigError
+from drarl_sumo.mcap_io import case_to_bytes, read_case
+from drarl_sumo.reasoning.shipped import resolve_predictor
+from drarl_sumo.service.worker import ReasoningWorker, WorkerLimits
+
+SAMPLE = next(
+    (Path(__file__).resolve().parents[1] / "scenarios/samples/pedestrian_rush/cases").glob("*.mcap")
+)
+FAST = {"samples": 200, "n_draws": 32}
+#: A sample case peaks near 270 MB in the subprocess, the heavy one near 1 270 MB (measured).
+MEMORY_MB = 700
+
+
+@pytest.fixture(scope="module")
+def worker() -> Iterator[ReasoningWorker]:
+    w = ReasoningWorker(resolve_predictor(None), FAST, WorkerLimits(memory_mb=MEMORY_MB, timeout_s=60))
+    w.start()
+    yield w
+    w.close()
+
+
+@pytest.fixture(scope="module")
+def sample() -> bytes:
+    return case_to_bytes(read_case(SAMPLE))
+
+
+@pytest.fixture(scope="module")
+def heavy() -> bytes:
+    """300 objects over 1 200 frames: about 7 s and 1.3 GB of reasoning."""
+    return case_to_bytes(make_case(num_objects=300, num_frames=1200))
+
+
+def test_a_case_is_reasoned_and_an_unreadable_one_reported(worker: ReasoningWorker, sample: bytes) -> None:
+    ok, text = worker.reason_case(sample)
+    assert ok, text
+    assert '"verdict":"policy_failure"' in text
+    pid = worker.pid
+    ok, text = worker.reason_case(b"not a case")
+    assert not ok
+    assert text.startswith("CaseFormatError: not an MCAP")
+    assert worker.pid == pid  # an exception is reported; the subprocess lives on
+
+
+def test_a_case_over_the_memory_limit_is_killed_and_the_next_one_works(
+    worker: ReasoningWorker, sample: bytes, heavy: bytes
+) -> None:
+    started = worker.started
+    ok, text = worker.reason_case(heavy)
+    assert not ok
+    assert text.startswith("worker out of memory: the reasoning subprocess grew to")
+    assert f"> its limit of {MEMORY_MB} MB on this case (killed)" in text
+    assert worker.pid is None
+    ok, text = worker.reason_case(sample)
+    assert ok, text
+    assert worker.started == started + 1
+
+
+def test_a_subprocess_that_dies_on_a_case_is_reported_with_its_signal(
+    worker: ReasoningWorker, sample: bytes, heavy: bytes
+) -> None:
+    worker.reason_case(sample)  # make sure one runs
+    pid = worker.pid
+    assert pid is not None
+    threading.Timer(1.0, os.kill, (pid, signal.SIGKILL)).start()  # e.g. the kernel's OOM killer
+    ok, text = worker.reason_case(heavy)
+    assert not ok
+    assert text.startswith("worker died: the reasoning subprocess died on this case (killed by signal 9")
+    ok, _ = worker.reason_case(sample)
+    assert ok
+
+
+def test_a_case_over_the_time_limit_is_killed(heavy: bytes, sample: bytes) -> None:
+    w = ReasoningWorker(resolve_predictor(None), FAST, WorkerLimits(timeout_s=1.0))
+    try:
+        w.start()
+        t0 = time.monotonic()
+        ok, text = w.reason_case(heavy)
+        assert not ok
+        assert text == "worker timeout: the reasoning subprocess took longer than 1 s on this case (killed)"
+        assert time.monotonic() - t0 < 5.0
+    finally:
+        w.close()
+
+
+def test_the_subprocess_ignores_sigterm_so_a_stop_is_not_a_crash(
+    worker: ReasoningWorker, sample: bytes
+) -> None:
+    worker.reason_case(sample)
+    pid = worker.pid
+    os.kill(pid, signal.SIGTERM)  # what `systemctl stop` sends to the whole group
+    time.sleep(0.3)
+    ok, _ = worker.reason_case(sample)
+    assert ok
+    assert worker.pid == pid
+
+
+def test_a_predictor_that_cannot_load_stops_the_start_not_a_case(tmp_path: Path) -> None:
+    bad = tmp_path / "predictor.pt"
+    bad.write_bytes(b"not a checkpoint")
+    w = ReasoningWorker(bad, FAST, WorkerLimits(start_timeout_s=60))
+    with pytest.raises(RuntimeError, match="the reasoning subprocess did not start"):
+        w.start()
+    assert w.pid is None
+
+
+def test_limits_are_checked() -> None:
+    with pytest.raises(ConfigError, match="memory_mb = 0"):
+        WorkerLimits(memory_mb=0)
+    with pytest.raises(ConfigError, match="timeout_s = 'x'"):
+        WorkerLimits(timeout_s="x")
