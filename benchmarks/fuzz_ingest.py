@@ -20,10 +20,12 @@ accepted: must be 0), ``no_replies`` (nothing or zenoh's ``Timeout`` within
 ``--upload-timeout``), ``unmatched`` (a hostile key no ingest queryable matches: no reply is
 right), ``key_refused`` (zenoh refused the key expression before sending),
 ``internal_errors`` (error replies that are not a named problem), ``crashes`` (the service
-died: it is restarted on the same data folder), the service's ``peak_rss_mb`` (``VmHWM``,
-polled every second), ``elapsed_s``, ``inputs_per_s``, the CPU time of the service and of
-this client (which of the two bounds the rate), counts per kind and the most common error
-labels. At the end the service gets SIGTERM and its ``exit_status`` is reported (0 expected).
+died: it is restarted on the same data folder), the service's ``peak_rss_mb`` (``VmHWM`` of
+the ``drarl serve`` process, polled every second; ``peak_tree_rss_mb`` adds the processes it
+started, ``peak_worker_rss_mb`` is their own peak), ``elapsed_s``, ``inputs_per_s``, the CPU
+time of the service and of this client (which of the two bounds the rate), counts per kind and
+the most common error labels. At the end the service gets SIGTERM and its ``exit_status`` is
+reported (0 expected).
 
 Progress goes to stderr every 10 s; one JSON line goes to stdout at the end. Run::
 
@@ -82,6 +84,54 @@ def memory_mb(pid: int) -> tuple[float, float] | None:
     return values["VmRSS"], values["VmHWM"]
 
 
+def descendants(pid: int) -> list[int]:
+    """The processes under ``pid`` (children, their children...), from ``/proc/*/stat``."""
+    parents: dict[int, list[int]] = defaultdict(list)
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue  # gone meanwhile
+        parents[int(fields[1])].append(int(stat.parent.name))
+    out, todo = [], [pid]
+    while todo:
+        children = parents.get(todo.pop(), [])
+        out.extend(children)
+        todo.extend(children)
+    return out
+
+
+@dataclass(frozen=True)
+class Memory:
+    """One look at the service's memory [MiB].
+
+    Attributes:
+        rss_mb: the ``drarl serve`` process's resident set.
+        tree_rss_mb: the resident sets of it and every process under it (the reasoning worker).
+        hwm_mb: the ``drarl serve`` process's peak resident set so far (``VmHWM``).
+        child_hwm_mb: the highest peak of any process under it.
+    """
+
+    rss_mb: float
+    tree_rss_mb: float
+    hwm_mb: float
+    child_hwm_mb: float
+
+
+def tree_memory(pid: int) -> Memory | None:
+    """The memory of ``pid`` and its descendants, or None once ``pid`` is gone."""
+    main = memory_mb(pid)
+    if main is None:
+        return None
+    children = [m for m in map(memory_mb, descendants(pid)) if m is not None]
+    return Memory(
+        rss_mb=main[0],
+        tree_rss_mb=main[0] + sum(m[0] for m in children),
+        hwm_mb=main[1],
+        child_hwm_mb=max((m[1] for m in children), default=0.0),
+    )
+
+
 def cpu_s(pid: int) -> float | None:
     """User + system CPU time of process ``pid`` so far [s], or None once it is gone."""
     try:
@@ -111,7 +161,9 @@ class Service:
         self.extra_args = extra_args
         self.starts = 0
         self.port = 0
-        self.peak_rss_mb = 0.0
+        self.peak_rss_mb = 0.0  # VmHWM of the drarl serve process
+        self.peak_tree_rss_mb = 0.0  # highest sum of the RSS of it and its children seen
+        self.peak_child_rss_mb = 0.0  # VmHWM of its children (the reasoning worker)
         self.cpu_s = 0.0  # CPU time of the starts stopped or killed so far (not of crashed ones) [s]
         self.proc: Serve | None = None
 
@@ -136,15 +188,17 @@ class Service:
     def alive(self) -> bool:
         return self.proc is not None and self.proc.proc.poll() is None
 
-    def sample(self) -> float | None:
-        """Current RSS [MiB] (None if it is not running); keeps the peak (VmHWM) up to date."""
+    def sample(self) -> Memory | None:
+        """The service's memory now (None if it is not running); keeps the peaks up to date."""
         if self.proc is None:
             return None
-        mem = memory_mb(self.pid)
+        mem = tree_memory(self.pid)
         if mem is None:
             return None
-        self.peak_rss_mb = max(self.peak_rss_mb, mem[1])
-        return mem[0]
+        self.peak_rss_mb = max(self.peak_rss_mb, mem.hwm_mb)
+        self.peak_tree_rss_mb = max(self.peak_tree_rss_mb, mem.tree_rss_mb)
+        self.peak_child_rss_mb = max(self.peak_child_rss_mb, mem.child_hwm_mb)
+        return mem
 
     def _account(self) -> None:
         self.sample()
@@ -248,7 +302,7 @@ class Inputs:
         slot = index % 50
         if slot in (3, 13, 23, 33, 43):  # the case as it is, under a hostile key made from its ids
             keys = hostile_keys(vehicle, case_id)
-            return Upload(index, "hostile_key", seed_file, key=keys[(index // 50) % len(keys)])
+            return Upload(index, "hostile_key", seed_file, key=keys[(index // 10) % len(keys)])
         if slot == 11:
             new_id = f"fz-{self.seed}-{index}"
             return Upload(index, "valid", fuzzcases.valid_variant(which, new_id), vehicle, new_id)
@@ -483,6 +537,8 @@ class Run:
             "client_exceptions": c["client_exceptions"],
             "crashes": len(self.crashes),
             "peak_rss_mb": round(self.service.peak_rss_mb, 1),
+            "peak_tree_rss_mb": round(self.service.peak_tree_rss_mb, 1),
+            "peak_worker_rss_mb": round(self.service.peak_child_rss_mb, 1),
             "elapsed_s": round(elapsed, 1),
             "inputs_per_s": round(c["inputs"] / elapsed, 1),
             "service_cpu_s": round(self.service.cpu_s, 1),

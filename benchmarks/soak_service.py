@@ -5,14 +5,15 @@ One ``drarl serve --role all`` on loopback (fast reasoning settings, fresh data 
 case ids, ``dataclasses.replace``; the reasoner of the same process reasons them meanwhile) and
 ``--queries-per-s`` reason queries (``drarl/reasons/...`` of a random case uploaded before; an
 ``unknown case`` reply counts as an error). Both run at a fixed rate, each on its own thread;
-the service's RSS is sampled every ``--sample-s``.
+the service's RSS (and its reasoning worker's) is sampled every ``--sample-s``.
 
 Reported: ``uploads``, ``upload_errors``, ``queries``, ``query_errors``, ``rss_mb_start`` /
 ``rss_mb_end`` / ``rss_mb_max``, ``rss_slope_mb_per_min`` (least squares over the samples after
-the warm-up: ``--warmup-minutes``, at most half the run; None with fewer than 3 such samples),
-the query latency median and p99 [ms], ``late_ticks`` (ticks a thread started behind its
-schedule: the client could not keep the rate), ``exit_status`` of the final SIGTERM (0
-expected). One JSON line on stdout, progress on stderr. Run::
+the warm-up: ``--warmup-minutes``, at most half the run; None with fewer than 3 such samples)
+of the ``drarl serve`` process, the same (``tree_rss_*``) for it plus the processes it started
+(its reasoning worker), the query latency median and p99 [ms], ``late_ticks`` (ticks a thread
+started behind its schedule: the client could not keep the rate), ``exit_status`` of the final
+SIGTERM (0 expected). One JSON line on stdout, progress on stderr. Run::
 
     .venv/bin/python benchmarks/soak_service.py [--minutes 5] [--uploads-per-s 2] [--queries-per-s 20]
 """
@@ -35,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from fuzz_ingest import Service  # also puts tests/ on sys.path
+from fuzz_ingest import Memory, Service  # also puts tests/ on sys.path
 
 from drarl_sumo.mcap_io import case_to_bytes, read_case
 from drarl_sumo.service import client
@@ -75,7 +76,7 @@ class Soak:
         self.uploaded: list[str] = []
         self.counts = {"uploads": 0, "upload_errors": 0, "queries": 0, "query_errors": 0}
         self.latencies_ms: list[float] = []
-        self.samples: list[tuple[float, float]] = []  # (minutes since start, RSS [MiB])
+        self.samples: list[tuple[float, Memory]] = []  # (minutes since start, memory)
         self.late = {"uploads": 0, "queries": 0}
         self.t0 = time.monotonic()
         self._lock = threading.Lock()
@@ -113,14 +114,16 @@ class Soak:
             self.latencies_ms.append(ms)
 
     def sample(self) -> None:
-        rss = self.service.sample()
-        if rss is not None:
-            self.samples.append(((time.monotonic() - self.t0) / 60.0, rss))
+        mem = self.service.sample()
+        if mem is not None:
+            self.samples.append(((time.monotonic() - self.t0) / 60.0, mem))
             c = self.counts
             log.info(
-                "%.1f min: RSS %.1f MB; %d uploads (%d errors), %d queries (%d errors)",
+                "%.1f min: RSS %.1f MB (%.1f MB with the reasoning worker); "
+                "%d uploads (%d errors), %d queries (%d errors)",
                 self.samples[-1][0],
-                rss,
+                mem.rss_mb,
+                mem.tree_rss_mb,
                 c["uploads"],
                 c["upload_errors"],
                 c["queries"],
@@ -153,25 +156,34 @@ class Soak:
         self.sample()
         return self.summary()
 
-    def summary(self) -> dict[str, Any]:
-        a = self.args
-        rss = [mb for _, mb in self.samples]
-        warmup = min(a.warmup_minutes, a.minutes / 2)
-        steady = [(t, mb) for t, mb in self.samples if t >= warmup]
+    def _figures(self, prefix: str, field: str, warmup: float) -> dict[str, float | None]:
+        """Start, end and max [MiB] of one :class:`Memory` field, and its least-squares slope
+        [MiB/min] over the samples after ``warmup`` [min]."""
+        series = [(t, getattr(mem, field)) for t, mem in self.samples]
+        steady = [(t, mb) for t, mb in series if t >= warmup]
         slope = None
         if len(steady) >= 3:
             slope = round(float(np.polyfit(*np.array(steady).T, 1)[0]), 3)
+        mbs = [mb for _, mb in series]
+        return {
+            f"{prefix}_mb_start": round(mbs[0], 1) if mbs else None,
+            f"{prefix}_mb_end": round(mbs[-1], 1) if mbs else None,
+            f"{prefix}_mb_max": round(max(mbs), 1) if mbs else None,
+            f"{prefix}_slope_mb_per_min": slope,
+        }
+
+    def summary(self) -> dict[str, Any]:
+        a = self.args
+        warmup = min(a.warmup_minutes, a.minutes / 2)
         lat = self.latencies_ms
         return {
             "bench": "soak_service",
             "minutes": a.minutes,
             **self.counts,
-            "rss_mb_start": round(rss[0], 1) if rss else None,
-            "rss_mb_end": round(rss[-1], 1) if rss else None,
-            "rss_mb_max": round(max(rss), 1) if rss else None,
-            "rss_slope_mb_per_min": slope,
+            **self._figures("rss", "rss_mb", warmup),
+            **self._figures("tree_rss", "tree_rss_mb", warmup),
             "slope_from_minute": warmup,
-            "rss_samples": len(rss),
+            "rss_samples": len(self.samples),
             "query_median_ms": round(statistics.median(lat), 3) if lat else None,
             "query_p99_ms": round(float(np.percentile(lat, 99)), 3) if lat else None,
             "late_ticks": dict(self.late),
