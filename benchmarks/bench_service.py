@@ -6,7 +6,7 @@ Real processes: ``drarl serve --role ingest`` as the zenoh router on a free port
 * ``service_upload``: uploads/s of distinct ~1 MB cases (a real sample case with its objects
   copied, shifted and jittered until the MCAP holds 1 MB), 4 uploads in flight; each reply
   comes after validation, the fsync'ed file and the SQLite commit.
-* ``service_query``: latency of ``drarl/reasons/{case_id}`` gets, median and p99 [ms], one at a
+* ``service_query``: latency of ``drarl/reasons/{vehicle_id}/{case_id}`` gets, median and p99 [ms], one at a
   time.
 * ``service_reason_1w`` / ``service_reason_2w``: reasoned cases/s with 1 and 2 reasoner
   processes (default reasoning settings, the shipped predictor), on distinct copies of the real
@@ -139,7 +139,7 @@ def bench_reasoning(n_workers: int, samples, n_cases: int, ingest, tmp: Path) ->
     # the clock: the first claim to the last reason, from the store (no upload or start-up time)
     db = sqlite3.connect(tmp / f"reason{n_workers}" / "index.sqlite")
     first_claim, last_reason = db.execute(
-        "SELECT MIN(c.claimed_at), MAX(r.reasoned_at) FROM cases c JOIN reasons r USING (case_id)"
+        "SELECT MIN(c.claimed_at), MAX(r.reasoned_at) FROM cases c JOIN reasons r USING (vehicle_id, case_id)"
     ).fetchone()
     db.close()
     dt = last_reason - first_claim
@@ -220,7 +220,7 @@ def main() -> int:
         for i in range(args.queries):
             case_id = uploads[i % len(uploads)][0]
             t = time.perf_counter()
-            client.reason(session, case_id)  # pending: no reasoner runs here
+            client.reason(session, case_id, big.vehicle_id)  # pending: no reasoner runs here
             lat.append((time.perf_counter() - t) * 1e3)
         print(
             json.dumps(

@@ -37,6 +37,17 @@ DT_TOLERANCE_S = 1e-6
 TIME_TOLERANCE_S = 1e-9
 #: Largest frame time [s] whose nanosecond MCAP log time still fits an int64.
 MAX_TIME_S = (2**63 - 1) / 1e9
+#: What a case id or a vehicle id may look like (they become parts of zenoh keys and file names):
+#: 1 to 128 characters of ``A-Z a-z 0-9 _ . -`` starting with a letter or a digit.
+ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
+#: Longest object id [characters] (any characters; an id is a label inside the case).
+MAX_OBJECT_ID_CHARS = 128
+#: Plausibility bounds: positions [m] (SUMO network coordinates) and box sizes [m]. Speeds have
+#: none: logged velocities are finite differences, and SUMO's own jumps (a pedestrian moved 600 m
+#: at a dead end) give a few frames of 1 000+ m/s in real generated cases; the reasoning splits
+#: such tracks (``FeatureConfig.max_speed_mps``).
+MAX_ABS_POSITION_M = 1e7
+MAX_SIZE_M = 100.0
 
 _SHA256_HEX = re.compile(r"[0-9a-f]{64}")
 _STATE_FIELDS = ("x", "y", "yaw", "vx", "vy")
@@ -428,8 +439,8 @@ class Case:
         limits = DEFAULT_LIMITS if limits is None else limits
         self._validate_header()
         self._validate_time(limits)
-        _validate_ego(self.ego, self.num_frames)
-        _validate_objects(self.objects, self.num_frames, limits)
+        _validate_ego(self.ego, self.num_frames, bounded=True)
+        _validate_objects(self.objects, self.num_frames, limits, bounded=True)
         self._validate_disengagement()
         return self
 
@@ -439,6 +450,14 @@ class Case:
             _check_str(name, value)
             if not value:
                 raise CaseFormatError(f"empty id: {name} = ''")
+        for name in ("case_id", "vehicle_id"):
+            value = getattr(self, name)
+            if not ID_PATTERN.fullmatch(value):
+                shown = repr(value) if len(value) <= 40 else f"{value[:32]!r}... ({len(value)} chars)"
+                raise CaseFormatError(
+                    f"bad id: {name} = {shown} must be 1-128 characters of A-Z a-z 0-9 _ . - "
+                    "starting with a letter or digit"
+                )
         _check_str("net_sha256", self.net_sha256)
         if not _SHA256_HEX.fullmatch(self.net_sha256):
             raise CaseFormatError(
@@ -523,9 +542,36 @@ def _check_shape(field: str, arr: np.ndarray, shape: tuple[int, ...]) -> None:
         raise CaseFormatError(f"shape mismatch: {field} has shape {arr.shape}, expected {shape}")
 
 
-def _check_size(field: str, value: float) -> None:
+def _check_size(field: str, value: float, bounded: bool = False) -> None:
     if not (math.isfinite(value) and value > 0):
         raise CaseFormatError(f"non-positive size: {field} = {_fmt(value)} (must be finite and > 0)")
+    if bounded and value > MAX_SIZE_M:
+        raise CaseFormatError(f"implausible size: {field} = {_fmt(value)} m > {MAX_SIZE_M:g} m")
+
+
+#: field -> bound of its absolute value (see MAX_ABS_POSITION_M)
+_STATE_BOUNDS = {"x": MAX_ABS_POSITION_M, "y": MAX_ABS_POSITION_M}
+
+
+def _check_states(prefix: str, track: Any, mask: np.ndarray | None, bounded: bool) -> None:
+    """Finite states (where ``mask``, if given), and within the plausibility bounds if ``bounded``
+    (a case's states; a policy's own history is not held to them)."""
+    for name in _STATE_FIELDS:
+        arr = getattr(track, name)
+        _check_finite(f"{prefix}.{name}", arr, mask)
+        bound = _STATE_BOUNDS.get(name)
+        if bound is None or not bounded:
+            continue
+        with np.errstate(invalid="ignore"):
+            bad = np.abs(arr) > bound
+        if mask is not None:
+            bad &= mask
+        if bad.any():
+            where = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise CaseFormatError(
+                f"implausible value: {prefix}.{name}[{', '.join(map(str, where))}] = "
+                f"{_fmt(arr[where])} (|{name}| <= {bound:g} m)"
+            )
 
 
 def validate_ego_track(ego: EgoTrack, T: int) -> None:
@@ -555,17 +601,21 @@ def validate_object_tracks(
     _validate_objects(objects, T, limits or CaseLimits(), allow_never_valid=allow_never_valid)
 
 
-def _validate_ego(ego: EgoTrack, T: int) -> None:
+def _validate_ego(ego: EgoTrack, T: int, bounded: bool = False) -> None:
     for name in _STATE_FIELDS:
         _check_shape(f"ego.{name}", getattr(ego, name), (T,))
-    for name in _STATE_FIELDS:
-        _check_finite(f"ego.{name}", getattr(ego, name))
-    _check_size("ego.length_m", ego.length_m)
-    _check_size("ego.width_m", ego.width_m)
+    _check_states("ego", ego, None, bounded)
+    _check_size("ego.length_m", ego.length_m, bounded)
+    _check_size("ego.width_m", ego.width_m, bounded)
 
 
 def _validate_objects(
-    objects: ObjectTracks, T: int, limits: CaseLimits, *, allow_never_valid: bool = False
+    objects: ObjectTracks,
+    T: int,
+    limits: CaseLimits,
+    *,
+    allow_never_valid: bool = False,
+    bounded: bool = False,
 ) -> None:
     N = len(objects.ids)
     if limits.max_objects < N:
@@ -582,6 +632,11 @@ def _validate_objects(
         _check_str(f"objects.ids[{i}]", obj_id)
         if not obj_id:
             raise CaseFormatError(f"empty id: objects.ids[{i}] = ''")
+        if len(obj_id) > MAX_OBJECT_ID_CHARS:
+            raise CaseFormatError(
+                f"bad id: objects.ids[{i}] = {obj_id[:32]!r}... has {len(obj_id)} characters "
+                f"(at most {MAX_OBJECT_ID_CHARS})"
+            )
         if obj_id in seen:
             raise CaseFormatError(f"duplicate object id: {obj_id!r} at objects.ids[{seen[obj_id]}] and [{i}]")
         seen[obj_id] = i
@@ -590,10 +645,9 @@ def _validate_objects(
                 f"unknown kind: objects.kinds[{i}] = {_fmt(kind)} for object {obj_id!r} "
                 f"(known: {', '.join(OBJECT_KINDS)})"
             )
-        _check_size(f"objects.length_m[{i}] (object {obj_id!r})", objects.length_m[i])
-        _check_size(f"objects.width_m[{i}] (object {obj_id!r})", objects.width_m[i])
-    for name in _STATE_FIELDS:
-        _check_finite(f"objects.{name}", getattr(objects, name), objects.valid)
+        _check_size(f"objects.length_m[{i}] (object {obj_id!r})", objects.length_m[i], bounded)
+        _check_size(f"objects.width_m[{i}] (object {obj_id!r})", objects.width_m[i], bounded)
+    _check_states("objects", objects, objects.valid, bounded)
     never = np.flatnonzero(~objects.valid.any(axis=1)) if N else np.zeros(0, dtype=np.int64)
     if never.size and not allow_never_valid:
         i = int(never[0])

@@ -676,7 +676,13 @@ class _EgoTable:
                 f"<= previous t = {self.rows[8 * (k - 1)]!r}"
             )
         where = f"{TOPIC_EGO} t={t!r}"
-        self.rows.extend([t, *(_number(body, key, where) for key in (*_STATE, *_BOX))])
+        row = [t, *(_number(body, key, where) for key in (*_STATE, *_BOX))]
+        if k and row[6:] != self.rows[6:8].tolist():  # the ego's box is one size, as an object's
+            raise CaseFormatError(
+                f"ego size changes: was {self.rows[6]!r} x {self.rows[7]!r} m, "
+                f"is {row[6]!r} x {row[7]!r} m at {where}"
+            )
+        self.rows.extend(row)
         self.count += 1
 
     def frames(self) -> tuple[np.ndarray, EgoTrack]:

@@ -247,3 +247,43 @@ def test_non_numeric_arrays_are_rejected_at_construction() -> None:
         EgoTrack(x=["a"], y=[0.0], yaw=[0.0], vx=[0.0], vy=[0.0], length_m=1.0, width_m=1.0)
     with pytest.raises(CaseFormatError, match="bad field: dt = 'fast' is not a number"):
         dataclasses.replace(make_case(), dt="fast")
+
+
+# ------------------------------------------------- found by fuzzing the ingest (issue 12)
+
+
+@pytest.mark.parametrize("bad", ["x" * 60_000, "////", "....", "a b", "-lead", ""])
+@pytest.mark.parametrize("field", ["case_id", "vehicle_id"])
+def test_case_and_vehicle_ids_follow_the_key_pattern(field: str, bad: str) -> None:
+    # they become parts of zenoh keys and file names: before, `drarl case validate` passed a
+    # 60 000-character id that only the service's key check refused
+    with pytest.raises(CaseFormatError, match=f"(bad|empty) id: {field} = "):
+        dataclasses.replace(make_case(), **{field: bad}).validate()
+
+
+def test_an_object_id_is_at_most_128_characters() -> None:
+    case = make_case(num_objects=2)
+    long_id = dataclasses.replace(case.objects, ids=("o" * 129, case.objects.ids[1]))
+    with pytest.raises(CaseFormatError, match=r"bad id: objects.ids\[0\] = .* has 129 characters"):
+        dataclasses.replace(case, objects=long_id).validate()
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("x", 1e308, r"implausible value: ego.x\[3\] = 1e\+308 \(\|x\| <= 1e\+07 m\)"),
+        ("y", -2e7, r"implausible value: ego.y\[3\] = -20000000.0 \(\|y\| <= 1e\+07 m\)"),
+    ],
+)
+def test_states_must_be_plausible(field: str, value: float, match: str) -> None:
+    case = make_case()
+    column = getattr(case.ego, field).copy()
+    column[3] = value
+    with pytest.raises(CaseFormatError, match=match):
+        dataclasses.replace(case, ego=dataclasses.replace(case.ego, **{field: column})).validate()
+
+
+def test_sizes_must_be_plausible() -> None:
+    case = make_case()
+    with pytest.raises(CaseFormatError, match=r"implausible size: ego.length_m = 1e\+308 m > 100 m"):
+        dataclasses.replace(case, ego=dataclasses.replace(case.ego, length_m=1e308)).validate()

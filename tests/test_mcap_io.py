@@ -19,13 +19,17 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType
 
 from drarl_sumo import mcap_io, nets
-from drarl_sumo.cases import OBJECT_KINDS, Case, CaseLimits, EgoTrack, ObjectTracks, cases_equal
+from drarl_sumo.cases import ID_PATTERN, OBJECT_KINDS, Case, CaseLimits, EgoTrack, ObjectTracks, cases_equal
 from drarl_sumo.errors import CaseFormatError
 from drarl_sumo.mcap_io import case_from_bytes, case_metadata, case_to_bytes, read_case, write_case
 
 FINITE = st.floats(allow_nan=False, allow_infinity=False)
-SIZES = st.floats(min_value=1e-6, max_value=1e6)
+#: every value the format allows (cases.MAX_ABS_POSITION_M, MAX_SIZE_M)
+BOUNDED = {"x": st.floats(-1e7, 1e7), "y": st.floats(-1e7, 1e7), "yaw": FINITE}
+BOUNDED |= {"vx": FINITE, "vy": FINITE}
+SIZES = st.floats(min_value=1e-6, max_value=100.0)
 NAMES = st.text(min_size=1, max_size=8)
+IDS = st.from_regex(ID_PATTERN, fullmatch=True)
 
 
 @st.composite
@@ -39,9 +43,7 @@ def random_cases(draw: st.DrawFn) -> Case:
     valid = draw(hnp.arrays(bool, (N, T)))
     for i in range(N):  # every object is seen at least once
         valid[i, draw(st.integers(0, T - 1))] = True
-    state = {
-        name: draw(hnp.arrays(np.float64, (N, T), elements=FINITE)) for name in ("x", "y", "yaw", "vx", "vy")
-    }
+    state = {name: draw(hnp.arrays(np.float64, (N, T), elements=BOUNDED[name])) for name in BOUNDED}
     objects = ObjectTracks(
         ids=tuple(draw(st.lists(NAMES, min_size=N, max_size=N, unique=True))),
         kinds=tuple(draw(st.lists(st.sampled_from(OBJECT_KINDS), min_size=N, max_size=N))),
@@ -51,13 +53,13 @@ def random_cases(draw: st.DrawFn) -> Case:
         **state,
     )
     ego = EgoTrack(
-        *(draw(hnp.arrays(np.float64, (T,), elements=FINITE)) for _ in range(5)),
+        *(draw(hnp.arrays(np.float64, (T,), elements=BOUNDED[name])) for name in BOUNDED),
         length_m=draw(SIZES),
         width_m=draw(SIZES),
     )
     return Case(
-        case_id=draw(NAMES),
-        vehicle_id=draw(NAMES),
+        case_id=draw(IDS),
+        vehicle_id=draw(IDS),
         net=draw(NAMES),
         net_sha256=draw(st.text(alphabet="0123456789abcdef", min_size=64, max_size=64)),
         dt=dt,
@@ -119,7 +121,19 @@ def test_an_object_size_that_changes_in_a_later_frame_is_refused(later: float) -
     for _, frame in raw.messages["/objects"][5:]:
         for obj in frame["objects"]:
             obj["width"] = later
-    with pytest.raises(CaseFormatError, match=r"object size changes: .* is [0-9.]+ x -?[0-9.]+ m at /objects t="):
+    with pytest.raises(
+        CaseFormatError, match=r"object size changes: .* is [0-9.]+ x -?[0-9.]+ m at /objects t="
+    ):
+        case_from_bytes(raw_mcap_bytes(raw), check_net=False)
+
+
+@pytest.mark.parametrize("later", [4.6, 0.0, -1e-9])
+def test_an_ego_size_that_changes_in_a_later_frame_is_refused(later: float) -> None:
+    # found by fuzzing: only the first /ego frame's size was read (a width of -1e-9 later passed)
+    raw = raw_from_case(make_case())
+    for _, frame in raw.messages["/ego"][5:]:
+        frame["width"] = later
+    with pytest.raises(CaseFormatError, match=r"ego size changes: was 4.5 x 1.8 m, is 4.5 x .* m at /ego t="):
         case_from_bytes(raw_mcap_bytes(raw), check_net=False)
 
 
@@ -262,7 +276,7 @@ def test_every_flipped_byte_is_rejected() -> None:
 def test_files_without_data_crc_are_refused_unless_allowed(compression: CompressionType) -> None:
     case = make_case(num_objects=3, num_frames=15)
     data = raw_mcap_bytes(raw_from_case(case), compression=compression, data_crcs=False)
-    with pytest.raises(CaseFormatError, match="no crc: the data section has no CRC .*--allow-no-crc"):
+    with pytest.raises(CaseFormatError, match=r"no crc: the data section has no CRC .*--allow-no-crc"):
         case_from_bytes(data, check_net=False)
     relaxed = CaseLimits(require_crcs=False)
     assert cases_equal(case_from_bytes(data, check_net=False, limits=relaxed), case)

@@ -43,6 +43,10 @@ DT = 0.1
 T = 81  # 8 s
 ONSET_S = 5.0
 FAST = ReasonConfig(samples=300, radius_m=None, n_draws=64)
+#: Epochs of the small test predictor. 6 (test_cvae.SMALL's) left it at the edge: on the machine
+#: of 2026-12-17 (AMD EPYC, numpy 2.4) a constant-velocity walker came out at e = 1.6e-7 and 6
+#: tests failed, on the old code too; 10, 12 and 16 epochs all pass.
+EPOCHS = 12
 
 
 # ---------------------------------------------------------------------------------- helpers
@@ -153,7 +157,7 @@ def _normal_objects() -> list[tuple[str, str, dict]]:
 @pytest.fixture(scope="module")
 def predictor(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("predictor")
-    fit(_history(0, 16), _history(1, 3), SMALL, out, progress=False)
+    fit(_history(0, 16), _history(1, 3), dataclasses.replace(SMALL, epochs=EPOCHS), out, progress=False)
     return out / "predictor.pt"
 
 

@@ -61,6 +61,7 @@ class Cred:
 USERS = {
     "service": Cred("svc", "svc-test-password-1", "ingest"),
     "analyst": Cred("ana", "ana-test-password-3", "analyst"),
+    "operator": Cred("ops", "ops-test-password-5", "analyst"),
 }
 #: What a forging vehicle session answers on drarl/reasons/**.
 FAKE_REASON = {"case_id": "forged", "verdict": "casual", "objects": [], "forged_by": "fleet"}
@@ -488,6 +489,18 @@ def test_analyst_cannot_upload_or_claim_work(service, analyst) -> None:
     upload = _replies(analyst, bus.ingest_key("av-analyst", "analyst-upload"), payload=data)
     claim = _replies(analyst, f"{bus.WORK_CLAIM}?worker=ana")
     assert [kind for kind, _p in upload + claim if kind == "ok"] == []
+
+
+def test_only_an_operator_may_retry_a_case(service, analyst, uploaded) -> None:
+    """``drarl case retry``: an analyst's query gets no answer at all; an operator's reaches the
+    service (which then says why this case cannot be retried: it is not failed)."""
+    _run, case_id = uploaded
+    denied = _cli(["case", "retry", case_id, "--vehicle", CAR_A], USERS["analyst"], service)
+    assert denied.returncode == 2
+    assert "no service answered the retry" in denied.stderr
+    allowed = _cli(["case", "retry", case_id, "--vehicle", CAR_A], USERS["operator"], service)
+    assert allowed.returncode == 2
+    assert f"not failed: {CAR_A}/{case_id} is " in allowed.stderr
 
 
 def test_analyst_reads_the_reason_of_the_uploaded_case(analyst, analyst_events, uploaded) -> None:

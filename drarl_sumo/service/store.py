@@ -54,6 +54,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
+from drarl_sumo.cases import ID_PATTERN
 from drarl_sumo.durable import fsync_dir, write_bytes_atomic
 from drarl_sumo.errors import CaseFormatError, ConfigError, DrarlError
 
@@ -64,8 +65,6 @@ if TYPE_CHECKING:
 SCHEMA_VERSION = 2
 #: Every queue status of a case, in the order of its life.
 STATUSES = ("queued", "claimed", "reasoned", "failed")
-#: What a case id or a vehicle id may look like: no slashes, cannot start with a dot, bounded.
-ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
 #: Error recorded on a row whose file has disappeared.
 FILE_MISSING = "file missing"
 
