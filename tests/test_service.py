@@ -142,6 +142,35 @@ def test_an_oversized_upload_is_refused(tmp_path) -> None:
         assert proc.stop() == 0, proc.text()
 
 
+def _peak_rss_mb(pid: int) -> float:
+    status = Path(f"/proc/{pid}/status").read_text()
+    return int(re.search(r"VmHWM:\s+(\d+) kB", status).group(1)) / 1024
+
+
+def test_the_embedded_router_drops_a_message_over_its_cap(tmp_path) -> None:
+    # without a zenoh config, `drarl serve` used to take zenoh's 1 GiB message limit: a 300 MB
+    # upload was held whole before the size check saw it. Now the cap is the upload limit + 16 MiB
+    port = free_port()
+    args = ["--role", "ingest", "--mode", "router", "--listen", endpoint(port), "--data", str(tmp_path / "d")]
+    proc = Serve([*args, "--max-upload-mb", "1"], tmp_path / "serve.log")  # a cap of 17 MiB
+    proc.wait_ready()
+    s = _session(port)
+    try:
+        before = _peak_rss_mb(proc.proc.pid)
+        huge = client.upload_bytes(s, b"\x89MCAP0\r\n" + b"\0" * (40 * 2**20), "huge-1", "av-1", timeout=5.0)
+        assert huge.status == "error"
+        assert "may be over the router's zenoh message limit" in huge.detail
+        assert _peak_rss_mb(proc.proc.pid) - before < 40  # never held whole
+        assert proc.proc.poll() is None
+        small = client.upload_bytes(  # the same session goes on
+            s, case_to_bytes(sample_case()), sample_case().case_id, sample_case().vehicle_id
+        )
+        assert small.status == "stored"
+    finally:
+        s.close()
+        assert proc.stop() == 0, proc.text()
+
+
 def test_kill_9_during_a_burst_loses_no_stored_case(tmp_path) -> None:
     port = free_port()
     data = tmp_path / "data"

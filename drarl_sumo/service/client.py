@@ -11,6 +11,10 @@ from typing import Any
 from drarl_sumo.errors import DrarlError
 from drarl_sumo.service import bus
 
+#: An upload this large [bytes] that gets no reply may have been dropped by the router's
+#: message limit (zenoh drops, without a reply, a message over ``max_message_size``).
+LARGE_UPLOAD = 16 * 2**20
+
 
 class ServiceError(DrarlError):
     """The service answered with an error, or did not answer."""
@@ -62,7 +66,13 @@ def upload_bytes(
             return UploadResult(stored_id, str(body["status"]), detail, state)
     for reply in replies:
         if reply.err is not None:
-            return UploadResult(case_id, "error", _error_text(reply))
+            text = _error_text(reply)
+            if text == "Timeout" and len(data) > LARGE_UPLOAD:
+                text = (
+                    f"no reply within {timeout:g} s: an upload of {len(data)} bytes may be over the "
+                    "router's zenoh message limit (upload limit + 16 MiB), which drops it unanswered"
+                )
+            return UploadResult(case_id, "error", text)
     return UploadResult(case_id, "error", "no ingest service answered (is `drarl serve` running?)")
 
 
