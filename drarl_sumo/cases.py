@@ -58,10 +58,12 @@ class CaseLimits:
     """Upper bounds that protect readers from oversized or hostile cases.
 
     Reading a case never holds more than a bounded amount of memory, whatever the bytes claim:
-    the file itself (``max_bytes``), at most ``max_decoded_bytes`` of decompressed chunk data
-    (decoded one chunk at a time, each at most ``max_chunk_bytes``), one JSON message at a time
-    (:func:`max_message_bytes`), and the case's arrays (at most ``max_object_frames`` cells of
-    ``(N, T)``). ``drarl_sumo.mcap_io`` states the resulting peak (README, "Case format").
+    the file itself (``max_bytes``), at most ``max_decoded_bytes`` of decompressed chunk data and
+    messages outside chunks (decoded one chunk at a time, each at most ``max_chunk_bytes``), one
+    JSON message at a time (:func:`max_message_bytes`), the schema / channel records and the
+    case's metadata record (``mcap_io.MAX_DEFINITION_BYTES``, ``MAX_METADATA_BYTES``; every other
+    record is skipped unparsed), and the case's arrays (at most ``max_object_frames`` cells of
+    ``(N, T)``, checked as the frames come). README ("Case format") states the measured peak.
 
     Attributes:
         max_objects: most surrounding objects in one case.

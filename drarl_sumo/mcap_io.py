@@ -31,16 +31,16 @@ import struct
 import zlib
 from array import array
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import zstandard
 from mcap.data_stream import ReadDataStream
-from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
+from mcap.exceptions import EndOfFile, McapError
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, DataEnd, Message, Metadata, Schema
-from mcap.stream_reader import CRCValidationError, StreamReader
+from mcap.records import Channel, Message, Metadata, Schema
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -289,11 +289,19 @@ def write_case(case: Case, path: str | os.PathLike[str], *, limits: CaseLimits |
 #   its own content size (a 16 KB frame that says 512 MiB gets 512 MiB);
 # * ``lz4.frame.decompress`` has no cap at all;
 # * mcap's ``breakup_chunk`` trusts ``uncompressed_size`` and skips the CRC check when it is 0,
-#   and its records (each a copy of its bytes) are all kept before any limit applies.
+#   and its records (each a copy of its bytes) are all kept before any limit applies;
+# * mcap's ``StreamReader`` parses every record into Python objects, index and statistics
+#   records and metadata maps included (~8x their size): records are walked here by their
+#   length instead, and only the ones a case needs are parsed, each bounded.
 
 
-def _check_envelope(data: bytes, limits: CaseLimits) -> None:
-    """Checks that need no parsing: size, magic at both ends, the footer's CRCs."""
+def _check_envelope(data: bytes, limits: CaseLimits) -> bool:
+    """Checks that need no parsing: size, magic at both ends, the footer's CRCs.
+
+    Returns:
+        Whether the data-section CRC was verified (False: the footer did not lead to it, or it
+        is 0; :class:`_Scan` then checks what it finds).
+    """
     if len(data) == 0:
         raise CaseFormatError("empty: 0 bytes (not an MCAP file)")
     if len(data) > limits.max_bytes:
@@ -305,13 +313,13 @@ def _check_envelope(data: bytes, limits: CaseLimits) -> None:
         raise CaseFormatError(f"not an MCAP: bad magic {head!r} (expected {MAGIC!r})")
     if len(data) < 2 * len(MAGIC) or data[-len(MAGIC) :] != MAGIC:
         raise CaseFormatError(f"truncated MCAP: {len(data)} bytes and no closing magic (file cut short?)")
-    _check_crcs(data, limits)
+    return _check_crcs(data, limits)
 
 
 _NO_CRC = "(written without CRCs; read it with --allow-no-crc if your fleet cannot write them)"
 
 
-def _check_crcs(data: bytes, limits: CaseLimits) -> None:
+def _check_crcs(data: bytes, limits: CaseLimits) -> bool:
     """Check the summary and data-section CRCs named by the footer before parsing anything.
 
     Structures that do not look like a plain MCAP v0 footer / DataEnd are left to the
@@ -323,24 +331,26 @@ def _check_crcs(data: bytes, limits: CaseLimits) -> None:
         raise CaseFormatError(f"truncated MCAP: {len(data)} bytes is too short for a footer")
     opcode, length, summary_start, _, summary_crc = _FOOTER.unpack_from(data, footer_pos)
     if opcode != Opcode.FOOTER or length != _FOOTER.size - 9:
-        return
+        return False
     if summary_start:
         if not len(MAGIC) + _DATA_END.size <= summary_start <= footer_pos:
             raise CaseFormatError(
                 f"corrupt MCAP: footer points at summary offset {summary_start} outside the file"
             )
-        if summary_crc and zlib.crc32(data[summary_start : len(data) - len(MAGIC) - 4]) != summary_crc:
+        summary = memoryview(data)[summary_start : len(data) - len(MAGIC) - 4]
+        if summary_crc and zlib.crc32(summary) != summary_crc:
             raise CaseFormatError("crc mismatch: the summary section does not match its CRC")
         data_end_pos = summary_start - _DATA_END.size
     else:
         data_end_pos = footer_pos - _DATA_END.size
     opcode, length, data_crc = _DATA_END.unpack_from(data, data_end_pos)
     if opcode != Opcode.DATA_END or length != _DATA_END.size - 9:
-        return
+        return False
     if data_crc == 0 and limits.require_crcs:
         raise CaseFormatError(f"no crc: the data section has no CRC {_NO_CRC}")
-    if data_crc and zlib.crc32(data[:data_end_pos]) != data_crc:
+    if data_crc and zlib.crc32(memoryview(data)[:data_end_pos]) != data_crc:  # a view: no copy
         raise CaseFormatError("crc mismatch: the data section does not match its CRC")
+    return bool(data_crc)
 
 
 def _zstd_exact(data: bytes, size: int, window: int) -> bytes:
@@ -382,50 +392,104 @@ def _lz4_exact(data: bytes, size: int) -> bytes:
     return out
 
 
-def _chunk_records(buf: bytes, n: int) -> Iterator[Schema | Channel | Message | None]:
-    """The records of one decompressed chunk (None for record kinds a chunk may carry that
-    reading does not need); a message's ``data`` is a view of ``buf``, not a copy."""
+def _records(buf: bytes | memoryview, where: str) -> Iterator[tuple[int, memoryview, int]]:
+    """``(opcode, body, offset of the record in buf)`` of every record in ``buf`` (a chunk's
+    records, or the file's after its magic): the body is a view, nothing is copied or parsed
+    here."""
     view = memoryview(buf)
-    pos = 0
-    while pos < len(buf):
-        if pos + 9 > len(buf):
-            raise CaseFormatError(f"corrupt MCAP: chunk {n} ends inside a record header")
-        opcode, length = _RECORD_HEAD.unpack_from(buf, pos)
+    pos, end = 0, len(view)
+    while pos < end:
+        if pos + 9 > end:
+            raise CaseFormatError(f"truncated MCAP: {where} ends inside a record header")
+        opcode, length = _RECORD_HEAD.unpack_from(view, pos)
         if opcode == 0:  # reserved: never written, but what a run of zeros would parse as
-            raise CaseFormatError(f"corrupt MCAP: chunk {n} holds a record of opcode 0x00 (reserved)")
+            raise CaseFormatError(f"corrupt MCAP: {where} holds a record of opcode 0x00 (reserved)")
         start, pos = pos + 9, pos + 9 + length
-        if pos > len(buf):
-            raise CaseFormatError(f"corrupt MCAP: chunk {n} has a record of {length} bytes past its end")
-        if opcode == Opcode.MESSAGE:
-            if length < _MESSAGE_HEAD.size:
-                raise CaseFormatError(f"corrupt MCAP: chunk {n} has a message record of {length} bytes")
-            channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(buf, start)
-            yield Message(
-                channel_id=channel_id,
-                sequence=sequence,
-                log_time=log_time,
-                publish_time=publish_time,
-                data=view[start + _MESSAGE_HEAD.size : pos],  # type: ignore[arg-type]
-            )
-        elif opcode in (Opcode.CHANNEL, Opcode.SCHEMA):
-            stream = ReadDataStream(io.BytesIO(view[start:pos]))
-            try:
-                yield Channel.read(stream) if opcode == Opcode.CHANNEL else Schema.read(stream)
-            except (McapError, ValueError, struct.error, UnicodeDecodeError) as exc:
-                raise CaseFormatError(f"corrupt MCAP: chunk {n}: bad record ({exc})") from None
-        else:
-            yield None
+        if pos > end:
+            raise CaseFormatError(f"truncated MCAP: {where} has a record of {length} bytes past its end")
+        yield opcode, view[start:pos], start - 9
+
+
+def _message_of(body: memoryview) -> Message:
+    """A Message record's body as a Message whose ``data`` is a view of ``body``."""
+    if len(body) < _MESSAGE_HEAD.size:
+        raise CaseFormatError(f"corrupt MCAP: a message record of {len(body)} bytes")
+    channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(body)
+    return Message(
+        channel_id=channel_id,
+        sequence=sequence,
+        log_time=log_time,
+        publish_time=publish_time,
+        data=body[_MESSAGE_HEAD.size :],  # type: ignore[arg-type]
+    )
+
+
+@dataclass(frozen=True)
+class _ChunkHead:
+    """A Chunk record's fields; ``data`` is a view of the file (the compressed records)."""
+
+    uncompressed_size: int
+    uncompressed_crc: int
+    compression: str
+    data: memoryview
+
+
+def _chunk_of(body: memoryview) -> _ChunkHead:
+    try:
+        _, _, size, crc, name_len = _CHUNK_HEAD.unpack_from(body)
+        pos = _CHUNK_HEAD.size
+        compression = bytes(body[pos : pos + name_len]).decode()
+        pos += name_len
+        (data_len,) = struct.unpack_from("<Q", body, pos)
+    except (struct.error, UnicodeDecodeError) as exc:
+        raise CaseFormatError(f"corrupt MCAP: a bad chunk record ({exc})") from None
+    pos += 8
+    if pos + data_len > len(body):
+        raise CaseFormatError(f"corrupt MCAP: a chunk says it holds {data_len} bytes, its record fewer")
+    return _ChunkHead(size, crc, compression, body[pos : pos + data_len])
+
+
+def _read_record(kind: type, body: memoryview, where: str) -> Any:
+    """A Schema, Channel or Metadata record parsed by mcap from its (bounded) body."""
+    try:
+        return kind.read(ReadDataStream(io.BytesIO(body)))
+    except (McapError, EndOfFile, ValueError, struct.error, UnicodeDecodeError) as exc:
+        raise CaseFormatError(f"corrupt MCAP: a bad {kind.__name__} record in {where} ({exc})") from None
 
 
 _RECORD_HEAD = struct.Struct("<BQ")
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_CHUNK_HEAD = struct.Struct("<QQQII")  # start time, end time, uncompressed size and CRC, name length
+#: What may follow the DataEnd record (the summary section and the footer).
+_SUMMARY_OPCODES = frozenset(
+    {
+        Opcode.SCHEMA,
+        Opcode.CHANNEL,
+        Opcode.CHUNK_INDEX,
+        Opcode.ATTACHMENT_INDEX,
+        Opcode.METADATA_INDEX,
+        Opcode.STATISTICS,
+        Opcode.SUMMARY_OFFSET,
+        Opcode.FOOTER,
+    }
+)
+#: Schema and Channel records of one file, summed [bytes]: mcap parses their maps into Python
+#: objects (~8x their size), so they are bounded apart from the messages.
+MAX_DEFINITION_BYTES = 1 << 20
+#: The ``drarl.case`` metadata record [bytes] (10 short values; the ego route is the longest).
+MAX_METADATA_BYTES = 64 * 1024
 
 
 class _Scan:
     """One pass over an MCAP file's records, routed as they are read (see the section comment).
 
-    With ``messages=False`` only the top-level records are read (the chunks, where the
-    messages are, are skipped): :func:`case_metadata`'s cheap look at the metadata.
+    Only the data section is read (everything up to its DataEnd): the summary section repeats
+    what the data section holds, and its index records would be parsed into Python objects for
+    nothing. Records reading does not need (indexes, attachments, statistics, metadata other
+    than ``drarl.case``) are skipped by their length, unparsed.
+
+    With ``messages=False`` the chunks (where the messages are) are skipped too:
+    :func:`case_metadata`'s cheap look at the metadata.
     """
 
     def __init__(self, limits: CaseLimits, *, messages: bool = True) -> None:
@@ -437,42 +501,78 @@ class _Scan:
         self.ego = _EgoTable(limits)
         self.objects = _ObjectTable(limits)
         self.disengagements: list[float] = []
-        self.decoded = 0
+        self.decoded = 0  # decompressed chunk bytes and message bytes outside chunks
+        self.definitions = 0  # Schema and Channel bytes
         self.chunks = 0
         self._topic_of: dict[int, str | None] = {}  # channel id -> our topic (checked), or None
 
-    def run(self, data: bytes) -> _Scan:
-        reader = StreamReader(
-            io.BytesIO(data), emit_chunks=True, validate_crcs=True, record_size_limit=len(data)
-        )
-        data_end: DataEnd | None = None
-        try:
-            for record in reader.records:
-                if isinstance(record, Chunk):
-                    if self.messages:
-                        self._chunk(record)
-                    self.chunks += 1
-                elif isinstance(record, DataEnd):
-                    data_end = record
-                elif isinstance(record, Metadata):
-                    self.metadata.append(record)
-                elif isinstance(record, (Schema, Channel, Message)):
-                    self._record(record)
-        except CRCValidationError as exc:
-            raise CaseFormatError(f"crc mismatch: {exc}") from None
-        except (EndOfFile, RecordLengthLimitExceeded) as exc:
-            raise CaseFormatError(
-                f"truncated MCAP: a record runs past the end of the file ({exc or 'EOF'})"
-            ) from None
-        except (McapError, ValueError, struct.error, UnicodeDecodeError) as exc:
-            raise CaseFormatError(f"corrupt MCAP: {exc}") from None
-        if data_end is None:  # every MCAP ends its data section with one; without it no CRC was checked
-            raise CaseFormatError("corrupt MCAP: no DataEnd record closes the data section")
-        if data_end.data_section_crc == 0 and self.limits.require_crcs:
-            raise CaseFormatError(f"no crc: the data section has no CRC {_NO_CRC}")
+    def run(self, data: bytes, *, crc_checked: bool = False) -> _Scan:
+        """Read ``data`` (a whole file); ``crc_checked``: the data-section CRC was verified."""
+        data_end, data_end_pos, last = None, 0, None
+        body = memoryview(data)[len(MAGIC) : len(data) - len(MAGIC)]
+        for opcode, record, offset in _records(body, "the file"):
+            last = opcode, len(record)
+            if data_end is not None:  # the summary section: its structure only, nothing parsed
+                if opcode not in _SUMMARY_OPCODES:
+                    raise CaseFormatError(f"corrupt MCAP: a record of opcode {opcode:#x} after DataEnd")
+            elif opcode == Opcode.CHUNK:
+                if self.messages:
+                    self._chunk(_chunk_of(record))
+                self.chunks += 1
+            elif opcode == Opcode.MESSAGE:
+                self._count(len(record), "messages outside chunks")
+                self._record(opcode, record, "the file")
+            elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+                self._record(opcode, record, "the file")
+            elif opcode == Opcode.METADATA:
+                self._metadata_record(record)
+            elif opcode == Opcode.DATA_END:
+                data_end, data_end_pos = record, len(MAGIC) + offset
+        self._check_end(data, data_end, data_end_pos, last, crc_checked)
         return self
 
-    def _chunk(self, chunk: Chunk) -> None:
+    def _check_end(
+        self, data: bytes, data_end: memoryview | None, pos: int, last: Any, crc_checked: bool
+    ) -> None:
+        """The data section ends with a DataEnd (at ``pos``), the file with a Footer."""
+        if data_end is None:  # every MCAP ends its data section with one; without it no CRC was checked
+            raise CaseFormatError("corrupt MCAP: no DataEnd record closes the data section")
+        if len(data_end) != 4:
+            raise CaseFormatError(f"corrupt MCAP: a DataEnd record of {len(data_end)} bytes (not 4)")
+        if last != (Opcode.FOOTER, _FOOTER.size - 9):
+            raise CaseFormatError("corrupt MCAP: the file does not end with a Footer record")
+        (crc,) = struct.unpack_from("<I", data_end)
+        if crc == 0 and self.limits.require_crcs:
+            raise CaseFormatError(f"no crc: the data section has no CRC {_NO_CRC}")
+        if crc and not crc_checked and zlib.crc32(memoryview(data)[:pos]) != crc:
+            # a file whose footer does not lead to its DataEnd: its CRC is checked here
+            raise CaseFormatError("crc mismatch: the data section does not match its CRC")
+
+    def _count(self, n: int, what: str) -> None:
+        if self.decoded + n > self.limits.max_decoded_bytes:
+            raise CaseFormatError(
+                f"too many bytes: {what} bring the case to {self.decoded + n} decoded bytes "
+                f"> max_decoded_bytes = {self.limits.max_decoded_bytes}"
+            )
+        self.decoded += n
+
+    def _metadata_record(self, body: memoryview) -> None:
+        """Keep the ``drarl.case`` record (one, bounded); skip every other metadata record."""
+        if len(body) < 4:
+            raise CaseFormatError("corrupt MCAP: a metadata record of fewer than 4 bytes")
+        (name_len,) = struct.unpack_from("<I", body)
+        if bytes(body[4 : 4 + name_len]) != METADATA_NAME.encode():
+            return
+        if self.metadata:
+            raise CaseFormatError(f"duplicate metadata: more than one {METADATA_NAME!r} metadata record")
+        if len(body) > MAX_METADATA_BYTES:
+            raise CaseFormatError(
+                f"too many bytes: the {METADATA_NAME!r} metadata record is {len(body)} bytes "
+                f"> {MAX_METADATA_BYTES}"
+            )
+        self.metadata.append(_read_record(Metadata, body, "the file"))
+
+    def _chunk(self, chunk: _ChunkHead) -> None:
         """Decompress one chunk within the budgets, check its CRC, route its records."""
         n, limits, claimed = self.chunks, self.limits, chunk.uncompressed_size
         if claimed > limits.max_chunk_bytes:
@@ -508,21 +608,29 @@ class _Scan:
         self.decoded += claimed
         if chunk.uncompressed_crc and zlib.crc32(buf) != chunk.uncompressed_crc:
             raise CaseFormatError(f"crc mismatch: chunk {n} does not match its CRC")
-        for record in _chunk_records(buf, n):
-            if record is not None:
-                self._record(record)
+        for opcode, record, _ in _records(buf, f"chunk {n}"):
+            if opcode in (Opcode.MESSAGE, Opcode.SCHEMA, Opcode.CHANNEL):
+                self._record(opcode, record, f"chunk {n}")
 
-    def _record(self, record: Schema | Channel | Message) -> None:
-        if isinstance(record, Message):
-            self._message(record)
-        elif isinstance(record, Channel):
-            known = self.channels.setdefault(record.id, record)
-            if record.topic in SCHEMAS and known is record:
-                for other in self.channels.values():
-                    if other is not record and other.topic == record.topic:
-                        raise CaseFormatError(f"duplicate channel: {record.topic!r} is declared 2 times")
-        else:
-            self.schemas.setdefault(record.id, record)
+    def _record(self, opcode: int, body: memoryview, where: str) -> None:
+        if opcode == Opcode.MESSAGE:
+            self._message(_message_of(body))
+            return
+        self.definitions += len(body)
+        if self.definitions > MAX_DEFINITION_BYTES:
+            raise CaseFormatError(
+                f"too many bytes: schema and channel records of more than {MAX_DEFINITION_BYTES} bytes"
+            )
+        if opcode == Opcode.SCHEMA:
+            schema = _read_record(Schema, body, where)
+            self.schemas.setdefault(schema.id, schema)
+            return
+        record = _read_record(Channel, body, where)
+        known = self.channels.setdefault(record.id, record)
+        if record.topic in SCHEMAS and known is record:
+            for other in self.channels.values():
+                if other is not record and other.topic == record.topic:
+                    raise CaseFormatError(f"duplicate channel: {record.topic!r} is declared 2 times")
 
     def _message(self, message: Message) -> None:
         topic = self._topic_of.get(message.channel_id, "")
@@ -734,6 +842,16 @@ class _ObjectTable:
         for obj in listed:
             self._add(k, t, obj, seen)
         self.times.append(t)
+        self._check_cells(len(self.index), k + 1)
+
+    def _check_cells(self, n: int, frames: int) -> None:
+        """``n`` objects over at least ``frames`` frames fit ``max_object_frames`` (checked as the
+        frames come: the case's T is at least the frames read so far)."""
+        if self.limits.max_object_frames < n * frames:
+            raise CaseFormatError(
+                f"too many object frames: {n} objects x {frames} frames = {n * frames} "
+                f"> max_object_frames = {self.limits.max_object_frames}"
+            )
 
     def _add(self, k: int, t: float, obj: Any, seen: set[str]) -> None:
         if not isinstance(obj, dict):
@@ -793,11 +911,7 @@ class _ObjectTable:
                 f"frame times disagree: frame {k} is t = {float(t[k])!r} on {TOPIC_EGO} "
                 f"but t = {float(times[k])!r} on {TOPIC_OBJECTS}"
             )
-        if self.limits.max_object_frames < N * T:
-            raise CaseFormatError(
-                f"too many object frames: {N} objects x {T} frames = {N * T} "
-                f"> max_object_frames = {self.limits.max_object_frames}"
-            )
+        self._check_cells(N, T)
         state = np.full((5, N, T), np.nan)
         valid = np.zeros((N, T), dtype=bool)
         if self.rows:
@@ -862,8 +976,8 @@ def case_metadata(
         CaseFormatError: the bytes are not MCAP, or carry no (or a bad) ``drarl.case`` record.
     """
     data = bytes(data)
-    _check_envelope(data, limits)
-    return dict(_metadata(_Scan(limits, messages=False).run(data)))
+    crc_checked = _check_envelope(data, limits)
+    return dict(_metadata(_Scan(limits, messages=False).run(data, crc_checked=crc_checked)))
 
 
 def case_from_bytes(
@@ -884,8 +998,8 @@ def case_from_bytes(
         CaseFormatError: for every problem (never a raw mcap, json or zstd error).
     """
     data = bytes(data)
-    _check_envelope(data, limits)
-    found = _Scan(limits).run(data)
+    crc_checked = _check_envelope(data, limits)
+    found = _Scan(limits).run(data, crc_checked=crc_checked)
     meta = _metadata(found)
     dt = _metadata_float(meta, "dt")
     metadata_d = _metadata_float(meta, "disengagement_time")

@@ -14,6 +14,7 @@ sparse case whose ``(N, T)`` arrays would take gigabytes).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import struct
 import zlib
@@ -22,7 +23,18 @@ from collections.abc import Callable, Iterable
 import lz4.frame
 import zstandard
 from mcap.data_stream import RecordBuilder
-from mcap.records import Channel, Chunk, DataEnd, Footer, Header, McapRecord, Message, Metadata, Schema
+from mcap.records import (
+    Channel,
+    Chunk,
+    DataEnd,
+    Footer,
+    Header,
+    McapRecord,
+    Message,
+    MessageIndex,
+    Metadata,
+    Schema,
+)
 
 from drarl_sumo import mcap_io
 
@@ -44,14 +56,15 @@ _META = {
 _CHANNEL_IDS = {topic: i + 1 for i, topic in enumerate(mcap_io.SCHEMAS)}
 
 
-def _case_records() -> list[McapRecord]:
+def _case_records(metadata: bool = True) -> list[McapRecord]:
     """Schemas and channels of the three topics (top level, before any chunk) and the metadata."""
     out: list[McapRecord] = []
     for topic, (name, schema) in mcap_io.SCHEMAS.items():
         sid = _CHANNEL_IDS[topic]
         out.append(Schema(id=sid, name=name, encoding="jsonschema", data=json.dumps(schema).encode()))
         out.append(Channel(id=sid, schema_id=sid, topic=topic, message_encoding="json", metadata={}))
-    out.append(Metadata(name=mcap_io.METADATA_NAME, metadata=dict(_META)))
+    if metadata:
+        out.append(Metadata(name=mcap_io.METADATA_NAME, metadata=dict(_META)))
     return out
 
 
@@ -176,6 +189,35 @@ def sparse_cells(num_objects: int = 1000, num_frames: int = 36000) -> bytes:
     return assemble([*_case_records(), *chunks])
 
 
+def _big_map(n: int) -> dict[str, str]:
+    return {f"k{i}": "v" for i in range(n)}
+
+
+def junk_metadata_map(n: int = 200_000) -> bytes:
+    """A metadata record (not the case's) with a map of ``n`` entries: mcap's reader turned it
+    into ``n`` Python strings (~8x the file); it is skipped unparsed now."""
+    return assemble([*_case_records(), Metadata(name="junk", metadata=_big_map(n))])
+
+
+def case_metadata_map(n: int = 200_000) -> bytes:
+    """The case's own metadata record padded with ``n`` extra keys."""
+    return assemble([*_case_records(metadata=False), Metadata(mcap_io.METADATA_NAME, _META | _big_map(n))])
+
+
+def message_index_flood(n: int = 150_000) -> bytes:
+    """Message-index records of ``n`` entries (index records are skipped, never parsed)."""
+    index = MessageIndex(channel_id=1, records=[(i, i) for i in range(n)])
+    return assemble([*_case_records(), index])
+
+
+def channel_map_in_chunk(n: int = 300_000, chunks: int = 4) -> bytes:
+    """Chunks that each declare a channel with a metadata map of ``n`` entries (all within the
+    decode budget): a 300 KB upload that would have kept ~1 GB of Python strings."""
+    channel = Channel(id=99, schema_id=1, topic="/junk", message_encoding="json", metadata=_big_map(n))
+    parts = [_honest_chunk([dataclasses.replace(channel, id=99 + k)]) for k in range(chunks)]
+    return assemble([*_case_records(), *parts])
+
+
 #: name -> (builder, a substring of the error the reader must raise)
 BOMBS: dict[str, tuple[Callable[[], bytes], str]] = {
     "zstd_lies": (
@@ -189,5 +231,9 @@ BOMBS: dict[str, tuple[Callable[[], bytes], str]] = {
     "honest_chunks_over_budget": (honest_chunks_over_budget, "> max_decoded_bytes"),
     "objects_million": (objects_million, "> max_chunk_bytes"),
     "objects_in_one_chunk": (objects_in_one_chunk, "too many bytes: a /objects message of"),
-    "sparse_cells": (sparse_cells, "too many object frames: 1000 objects x 36000 frames"),
+    "sparse_cells": (sparse_cells, "too many object frames: 1000 objects x"),
+    "junk_metadata_map": (junk_metadata_map, "empty case: /ego has no messages"),
+    "case_metadata_map": (case_metadata_map, "too many bytes: the 'drarl.case' metadata record is"),
+    "message_index_flood": (message_index_flood, "empty case: /ego has no messages"),
+    "channel_map_in_chunk": (channel_map_in_chunk, "too many bytes: schema and channel records of more than"),
 }

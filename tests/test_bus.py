@@ -148,3 +148,12 @@ samples = 500
     toml.write_text("[serve]\nthreads = 4\n")
     with pytest.raises(ConfigError, match="unknown keys in \\[serve\\]"):
         serve_config(_args(config=str(toml)))
+
+
+def test_serve_refuses_a_worker_timeout_at_or_over_the_lease() -> None:
+    # else a slow case is claimed again before its verdict, and hits the claims cap
+    from drarl_sumo.service.server import ServeConfig, serve
+    from drarl_sumo.service.worker import WorkerLimits
+
+    with pytest.raises(ConfigError, match="worker_timeout_s = 600 must be below lease_s = 600"):
+        serve(ServeConfig(worker=WorkerLimits(timeout_s=600.0), lease_s=600.0))

@@ -577,6 +577,18 @@ def test_a_failed_case_is_retried_by_an_operator_and_a_reupload_says_why(store: 
         store.retry("av-1", "nope")
 
 
+def test_a_released_claim_is_queued_in_place_without_blame(store: CaseStore) -> None:
+    # a reasoner whose subprocess cannot start gives its claim back: not the case's fault
+    first, _second = fill(store, 2)
+    assert store.claim("w").case_id == first
+    assert store.release("av-1", first, "other", "not mine") is False
+    assert store.release("av-1", first, "w", "the reasoning subprocess did not start")
+    record = store.get("av-1", first)
+    assert (record.status, record.failures, record.attempts) == ("queued", 0, 1)
+    assert record.error == "the reasoning subprocess did not start"
+    assert store.claim("w").case_id == first  # its place at the front is kept
+
+
 def test_case_ids_are_unique_per_vehicle(store: CaseStore) -> None:
     # vehicle A taking B's case id first must neither block nor overwrite B's case
     assert store.put(blob(80), meta("x-1", vehicle_id="av-a")).status == "stored"
@@ -636,7 +648,8 @@ def test_a_version_1_store_is_migrated_and_its_crash_failed_cases_queued(tmp_pat
     conn.close()
     with CaseStore(root) as store:
         assert store.get("av-1", "c-reasoned").reason_json == "{}"
-        assert store.get("av-1", "c-crashed").status == "queued"  # the old rule's victims
+        crashed = store.get("av-1", "c-crashed")  # the old rule's victims, with a fresh count
+        assert (crashed.status, crashed.attempts, crashed.failures) == ("queued", 0, 0)
         raised = store.get("av-1", "c-raised")
         assert (raised.status, raised.error) == ("failed", "ValueError: bad")
         assert store.counts() == {"queued": 2, "claimed": 0, "reasoned": 1, "failed": 1}

@@ -127,3 +127,60 @@ def test_limits_are_checked() -> None:
         WorkerLimits(memory_mb=0)
     with pytest.raises(ConfigError, match="timeout_s = 'x'"):
         WorkerLimits(timeout_s="x")
+
+
+def test_a_subprocess_whose_parent_is_gone_exits_at_once() -> None:
+    # it compares its parent with the reasoner's pid (not with 1: in a container the reasoner
+    # itself is pid 1, and the old check made every subprocess there exit)
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "drarl_sumo.service.worker", "--predictor", "x", "--parent", "1"],
+        capture_output=True,
+        timeout=60,
+        check=False,
+    )
+    assert (proc.returncode, proc.stdout) == (0, b"")
+
+
+def test_a_reasoner_that_cannot_reason_gives_the_claim_back_and_keeps_running() -> None:
+    """A subprocess that will not (re)start is the reasoner's problem, not the case's: the claim
+    is released (no failure counted) and the loop goes on instead of ending ``drarl serve``."""
+    import json
+
+    from drarl_sumo.service.server import ReasonerRole
+
+    asked: list[str] = []
+
+    class Reply:
+        def __init__(self, attachment: bytes, payload: bytes) -> None:
+            self.ok = self
+            self.err = None
+            self.attachment = self.payload = None
+            self._a, self._p = attachment, payload
+
+    class Session:  # just what work_one touches
+        def get(self, selector, payload=None, timeout=None):
+            asked.append(selector)
+            if selector.startswith("drarl/work/claim"):
+                head = {"case_id": "c-1", "vehicle_id": "av-1", "lease_s": 600.0}
+                reply = Reply(json.dumps(head).encode(), b"mcap")
+                reply.attachment = type("B", (), {"to_bytes": lambda _s: reply._a})()
+                reply.payload = type("B", (), {"to_bytes": lambda _s: reply._p})()
+                return [reply]
+            return [Reply(b"", b"")]
+
+    class BrokenWorker:
+        def reason_case(self, data):
+            raise RuntimeError("the reasoning subprocess did not start: exit status 1")
+
+    role = ReasonerRole.__new__(ReasonerRole)  # no subprocess, no zenoh declarations
+    role.session, role.name, role.predictor_id = Session(), "w-1", "p"
+    role.worker, role.limits = BrokenWorker(), WorkerLimits(timeout_s=60)
+    role._stop, role._warned_lease, role.reasoned, role.failed = threading.Event(), False, 0, 0
+    role._stop.set()  # no back-off sleep in the test
+    assert role.work_one() is True
+    assert asked[-1].startswith("drarl/work/done/av-1/c-1?")
+    assert asked[-1].endswith(";release")
+    assert role.failed == 0

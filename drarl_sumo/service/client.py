@@ -70,7 +70,8 @@ def upload_bytes(
             if text == "Timeout" and len(data) > LARGE_UPLOAD:
                 text = (
                     f"no reply within {timeout:g} s: an upload of {len(data)} bytes may be over the "
-                    "router's zenoh message limit (upload limit + 16 MiB), which drops it unanswered"
+                    "router's zenoh message limit (80 MiB in the committed configs; the upload limit "
+                    "+ 16 MiB on the embedded default), which drops it unanswered"
                 )
             return UploadResult(case_id, "error", text)
     return UploadResult(case_id, "error", "no ingest service answered (is `drarl serve` running?)")
@@ -84,6 +85,7 @@ def upload_file(session, path, vehicle_id: str | None = None, *, timeout: float 
     """
     from pathlib import Path
 
+    from drarl_sumo.cases import CaseLimits
     from drarl_sumo.mcap_io import case_metadata
 
     p = Path(path)
@@ -92,7 +94,8 @@ def upload_file(session, path, vehicle_id: str | None = None, *, timeout: float 
     except OSError as exc:
         return UploadResult(p.stem, "error", f"{p}: {exc.strerror}")
     try:
-        meta = case_metadata(data)  # the ids only: the service validates the whole case
+        # the ids only: the service validates the whole case, with its own limits and CRC policy
+        meta = case_metadata(data, limits=CaseLimits(max_bytes=max(len(data), 1), require_crcs=False))
         case_id, vehicle = meta["case_id"], meta["vehicle_id"]
     except DrarlError:
         case_id, vehicle = p.stem, "unknown"  # let the service name what is wrong with it

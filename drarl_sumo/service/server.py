@@ -21,9 +21,10 @@ uploads never blocks the other queryables. Every handler answers every query: an
 names the problem, and the service keeps serving.
 
 Memory of the ingest role is bounded: an upload is validated within the case limits' bound
-(``mcap_io``: at most ~260 MB for the largest valid case, ~60 MB for any bomb), at most two at
-once, and the uploads waiting for them hold at most :data:`MAX_BACKLOG_BYTES` of payload (more
-get a ``busy, retry`` reply at once, which frees zenoh's buffer).
+(``mcap_io``; ``tests/test_bombs.py`` asserts 100 MB of peak RSS for any bomb, 300 MB for the
+largest valid case), at most two at once, and the uploads waiting for them hold at most
+:data:`MAX_BACKLOG_BYTES` of payload (more get a ``busy, retry`` reply at once, which frees
+zenoh's buffer). README ("Bounded memory") adds the parts up.
 """
 
 from __future__ import annotations
@@ -142,7 +143,9 @@ class IngestRole:
         self.versions = versions()  # read once: installed packages do not change under a process
         self.store = CaseStore(self.data_dir, exclusive=True)
         alive = {name for role, name in self._alive() if role == "reasoner"}
-        self.reconciled = self.store.reconcile(meta_from_bytes, alive_workers=alive)
+        self.reconciled = self.store.reconcile(
+            lambda data: meta_from_bytes(data, limits=self.limits), alive_workers=alive
+        )
         self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="ingest")
         self._backlog_lock = threading.Lock()
         self._backlog = [0, 0]  # uploads in flight, their payload bytes
@@ -395,6 +398,12 @@ class IngestRole:
                     raise ConfigError(f"key {key!r}: a vehicle id and a case id, not a wildcard")
                 params = bus.parse_parameters(str(query.parameters))
                 worker = params.get("worker", "")
+                if "release" in params:  # the reasoner could not reason anything: not the case's fault
+                    note = query.payload.to_string() if query.payload is not None else "released"
+                    released = self.store.release(vehicle_id, case_id, worker, note)
+                    log.warning("case %s/%s given back by %s: %s", vehicle_id, case_id, worker, note)
+                    _reply_json(query, key, {"accepted": released, "status": "queued"})
+                    return
                 if "error" in params:
                     body = query.payload.to_string() if query.payload is not None else params["error"]
                     status = self.store.fail(vehicle_id, case_id, worker, body or "reasoning failed")
@@ -495,12 +504,17 @@ class ReasonerRole:
         self.worker.start()  # a predictor that cannot load stops the role here, not on a case
         self.reasoned = 0
         self.failed = 0
+        self._warned_lease = False
         self._wake = threading.Event()
         self._stop = threading.Event()
-        self._handles = [
-            self.session.declare_subscriber(bus.CASE_EVENTS, lambda _s: self._wake.set()),
-            self.session.liveliness().declare_token(bus.alive_key("reasoner", self.name)),
-        ]
+        try:
+            self._handles = [
+                self.session.declare_subscriber(bus.CASE_EVENTS, lambda _s: self._wake.set()),
+                self.session.liveliness().declare_token(bus.alive_key("reasoner", self.name)),
+            ]
+        except BaseException:
+            self.worker.close()  # no subprocess outlives a role that did not start
+            raise
 
     def stop(self) -> None:
         """Ask :meth:`run` to return after the case in hand."""
@@ -521,10 +535,14 @@ class ReasonerRole:
                 return head, reply.ok.payload.to_bytes()
         return None
 
-    def _hand_in(self, vehicle_id: str, case_id: str, body: bytes, error: bool, lease_s: float) -> None:
-        """Hand a result in; while the ingest role is away (restarting), retry until the claim's
-        lease runs out (after that the case is someone else's: the result would be dropped)."""
-        params = f"worker={self.name};predictor={self.predictor_id}" + (";error" if error else "")
+    def _hand_in(
+        self, vehicle_id: str, case_id: str, body: bytes, error: bool, lease_s: float, kind: str = ""
+    ) -> None:
+        """Hand a result in (``kind`` ``release``: give the claim back, no result); while the
+        ingest role is away (restarting), retry until the claim's lease runs out (after that the
+        case is someone else's: the result would be dropped)."""
+        kind = kind or ("error" if error else "")
+        params = f"worker={self.name};predictor={self.predictor_id}" + (f";{kind}" if kind else "")
         deadline = time.monotonic() + lease_s
         while time.monotonic() < deadline:
             for reply in self.session.get(
@@ -548,13 +566,30 @@ class ReasonerRole:
             return False
         head, data = got
         case_id, vehicle_id = str(head["case_id"]), str(head["vehicle_id"])
-        ok, text = self.worker.reason_case(data)
+        lease_s = float(head.get("lease_s", DEFAULT_LEASE_S))
+        if self.limits.timeout_s >= lease_s and not self._warned_lease:
+            log.warning(
+                "reasoner %s: worker_timeout_s %g >= the claim lease %g s: a slow case is claimed again "
+                "before its verdict",
+                self.name,
+                self.limits.timeout_s,
+                lease_s,
+            )
+            self._warned_lease = True
+        try:
+            ok, text = self.worker.reason_case(data)
+        except (RuntimeError, OSError, ValueError) as exc:
+            # the subprocess would not start or spoke garbage: this reasoner is broken, not the case
+            log.error("reasoner %s: cannot reason %s/%s: %s", self.name, vehicle_id, case_id, exc)
+            self._hand_in(vehicle_id, case_id, str(exc).encode(), False, lease_s, kind="release")
+            self._stop.wait(5.0)  # back off: a worker that cannot start now may start later
+            return True
         if not ok and self._stop.is_set():
             # stopping (SIGTERM to the process group, say): whatever ended the subprocess is not
             # the case's fault; the claim goes back to the queue when this role's token goes
             log.warning("reasoner %s: stopped while reasoning %s/%s", self.name, vehicle_id, case_id)
             return True
-        self._hand_in(vehicle_id, case_id, text.encode(), not ok, float(head.get("lease_s", DEFAULT_LEASE_S)))
+        self._hand_in(vehicle_id, case_id, text.encode(), not ok, lease_s)
         if ok:
             self.reasoned += 1
             log.info("reasoned %s/%s by %s: %s", vehicle_id, case_id, self.name, json.loads(text)["verdict"])
@@ -660,6 +695,11 @@ def serve(config: ServeConfig, *, ready: Callable[[str], None] | None = None) ->
     """
     if config.role not in SERVE_ROLES:
         raise ConfigError(f"role = {config.role!r} (one of {', '.join(SERVE_ROLES)})")
+    if config.role == "all" and config.worker.timeout_s >= config.lease_s:
+        raise ConfigError(
+            f"worker_timeout_s = {config.worker.timeout_s:g} must be below lease_s = {config.lease_s:g} "
+            "(else a slow case is claimed again before its verdict)"
+        )
     stop = threading.Event()
     running = _Running()
 

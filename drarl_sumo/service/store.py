@@ -146,7 +146,7 @@ _MIGRATE_V1 = (
     """INSERT INTO reasons (vehicle_id, case_id, verdict, reason_json, worker, reasoned_at, predictor)
     SELECT c.vehicle_id, r.case_id, r.verdict, r.reason_json, r.worker, r.reasoned_at, r.predictor
     FROM reasons_v1 AS r JOIN cases_v1 AS c ON c.case_id = r.case_id""",
-    f"""UPDATE cases SET status = 'queued', error = NULL
+    f"""UPDATE cases SET status = 'queued', error = NULL, attempts = 0
     WHERE status = 'failed' AND error LIKE '{_V1_DEATH_ERROR}%'""",
     "DROP TABLE reasons_v1",
     "DROP TABLE cases_v1",
@@ -274,15 +274,20 @@ class CaseMeta:
         )
 
 
-def meta_from_bytes(data: bytes, *, check_net: bool = True) -> CaseMeta:
+def meta_from_bytes(data: bytes, *, check_net: bool = True, limits: Any = None) -> CaseMeta:
     """Parse and validate MCAP bytes and return their :class:`CaseMeta` (a ``read_meta`` for reconcile).
+
+    ``limits``: the ``CaseLimits`` the bytes were accepted with (default: the defaults).
 
     Raises:
         CaseFormatError: the bytes are not a valid case (see :func:`drarl_sumo.mcap_io.case_from_bytes`).
     """
+    from drarl_sumo.cases import DEFAULT_LIMITS
     from drarl_sumo.mcap_io import case_from_bytes  # mcap is only needed by callers that parse
 
-    return CaseMeta.from_case(case_from_bytes(data, check_net=check_net))
+    return CaseMeta.from_case(
+        case_from_bytes(data, check_net=check_net, limits=DEFAULT_LIMITS if limits is None else limits)
+    )
 
 
 @dataclass(frozen=True)
@@ -747,6 +752,28 @@ class CaseStore:
         record = self.get(vehicle_id, case_id)
         assert record is not None
         return record
+
+    def release(self, vehicle_id: str, case_id: str, worker: str, note: str) -> bool:
+        """Give ``worker``'s claim back without a result and without blaming the case (its
+        reasoner could not reason anything: its subprocess would not start, say): queued again
+        in its place, ``note`` recorded; the claim still counts towards :data:`MAX_CLAIMS`.
+
+        Returns:
+            False (nothing changed) if ``worker`` does not hold the claim.
+        """
+        key = (vehicle_id, case_id)
+        with self._tx() as conn:
+            cur = conn.execute(
+                f"{_REQUEUE} WHERE vehicle_id = ? AND case_id = ? AND status = 'claimed' AND worker = ?",
+                (*key, worker),
+            )
+            if cur.rowcount != 1:
+                return False
+            conn.execute(  # the note, unless the claims cap just failed it with its own reason
+                "UPDATE cases SET error = ? WHERE vehicle_id = ? AND case_id = ? AND status = 'queued'",
+                (str(note), *key),
+            )
+            return True
 
     def requeue_worker(self, worker: str) -> int:
         """Put every claim of ``worker`` (e.g. a worker that died) back in the queue; returns how many."""

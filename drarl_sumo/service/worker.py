@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import logging
 import os
@@ -155,6 +156,8 @@ class ReasoningWorker:
             str(self.predictor),
             "--reason",
             json.dumps(self.reason),
+            "--parent",
+            str(os.getpid()),
         ]
         self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
         self.started += 1
@@ -262,8 +265,9 @@ class ReasoningWorker:
 # ================================================================================ the child
 
 
-def _die_with_parent() -> None:
-    """Ask Linux to SIGKILL this process when its parent dies (no orphans after a kill -9)."""
+def _die_with_parent(parent: int) -> None:
+    """Ask Linux to SIGKILL this process when its parent (pid ``parent``) dies: no orphans after a
+    kill -9. (The parent may be pid 1 itself, in a container: compare with its pid, not with 1.)"""
     try:
         import ctypes
 
@@ -271,7 +275,7 @@ def _die_with_parent() -> None:
         libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):  # not Linux: the stdin EOF still ends it between cases
         pass
-    if os.getppid() == 1:  # the parent died before prctl took effect
+    if os.getppid() != parent:  # the parent died before prctl took effect
         os._exit(0)
 
 
@@ -279,17 +283,19 @@ def main(argv: list[str] | None = None) -> int:
     """The child: load the predictor, then reason every case sent on stdin (see the module doc)."""
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _die_with_parent()
     parser = argparse.ArgumentParser(prog="python -m drarl_sumo.service.worker")
     parser.add_argument("--predictor", required=True)
     parser.add_argument("--reason", default="{}", help="ReasonConfig fields as JSON")
+    parser.add_argument("--parent", type=int, default=os.getppid(), help="the reasoner's pid")
     args = parser.parse_args(argv)
+    _die_with_parent(args.parent)
     out = os.fdopen(os.dup(1), "wb")  # the protocol's own descriptor ...
     os.dup2(2, 1)  # ... and whatever else writes to stdout goes to stderr
     inp = sys.stdin.buffer
 
     import torch
 
+    from drarl_sumo.cases import DEFAULT_LIMITS
     from drarl_sumo.mcap_io import case_from_bytes
     from drarl_sumo.reasoning.cvae import load_predictor
     from drarl_sumo.reasoning.reason import ReasonConfig, reason_case
@@ -297,13 +303,16 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     model = load_predictor(Path(args.predictor))
     config = ReasonConfig(**json.loads(args.reason))
+    # the ingest role validated these bytes with its own limits (an upload limit over 64 MiB, an
+    # --allow-no-crc fleet): read them again without refusing what it accepted
+    limits = dataclasses.replace(DEFAULT_LIMITS, max_bytes=MAX_FRAME, require_crcs=False)
     _write_frame(out, b'{"ready":true}')
     while True:
         data = _read_frame(inp)
         if data is None:
             return 0
         try:
-            reply = {"reason": reason_case(case_from_bytes(data), model, config).to_json()}
+            reply = {"reason": reason_case(case_from_bytes(data, limits=limits), model, config).to_json()}
         except Exception as exc:  # a case that cannot be reasoned is reported, the child lives on
             reply = {"error": f"{type(exc).__name__}: {exc}"}
         _write_frame(out, json.dumps(reply, separators=(",", ":")).encode())
