@@ -218,6 +218,32 @@ def channel_map_in_chunk(n: int = 300_000, chunks: int = 4) -> bytes:
     return assemble([*_case_records(), *parts])
 
 
+def largest_valid_case(num_objects: int = 333, num_frames: int = 6000, window: int = 4450) -> bytes:
+    """A *valid* case as large as the default limits allow, in JSON terser than the project's
+    writer: 333 objects x 6 000 frames (2.0 M object-frames), each object in a window of 4 450
+    frames (1.48 M object states), ~125 MiB of JSON in zstd chunks of ~24 MiB, a 160 KB file."""
+    from drarl_sumo import nets
+
+    meta = _META | {"net_sha256": nets.get_net("intersection").sha256, "disengagement_time": "599.9"}
+    obj = '{"id":"o%d","kind":"static","x":1,"y":2,"yaw":0,"vx":0,"vy":0,"length":4,"width":2}'
+    starts = [(i * 97) % (num_frames - window) for i in range(num_objects)]
+    messages: list[McapRecord] = []
+    chunks, size = [], 0
+    for k in range(num_frames):
+        t = round(k * 0.1, 1)
+        ego = b'{"t":%r,"x":0,"y":0,"yaw":0,"vx":1,"vy":0,"length":4.5,"width":1.8}' % t
+        listed = ",".join(obj % i for i, s in enumerate(starts) if s <= k < s + window)
+        body = b'{"t":%r,"objects":[%s]}' % (t, listed.encode())
+        messages += [_message("/ego", ego, k), _message("/objects", body, k)]
+        size += len(ego) + len(body)
+        if size > 24 * MiB:
+            chunks.append(_honest_chunk(messages))
+            messages, size = [], 0
+    messages.append(_message("/disengagement", b'{"t":599.9}', num_frames - 1))
+    chunks.append(_honest_chunk(messages))
+    return assemble([*_case_records(metadata=False), Metadata(mcap_io.METADATA_NAME, meta), *chunks])
+
+
 #: name -> (builder, a substring of the error the reader must raise)
 BOMBS: dict[str, tuple[Callable[[], bytes], str]] = {
     "zstd_lies": (

@@ -9,17 +9,15 @@ default limits allow stays under :data:`VALID_PEAK_MB` (README, "Case format").
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import json
 import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 from badcases import make_case, raw_from_case, raw_mcap_bytes
-from bombs import BOMBS
+from bombs import BOMBS, largest_valid_case
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -30,7 +28,7 @@ from drarl_sumo.errors import CaseFormatError
 REPO = Path(__file__).resolve().parents[1]
 #: Peak RSS of `drarl case validate` on any bomb [MB] (measured: 38-58 MB; imports alone: 36 MB).
 BOMB_PEAK_MB = 100
-#: Peak RSS of validating the largest valid case the default limits allow [MB] (measured: 256).
+#: Peak RSS of validating the largest valid case the default limits allow [MB] (measured: 278).
 VALID_PEAK_MB = 300
 
 
@@ -81,18 +79,11 @@ def test_each_bomb_is_refused_with_bounded_memory(name: str, bomb_files: dict[st
 
 
 def test_the_largest_valid_case_stays_under_the_bound(tmp_path: Path) -> None:
-    # 333 objects x 6000 frames = 2.0 M cells (max_object_frames), 0.6 M object states, about
-    # 100 MiB of decoded JSON (max_decoded_bytes 128 MiB), 11 MB on disk
-    case = make_case(num_objects=333, num_frames=6000)
-    valid = np.zeros(case.objects.valid.shape, dtype=bool)
-    for i in range(333):
-        start = (i * 97) % (6000 - 1800)
-        valid[i, start : start + 1800] = True
-    case = dataclasses.replace(
-        case, objects=dataclasses.replace(case.objects, valid=valid & case.objects.valid)
-    )
-    path = mcap_io.write_case(case, tmp_path / "largest.mcap")
-    code, err, peak_mb = _validate(path, "--max-bytes", str(2**26))
+    # 2.0 M object-frames (max_object_frames), 1.48 M object states in ~125 MiB of terse JSON
+    # (max_decoded_bytes 128 MiB): what a hostile but valid upload can make the reader hold
+    path = tmp_path / "largest.mcap"
+    path.write_bytes(largest_valid_case())
+    code, err, peak_mb = _validate(path)
     assert code == 0, err
     assert peak_mb <= VALID_PEAK_MB, f"peak {peak_mb:.0f} MB"
 
