@@ -27,17 +27,15 @@ import hashlib
 import json
 import logging
 import random
-import shutil
 import sqlite3
 import sys
-import tempfile
 import threading
 import time
 from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from fuzz_ingest import Service  # also puts tests/ on sys.path
+from fuzz_ingest import Service, start_logging, workdir  # also puts tests/ on sys.path
 
 from drarl_sumo.mcap_io import case_to_bytes, read_case
 from drarl_sumo.service import client
@@ -186,15 +184,9 @@ def main() -> int:
     p.add_argument("--reason-timeout", type=float, default=900.0, help="wait for the reasons this long [s]")
     p.add_argument("--keep", action="store_true", help="keep the data folder and the service logs")
     args = p.parse_args()
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(message)s")
-    workdir = Path(tempfile.mkdtemp(prefix="crash_cycles_"))
-    try:
-        result = run(args, workdir)
-    finally:
-        if args.keep:
-            log.info("data folder and logs kept in %s", workdir)
-        else:
-            shutil.rmtree(workdir, ignore_errors=True)
+    start_logging()
+    with workdir("crash_cycles_", args.keep) as tmp:
+        result = run(args, tmp)
     print(json.dumps(result), flush=True)
     return 0
 

@@ -35,6 +35,7 @@ Progress goes to stderr every 10 s; one JSON line goes to stdout at the end. Run
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
@@ -46,6 +47,7 @@ import tempfile
 import threading
 import time
 from collections import Counter, defaultdict
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -561,6 +563,24 @@ class Run:
             return {}
 
 
+def start_logging() -> None:
+    """Progress lines on stderr (stdout carries the one JSON line)."""
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(message)s")
+
+
+@contextlib.contextmanager
+def workdir(prefix: str, keep: bool) -> Iterator[Path]:
+    """A fresh temporary folder for a run's data and logs, removed afterwards unless ``keep``."""
+    tmp = Path(tempfile.mkdtemp(prefix=prefix))
+    try:
+        yield tmp
+    finally:
+        if keep:
+            log.info("data folder and logs kept in %s", tmp)
+        else:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=100_000, help="inputs sent")
@@ -570,20 +590,16 @@ def main() -> int:
     p.add_argument("--upload-timeout", type=float, default=30.0, help="wait for a reply this long [s]")
     p.add_argument("--keep", action="store_true", help="keep the data folder and the service logs")
     args = p.parse_args()
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(message)s")
+    start_logging()
     fuzzcases.seed_raws()  # decode the seeds before the clock starts
-    tmp = Path(tempfile.mkdtemp(prefix="fuzz_ingest_"))
-    service = Service(tmp)
-    try:
-        service.start()
-        result = Run(args, service).run()
-    finally:
-        if service.alive():
-            service.kill()
-        if args.keep:
-            log.info("data folder and logs kept in %s", tmp)
-        else:
-            shutil.rmtree(tmp, ignore_errors=True)
+    with workdir("fuzz_ingest_", args.keep) as tmp:
+        service = Service(tmp)
+        try:
+            service.start()
+            result = Run(args, service).run()
+        finally:
+            if service.alive():
+                service.kill()
     print(json.dumps(result), flush=True)
     return 0
 

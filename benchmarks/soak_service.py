@@ -25,10 +25,8 @@ import dataclasses
 import json
 import logging
 import random
-import shutil
 import statistics
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -36,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from fuzz_ingest import Memory, Service  # also puts tests/ on sys.path
+from fuzz_ingest import Memory, Service, start_logging, workdir  # also puts tests/ on sys.path
 
 from drarl_sumo.mcap_io import case_to_bytes, read_case
 from drarl_sumo.service import client
@@ -200,25 +198,21 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=3, help="seed of the queried ids")
     p.add_argument("--keep", action="store_true", help="keep the data folder and the service log")
     args = p.parse_args()
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(message)s")
-    workdir = Path(tempfile.mkdtemp(prefix="soak_service_"))
-    service = Service(workdir)
-    try:
-        service.start()
-        session = service.session()
+    start_logging()
+    with workdir("soak_service_", args.keep) as tmp:
+        service = Service(tmp)
         try:
-            result = Soak(args, service, session).run()
+            service.start()
+            session = service.session()
+            try:
+                result = Soak(args, service, session).run()
+            finally:
+                session.close()
+            result["exit_status"] = service.stop()
+            result["peak_rss_mb"] = round(service.peak_rss_mb, 1)
         finally:
-            session.close()
-        result["exit_status"] = service.stop()
-        result["peak_rss_mb"] = round(service.peak_rss_mb, 1)
-    finally:
-        if service.alive():
-            service.kill()
-        if args.keep:
-            log.info("data folder and logs kept in %s", workdir)
-        else:
-            shutil.rmtree(workdir, ignore_errors=True)
+            if service.alive():
+                service.kill()
     print(json.dumps(result), flush=True)
     return 0
 
