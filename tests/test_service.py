@@ -174,22 +174,13 @@ def test_the_embedded_router_drops_a_message_over_its_cap(tmp_path) -> None:
 def test_a_fleet_without_crcs_is_stored_and_reasoned_with_allow_no_crc(tmp_path) -> None:
     # before, --allow-no-crc reached the upload's validation only: the reasoning subprocess and
     # `drarl upload` read with the defaults, so such a case was stored and then failed 3 times
+    # (that it is refused without the flag: test_mcap_io, test_cli)
     from badcases import raw_from_case, raw_mcap_bytes
 
     no_crc = tmp_path / "no-crc.mcap"
     no_crc.write_bytes(raw_mcap_bytes(raw_from_case(sample_case()), data_crcs=False))
     port = free_port()
     args = ["--listen", endpoint(port), "--data", str(tmp_path / "d"), "--config", str(_toml(tmp_path))]
-    refusing = Serve(args, tmp_path / "strict.log")
-    refusing.wait_ready()
-    s = _session(port)
-    try:
-        refused = client.upload_file(s, no_crc)
-        assert (refused.status, refused.case_id) == ("error", sample_case().case_id)
-        assert "no crc: the data section has no CRC" in refused.detail
-    finally:
-        s.close()
-        assert refusing.stop() == 0
     proc = Serve([*args, "--allow-no-crc"], tmp_path / "serve.log")
     proc.wait_ready()
     s = _session(port)

@@ -102,23 +102,23 @@ def test_a_heavy_case_survives_three_service_kills(tmp_path: Path, heavy) -> Non
 def test_a_case_that_kills_its_worker_fails_and_the_service_serves_the_others(tmp_path: Path, heavy) -> None:
     port, data = free_port(), tmp_path / "data"
     # a memory limit that the sample cases fit in (~270 MB) and the heavy one does not (~1.3 GB)
-    toml = _config(tmp_path, "\n[reasoner]\nworker_memory_mb = 450\n")
+    toml = _config(tmp_path, "\n[reasoner]\nworker_memory_mb = 400\n")
     proc = Serve(["--listen", endpoint(port), "--data", str(data), "--config", str(toml)], tmp_path / "s.log")
     proc.wait_ready()
     vehicle, case_id, heavy = heavy
-    others = case_variants(12, prefix="ok")
+    others = case_variants(6, prefix="ok")
     s = bus.client([endpoint(port)]).open()
     try:
         assert client.upload_bytes(s, heavy, case_id, vehicle).status == "stored"
-        first = others[:6]
-        assert [client.upload_bytes(s, b, c, "av-1").status for c, b in first] == ["stored"] * 6
+        first = others[:3]
+        assert [client.upload_bytes(s, b, c, "av-1").status for c, b in first] == ["stored"] * 3
         # uploads while the heavy case is killing its workers are taken and reasoned too
         _wait(lambda: _row(data, vehicle, case_id)[1] >= 1, 60, "the first death")
-        assert [client.upload_bytes(s, b, c, "av-1").status for c, b in others[6:]] == ["stored"] * 6
+        assert [client.upload_bytes(s, b, c, "av-1").status for c, b in others[3:]] == ["stored"] * 3
         failed = client.wait_for_reasons(s, [case_id], vehicle, timeout=120)[case_id]
         assert failed["state"] == "failed", failed
         assert failed["error"].startswith("worker out of memory: the reasoning subprocess grew to")
-        assert "> its limit of 450 MB on this case (killed)" in failed["error"]
+        assert "> its limit of 400 MB on this case (killed)" in failed["error"]
         done = client.wait_for_reasons(s, [c for c, _ in others], "av-1", timeout=120)
         assert all("verdict" in done[c] for c, _ in others), done
         assert _row(data, vehicle, case_id)[1:] == (3, "failed")

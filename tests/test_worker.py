@@ -27,7 +27,7 @@ SAMPLE = next(
 )
 FAST = {"samples": 200, "n_draws": 32}
 #: A sample case peaks near 270 MB in the subprocess, the heavy one near 1 270 MB (measured).
-MEMORY_MB = 700
+MEMORY_MB = 400
 
 
 @pytest.fixture(scope="module")
