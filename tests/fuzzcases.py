@@ -33,6 +33,7 @@ there (see :func:`write_bombs`), when that module exists.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import json
 import math
@@ -476,12 +477,10 @@ def _peak_rss_kib() -> int:
     ``ru_maxrss`` alone would not do: Linux carries the parent's RSS at ``exec`` over into the
     child's, so a child of a big test process would report the parent's size.
     """
-    try:
+    with contextlib.suppress(OSError):  # no /proc (not Linux): fall back to rusage below
         for line in Path("/proc/self/status").read_text().splitlines():
             if line.startswith("VmHWM:"):
                 return int(line.split()[1])
-    except OSError:
-        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 

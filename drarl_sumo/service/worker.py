@@ -81,12 +81,10 @@ def rss_mb(pid: int) -> float:
     """Resident set size of process ``pid`` [MB]; 0 if it is gone."""
     try:
         with open(f"/proc/{pid}/status", encoding="ascii") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024
-    except (OSError, ValueError):
-        pass
-    return 0.0
+            found = [line for line in f if line.startswith("VmRSS:")]
+        return int(found[0].split()[1]) / 1024 if found else 0.0
+    except (OSError, ValueError):  # the process is gone (or exiting): it holds nothing
+        return 0.0
 
 
 def _write_frame(out: BinaryIO, body: bytes) -> None:
@@ -268,13 +266,11 @@ class ReasoningWorker:
 def _die_with_parent(parent: int) -> None:
     """Ask Linux to SIGKILL this process when its parent (pid ``parent``) dies: no orphans after a
     kill -9. (The parent may be pid 1 itself, in a container: compare with its pid, not with 1.)"""
-    try:
-        import ctypes
+    import ctypes
 
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):  # not Linux: the stdin EOF still ends it between cases
-        pass
+    # not Linux (no libc.so.6 / prctl): the stdin EOF still ends the child between cases
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     if os.getppid() != parent:  # the parent died before prctl took effect
         os._exit(0)
 
