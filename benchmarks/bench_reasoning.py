@@ -56,7 +56,7 @@ def scipy_loop(case, model, samples: int, seed: int) -> tuple[float, int]:
     from scipy.stats import gaussian_kde
 
     from drarl_sumo.reasoning.cvae import batch_from_samples, sample_future
-    from drarl_sumo.reasoning.history import case_features
+    from drarl_sumo.reasoning.features import case_features
 
     feats = case_features(case, model.features)
     idx = np.nonzero(feats["target_valid"])[0]

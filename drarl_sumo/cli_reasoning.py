@@ -56,7 +56,7 @@ def _cvae_config(args: argparse.Namespace):
 def cmd_predictor_fit(args: argparse.Namespace) -> int:
     from drarl_sumo.durable import write_text_atomic
     from drarl_sumo.reasoning.cvae import fit, future_from_samples
-    from drarl_sumo.reasoning.history import FeatureConfig, build_history_dataset
+    from drarl_sumo.reasoning.features import FeatureConfig, build_history_dataset
 
     config = _cvae_config(args)
     features = FeatureConfig(gamma=config.gamma)

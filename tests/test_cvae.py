@@ -36,7 +36,7 @@ from drarl_sumo.reasoning.cvae import (
     unicycle_gaussian,
     unicycle_step,
 )
-from drarl_sumo.reasoning.history import KINDS, FeatureConfig, sample_features
+from drarl_sumo.reasoning.features import KINDS, FeatureConfig, sample_features
 
 torch.set_num_threads(1)
 

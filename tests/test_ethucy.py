@@ -27,7 +27,7 @@ from drarl_sumo.reasoning.ethucy import (
     samples_from_recording,
     track_view_from_recording,
 )
-from drarl_sumo.reasoning.history import (
+from drarl_sumo.reasoning.features import (
     EGO_KIND,
     EGO_NEIGHBOUR,
     FEATURES,

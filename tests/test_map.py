@@ -14,7 +14,7 @@ from test_reason import _case, _normal_objects
 from drarl_sumo.cli import main
 from drarl_sumo.errors import ConfigError
 from drarl_sumo.reasoning.cvae import TrajectoryCVAE, batch_from_samples, fit, load_predictor, sample_paths
-from drarl_sumo.reasoning.history import (
+from drarl_sumo.reasoning.features import (
     MAP_KEY,
     FeatureConfig,
     TrackView,

@@ -24,7 +24,7 @@ from drarl_sumo.experiments.reasoning_eval import case_outcome, eval_reasoning, 
 from drarl_sumo.history import Episode
 from drarl_sumo.mcap_io import write_case
 from drarl_sumo.reasoning.cvae import fit, load_predictor
-from drarl_sumo.reasoning.history import sample_features
+from drarl_sumo.reasoning.features import sample_features
 from drarl_sumo.reasoning.reason import (
     ObjectReason,
     PairScores,
@@ -438,7 +438,7 @@ def test_the_shipped_predictor_loads_with_the_paper_settings() -> None:
 
 
 def test_vehicles_get_their_own_kernel_floor() -> None:
-    from drarl_sumo.reasoning.history import KINDS
+    from drarl_sumo.reasoning.features import KINDS
 
     kinds = np.array([KINDS.index(k) for k in ("vehicle", "pedestrian", "cyclist", "static")])
     one = ReasonConfig(vehicle_min_kernel_std_m=None).kernel_floor_m(kinds)

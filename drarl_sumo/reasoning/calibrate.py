@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from drarl_sumo.reasoning.cvae import load_predictor
-from drarl_sumo.reasoning.history import KINDS, build_history_dataset
+from drarl_sumo.reasoning.features import KINDS, build_history_dataset
 from drarl_sumo.reasoning.ood import DEFAULT_THRESHOLDS, flag_rates
 from drarl_sumo.reasoning.reason import ReasonConfig, score_samples
 

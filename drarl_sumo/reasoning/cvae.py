@@ -1,6 +1,6 @@
 """The trajectory predictor ``N_D``: a Trajectron++-style CVAE (paper §IV-B; Salzmann et al. 2020).
 
-For one object at reasoning frame ``t`` (a sample of :mod:`drarl_sumo.reasoning.history`) the
+For one object at reasoning frame ``t`` (a sample of :mod:`drarl_sumo.reasoning.features`) the
 model gives ``p(y | x)``, the distribution of the object's positions ``y_1 .. y_gamma`` at the
 next ``gamma`` reasoning frames, in the sample's local frame (origin = the object at ``t``):
 
@@ -88,11 +88,11 @@ from torch import nn
 
 from drarl_sumo.durable import write_bytes_atomic, write_text_atomic
 from drarl_sumo.errors import ConfigError, int_at_least
-from drarl_sumo.reasoning.history import EGO_KIND, FEATURES, KINDS, MAP_KEY, FeatureConfig
+from drarl_sumo.reasoning.features import EGO_KIND, FEATURES, KINDS, MAP_KEY, FeatureConfig
 
 #: File format tag of ``predictor.pt``.
 PREDICTOR_FORMAT = "drarl.cvae/1"
-#: Model input keys of a batch (the features of :func:`drarl_sumo.reasoning.history.sample_features`).
+#: Model input keys of a batch (the features of :func:`drarl_sumo.reasoning.features.sample_features`).
 INPUT_KEYS = ("past", "past_mask", "kind", "neighbour_past", "neighbour_mask", "neighbour_kind")
 #: Dynamics classes.
 UNICYCLE, SINGLE_INTEGRATOR, STATIC = 0, 1, 2
@@ -439,8 +439,8 @@ def future_from_samples(samples: Mapping[str, np.ndarray], frame_step: int, gamm
     does not exist or the bookkeeping keys are missing.
 
     Args:
-        samples: arrays of :func:`~drarl_sumo.reasoning.history.sample_features` /
-            :class:`~drarl_sumo.reasoning.history.HistoryDataset` (``target`` needed).
+        samples: arrays of :func:`~drarl_sumo.reasoning.features.sample_features` /
+            :class:`~drarl_sumo.reasoning.features.HistoryDataset` (``target`` needed).
         frame_step: native frames per reasoning frame.
         gamma: future steps.
 
@@ -483,7 +483,7 @@ def batch_from_samples(
 
     Args:
         samples: at least :data:`INPUT_KEYS` (shapes of
-            :func:`~drarl_sumo.reasoning.history.sample_features`); with ``target`` and a
+            :func:`~drarl_sumo.reasoning.features.sample_features`); with ``target`` and a
             ``gamma``, also the supervision.
         gamma: prediction steps; needed for ``future``.
         frame_step: native frames per reasoning frame, to find the intermediate future steps
@@ -930,7 +930,7 @@ def sample_future(
     Returns:
         (B, num_samples, 2) float32 displacements at ``gamma`` in each sample's local frame
         [m] (``.numpy()`` feeds :func:`~drarl_sumo.reasoning.ood.tail_probability`; map to the
-        world with :func:`~drarl_sumo.reasoning.history.points_to_world`).
+        world with :func:`~drarl_sumo.reasoning.features.points_to_world`).
     """
     return sample_paths(model, batch, num_samples, generator)[:, :, -1, :]
 

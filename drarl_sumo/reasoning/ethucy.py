@@ -1,7 +1,7 @@
 """The predictor on the ETH/UCY pedestrian benchmark (leave-one-scene-out, 8 observed + 12 predicted).
 
 A sanity check of :mod:`drarl_sumo.reasoning.cvae` against published numbers: the same feature
-code (:func:`~drarl_sumo.reasoning.history.sample_features`) and the same CVAE, trained on the
+code (:func:`~drarl_sumo.reasoning.features.sample_features`) and the same CVAE, trained on the
 train/val files of four scenes and scored on the fifth, as in Trajectron++ (Salzmann et al.
 2020) and Social GAN, whose splits these are (``data/ethucy/README.md``).
 
@@ -11,7 +11,7 @@ metres, world frame). Frame ids step by 10 (every 10th video frame at 25 fps): n
 ``<scene>/val`` already hold the *other* scenes' files; ``<scene>/test`` is the held-out scene.
 Each file is one recording (:class:`Recording`, :func:`read_recording`).
 
-**Tracks.** A file becomes a :class:`~drarl_sumo.reasoning.history.TrackView` without an ego
+**Tracks.** A file becomes a :class:`~drarl_sumo.reasoning.features.TrackView` without an ego
 (``ego=None``: every neighbour slot goes to other pedestrians) by
 :func:`track_view_from_recording`. The files hold positions only; velocities are *backward*
 differences ``v_k = (p_k - p_{k-1}) / dt``, so a pedestrian counts as present at frame ``k``
@@ -54,7 +54,7 @@ import numpy as np
 
 from drarl_sumo.cases import ObjectTracks
 from drarl_sumo.errors import CaseFormatError, ConfigError
-from drarl_sumo.reasoning.history import FeatureConfig, TrackView, sample_features
+from drarl_sumo.reasoning.features import FeatureConfig, TrackView, sample_features
 
 if TYPE_CHECKING:  # torch is imported only when a predictor is trained
     from drarl_sumo.reasoning.cvae import CVAEConfig
@@ -295,7 +295,7 @@ def samples_from_recording(
             future steps of different files never mix).
 
     Returns:
-        The arrays of :func:`~drarl_sumo.reasoning.history.sample_features`
+        The arrays of :func:`~drarl_sumo.reasoning.features.sample_features`
         (``require_target=False``: ``target_valid`` marks the scored samples) plus
         ``"episode"`` (= ``episode``) and ``"worker"`` (0): (S,) int64.
 

@@ -33,7 +33,7 @@ import torch
 from drarl_sumo.cases import Case
 from drarl_sumo.errors import ConfigError
 from drarl_sumo.reasoning.cvae import TrajectoryCVAE, batch_from_samples, sample_paths
-from drarl_sumo.reasoning.history import KINDS, case_features, points_to_world
+from drarl_sumo.reasoning.features import KINDS, case_features, points_to_world
 from drarl_sumo.reasoning.ood import DEFAULT_E_O, DEFAULT_N_DRAWS, MIN_KERNEL_VAR_M2, tail_probability
 
 VERDICTS = ("policy_failure", "casual")

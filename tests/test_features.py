@@ -11,7 +11,7 @@ import pytest
 from drarl_sumo.cases import OBJECT_KINDS, Case, EgoTrack, ObjectTracks
 from drarl_sumo.errors import ConfigError
 from drarl_sumo.history import Episode, HistoryReader, HistoryWriter
-from drarl_sumo.reasoning.history import (
+from drarl_sumo.reasoning.features import (
     EGO_KIND,
     EGO_NEIGHBOUR,
     FEATURES,
@@ -557,7 +557,7 @@ def test_no_objects_gives_empty_arrays_of_the_right_shape() -> None:
 
 
 def test_a_jump_splits_a_track_into_pieces() -> None:
-    from drarl_sumo.reasoning.history import track_pieces
+    from drarl_sumo.reasoning.features import track_pieces
 
     T = 10
     x = np.arange(T, dtype=float)  # 1 m per frame
