@@ -20,6 +20,10 @@ class ConfigError(DrarlError):
     """A configuration value or a command-line argument is invalid."""
 
 
+class ReasonFormatError(CaseFormatError):
+    """A reason record (a ``drarl reason --json`` line, or the service's reason JSON) is malformed."""
+
+
 class SimError(DrarlError):
     """The SUMO simulation cannot do what was asked (bad net, second session, lost object)."""
 

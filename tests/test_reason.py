@@ -34,6 +34,7 @@ from drarl_sumo.reasoning.reason import (
     split_reactions,
     trace_back,
 )
+from drarl_sumo.reasons import read_reasons
 from drarl_sumo.scenarios.labels import CaseLabel, ReasonObject, write_labels
 
 torch.set_num_threads(1)
@@ -299,10 +300,14 @@ def test_reason_cli_json_one_line_per_case_and_errors_per_file(
     png = tmp_path / "reason.png"
     argv = ["reason", str(good), str(casual), str(bad), "--predictor", str(predictor), "--json"]
     rc = main([*argv, "--samples", "300", "--radius", "none", "--plot", str(png)])
-    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    out = capsys.readouterr().out
+    lines = [json.loads(line) for line in out.splitlines()]
     assert rc == 2  # one file failed
     assert [line.get("case_id") for line in lines] == ["case-rush", "case-casual", None]
     rush, cas, err = lines
+    (tmp_path / "reasons.jsonl").write_text(out)  # the record reads every line back unchanged
+    records = read_reasons(tmp_path / "reasons.jsonl")
+    assert [r.to_json() for r in records.values()] == [rush, cas]
     assert set(rush) == {"case_id", "file", "verdict", "d_time", "objects", "reactions"}
     assert rush["file"] == str(good)
     assert rush["verdict"] == "policy_failure"

@@ -16,6 +16,11 @@ cause a disengagement.
 
 All pairs of a case go through the predictor and the KDE test in a few batched calls; the
 random draws are seeded, so a case always gets the same reason.
+
+The result as data (:class:`~drarl_sumo.reasons.ObjectReason`, the JSON record
+:class:`~drarl_sumo.reasons.ReasonRecord`, :data:`~drarl_sumo.reasons.VERDICTS`) lives in
+:mod:`drarl_sumo.reasons`, which readers of reasons import without torch; ``ObjectReason`` and
+``VERDICTS`` are re-exported here.
 """
 
 from __future__ import annotations
@@ -35,8 +40,8 @@ from drarl_sumo.errors import ConfigError
 from drarl_sumo.reasoning.cvae import TrajectoryCVAE, batch_from_samples, sample_paths
 from drarl_sumo.reasoning.features import KINDS, case_features, points_to_world
 from drarl_sumo.reasoning.ood import DEFAULT_E_O, DEFAULT_N_DRAWS, MIN_KERNEL_VAR_M2, tail_probability
+from drarl_sumo.reasons import VERDICTS, ObjectReason, ReasonRecord  # the result as data (no torch)
 
-VERDICTS = ("policy_failure", "casual")
 PAPER_RADIUS_M = 20.0
 
 
@@ -111,42 +116,6 @@ class ReasonConfig:
         return floor
 
 
-@dataclass(frozen=True)
-class ObjectReason:
-    """One flagged object: its reason runs from ``b_time`` to ``d_time``.
-
-    Attributes:
-        id, kind: the object's id and kind in the case.
-        b_time: time of its first OOD state [s] (the frame ``t`` whose prediction failed).
-        d_time: the disengagement time [s].
-        min_e: its smallest ``e`` over the tested frames.
-        distance_m: its distance to the ego at ``b_time`` [m].
-        ood_times: every frame time at which it was OOD [s].
-        reaction_to: for a reaction (see :func:`split_reactions`), the id of the flagged
-            object it reacted to; None for a reason.
-    """
-
-    id: str
-    kind: str
-    b_time: float
-    d_time: float
-    min_e: float
-    distance_m: float
-    ood_times: tuple[float, ...] = ()
-    reaction_to: str | None = None
-
-    def to_json(self) -> dict[str, Any]:
-        """The schema of ``drarl reason --json`` (``ood_times`` left out)."""
-        return {
-            "id": self.id,
-            "kind": self.kind,
-            "b_time": round(self.b_time, 3),
-            "d_time": round(self.d_time, 3),
-            "min_e": float(f"{self.min_e:.4g}"),
-            "distance_m": round(self.distance_m, 2),
-        } | ({} if self.reaction_to is None else {"reaction_to": self.reaction_to})
-
-
 @dataclass(frozen=True, eq=False)
 class PairScores:
     """Every tested (object, frame) pair of a case, for plots and calibration.
@@ -195,16 +164,20 @@ class Reason:
     scores: PairScores = field(repr=False)
     reactions: tuple[ObjectReason, ...] = ()
 
+    def record(self) -> ReasonRecord:
+        """The result as data (:class:`~drarl_sumo.reasons.ReasonRecord`, readable without torch)."""
+        return ReasonRecord(
+            case_id=self.case_id,
+            file=self.file,
+            verdict=self.verdict,
+            d_time=self.d_time,
+            objects=self.objects,
+            reactions=self.reactions,
+        )
+
     def to_json(self) -> dict[str, Any]:
-        """One line of ``drarl reason --json``."""
-        return {
-            "case_id": self.case_id,
-            "file": self.file,
-            "verdict": self.verdict,
-            "d_time": self.d_time,
-            "objects": [o.to_json() for o in self.objects],
-            "reactions": [o.to_json() for o in self.reactions],
-        }
+        """One line of ``drarl reason --json`` (:meth:`ReasonRecord.to_json`)."""
+        return self.record().to_json()
 
 
 def _pair_distance(case: Case, feats: dict[str, np.ndarray]) -> np.ndarray:

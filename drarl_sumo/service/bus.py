@@ -19,7 +19,8 @@ so every per-case key ends in ``{vehicle_id}/{case_id}``, like the upload's:
 * ``drarl/work/claim``: queryable (store role): a reasoner asks for a case (parameter
   ``worker``); the reply is the MCAP bytes with the claim as JSON attachment, or no reply.
 * ``drarl/work/done/{vehicle_id}/{case_id}``: queryable (store role): a reasoner hands in a
-  reason (payload JSON) or an error pinned on the case (parameter ``error``).
+  reason (payload JSON, checked as a :class:`drarl_sumo.reasons.ReasonRecord` of that case and
+  stored as sent) or an error pinned on the case (parameter ``error``).
 * ``drarl/alive/{role}/{name}``: liveliness tokens of every running role.
 
 Every key expression of the project is built here. Ids are checked (:func:`check_id`) before

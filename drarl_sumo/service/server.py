@@ -47,7 +47,8 @@ from pathlib import Path
 from typing import Any
 
 from drarl_sumo.cases import DEFAULT_LIMITS, CaseLimits
-from drarl_sumo.errors import ConfigError, DrarlError
+from drarl_sumo.errors import ConfigError, DrarlError, ReasonFormatError
+from drarl_sumo.reasons import ReasonRecord
 from drarl_sumo.service import bus
 from drarl_sumo.service.store import STATUSES, CaseMeta, CaseStore, meta_from_bytes
 from drarl_sumo.service.worker import ReasoningWorker, WorkerLimits
@@ -412,13 +413,13 @@ class IngestRole:
                     _reply_json(query, key, {"accepted": status is not None, "status": status})
                     return
                 reason_json = query.payload.to_string() if query.payload is not None else ""
-                reason = json.loads(reason_json)
+                reason = ReasonRecord.from_json(json.loads(reason_json))  # stored as sent, once checked
+                if reason.case_id != case_id:
+                    raise ReasonFormatError(f"case_id = {reason.case_id!r} but the key names {case_id!r}")
                 predictor = params.get("predictor", "unknown")
-                ok = self.store.complete(
-                    vehicle_id, case_id, worker, str(reason["verdict"]), reason_json, predictor
-                )
+                ok = self.store.complete(vehicle_id, case_id, worker, reason.verdict, reason_json, predictor)
                 _reply_json(query, key, {"accepted": ok})
-            except (ValueError, KeyError, TypeError) as exc:  # a malformed reason
+            except (ValueError, KeyError, TypeError, ReasonFormatError) as exc:  # a malformed reason
                 _reply_error(query, f"bad reason: {type(exc).__name__}: {exc}", key=key)
                 return
             except Exception as exc:
