@@ -144,12 +144,12 @@ def _rollout_rates(env: Any, steps_per_worker: int) -> tuple[int, int, float]:
 
 def bench_env_torchrl(net: str, steps: int) -> dict[str, Any]:
     """The same random rollout as ``env_parallel`` on one in-process TorchRL env: the wrapper's cost."""
-    from drarl_sumo.rl.sac import make_torchrl_env
+    from drarl_sumo.rl.sac import TrafficEnvFactory, make_torchrl_env
 
     step_s, warmup_s = _drarl_step_s(net)
     row = {"benchmark": "env_torchrl_single", "net": net, **_common()}
     t0 = time.perf_counter()
-    env = make_torchrl_env(net, dict(DRARL_OVERRIDES), None, 0, SEED)
+    env = make_torchrl_env(TrafficEnvFactory(net, dict(DRARL_OVERRIDES)), 0, SEED)
     try:
         startup_s = time.perf_counter() - t0
         total, resets, wall_s = _rollout_rates(env, steps)
@@ -173,11 +173,11 @@ def bench_env_parallel(net: str, steps: int) -> dict[str, Any]:
     """Random rollout of a 2-worker TorchRL ParallelEnv of the training env factory."""
     from torchrl.envs import ParallelEnv
 
-    from drarl_sumo.rl.sac import make_torchrl_env
+    from drarl_sumo.rl.sac import TrafficEnvFactory, make_torchrl_env
 
     step_s, warmup_s = _drarl_step_s(net)
     factories = [
-        functools.partial(make_torchrl_env, net, dict(DRARL_OVERRIDES), None, w, SEED + w)
+        functools.partial(make_torchrl_env, TrafficEnvFactory(net, dict(DRARL_OVERRIDES)), w, SEED + w)
         for w in range(WORKERS)
     ]
     row = {"benchmark": "env_parallel", "net": net, "workers": WORKERS, **_common()}

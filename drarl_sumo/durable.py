@@ -67,3 +67,16 @@ def write_text_atomic(
 ) -> Path:
     """:func:`write_bytes_atomic` of UTF-8 text."""
     return write_bytes_atomic(path, text.encode("utf-8"), mode=mode, owner=owner)
+
+
+def fsync_tree(folder: Path) -> None:
+    """fsync every file under ``folder`` and every folder in it (a tree written by another library)."""
+    folder = Path(folder)
+    for path in sorted(folder.rglob("*"), reverse=True):
+        if path.is_file():
+            with path.open("rb") as f:
+                os.fsync(f.fileno())
+        elif path.is_dir():
+            fsync_dir(path)
+    fsync_dir(folder)
+    fsync_dir(folder.parent)

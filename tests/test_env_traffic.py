@@ -71,9 +71,9 @@ def _gym_check_and_random_steps(net: str, n_steps: int) -> dict[str, Any]:
 def _torchrl_check_env_specs(net: str, seed: int) -> None:
     from torchrl.envs import check_env_specs
 
-    from drarl_sumo.rl.sac import make_torchrl_env
+    from drarl_sumo.rl.sac import TrafficEnvFactory, make_torchrl_env
 
-    env = make_torchrl_env(net, {}, None, 0, seed)
+    env = make_torchrl_env(TrafficEnvFactory(net), 0, seed)
     try:
         check_env_specs(env)  # raises AssertionError on a mismatch
     finally:

@@ -113,12 +113,29 @@ def test_config_json_round_trip() -> None:
         {"batch_size": -1},
         {"num_envs": 3},  # frames_per_batch 100 is not a multiple of 3
         {"utd": 0.0},
-        {"warmup_policy": "expert"},
+        {"init_random_frames": -1},
     ],
 )
 def test_config_rejects_bad_values(bad: dict[str, Any]) -> None:
     with pytest.raises(ConfigError):
         _config("x", **bad)
+
+
+def test_config_from_json_reads_the_shipped_configs_and_refuses_a_retired_behaviour() -> None:
+    """The shipped config.json files carry options that were dropped; their one value maps."""
+    for net in ("intersection", "two_lane_road"):
+        data = json.loads((sac_assets() / net / "config.json").read_text())
+        assert SACConfig.from_json(data).net == net
+    data = json.loads((sac_assets() / "intersection" / "config.json").read_text())
+    for key, value in (("actor", "mlp"), ("warmup_policy", "random"), ("bc_updates", 100)):
+        with pytest.raises(ConfigError, match=key):
+            SACConfig.from_json({**data, key: value})
+
+
+def sac_assets() -> Path:
+    from drarl_sumo.rl.policy import ASSETS_DIR
+
+    return ASSETS_DIR / "original"
 
 
 def test_config_from_json_rejects_unknown_fields_by_name() -> None:
@@ -136,8 +153,16 @@ def test_main_writes_config_metrics_curve_checkpoint_buffer_policy_and_history(r
     for name in ("metrics.jsonl", "ckpt.pt", "policy.pt"):
         assert (first / name).is_file(), name
     assert (first / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert (first / "buffer").is_dir()
-    assert any((first / "buffer").iterdir())
+    # the checkpoint names its buffer; no other buffer is left beside it
+    buffer = torch.load(first / "ckpt.pt", weights_only=True)["buffer"]
+    assert buffer == "buffer-000000400"
+    assert [p.name for p in first.glob("buffer*")] == [buffer]
+    assert any((first / buffer).iterdir())
+    # the policy carries the whole SAC state (what fine-tuning starts from)
+    sac_state = torch.load(first / "policy.pt", weights_only=True)["sac"]
+    assert "log_alpha" in sac_state
+    assert any(k.startswith("qvalue_network_params") for k in sac_state)
+    assert any(k.startswith("target_qvalue_network_params") for k in sac_state)
     assert len(HistoryReader(first / "history")) > 0
     counters = _counters(first)
     assert counters["frames"] == 400
@@ -178,7 +203,7 @@ def test_resume_continues_the_counters_buffer_metrics_and_history(run: dict[str,
     assert after["episodes"] > before["episodes"]
     assert after["wall_s"] > before["wall_s"]
     rb = sac.make_replay_buffer(_config(out))
-    rb.loads(out / "buffer")
+    rb.loads(out / "buffer-000000600")
     assert len(rb) == 600
     # metrics are appended, not rewritten
     rows_before, rows_after = _metrics(first), _metrics(out)

@@ -122,9 +122,7 @@ class DrivingEnv(gym.Env):
         self.last_hits: tuple[str, ...] = ()
 
     # ------------------------------------------------------------------ the hooks
-    def _populate(
-        self, sim: SumoSim, rng: np.random.Generator, options: dict[str, Any]
-    ) -> EpisodeStart:
+    def _populate(self, sim: SumoSim, rng: np.random.Generator, options: dict[str, Any]) -> EpisodeStart:
         """Fill the freshly (re)loaded simulation and spawn the ego (before the first step)."""
         raise NotImplementedError
 

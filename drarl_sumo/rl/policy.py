@@ -34,11 +34,14 @@ class Policy:
     Attributes:
         path: the file it was loaded from.
         meta: the file's meta record.
+        sac_state: the whole SAC state (actor, critics, target critics, ``log_alpha``) when the
+            file carries it (what fine-tuning starts from), else None.
     """
 
     path: Path
     meta: dict[str, Any]
     _actor: Any
+    sac_state: dict[str, torch.Tensor] | None = None
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """Action ``(2,)`` in [-1, 1] for one observation, or ``(B, 2)`` for a batch."""
@@ -86,17 +89,19 @@ def load_policy(spec: str | Path, net: str | None = None) -> Policy:
         raise ConfigError(f"cannot read policy {path}: {err}") from err
     if net is not None and meta.get("net") != net:
         raise ConfigError(f"policy {path} was trained on net {meta.get('net')!r}, not {net!r}")
-    prior = None
-    if meta.get("actor", "mlp") == "residual":
-        from drarl_sumo.rl.prior import PRIOR_VERSIONS
+    if meta.get("actor", "mlp") != "residual":
+        raise ConfigError(
+            f"policy {path} has a {meta.get('actor', 'mlp')!r} actor: only residual actors are built"
+        )
+    from drarl_sumo.rl.prior import PRIOR_VERSIONS
 
-        recorded = meta.get("prior") or "idm/1"  # files older than the field used the first prior
-        if recorded not in PRIOR_VERSIONS:
-            raise ConfigError(
-                f"policy {path} was trained around prior {recorded!r}, which this code cannot rebuild "
-                f"(known: {', '.join(PRIOR_VERSIONS)})"
-            )
-        prior = make_prior(meta["net"], dict(meta.get("env_overrides", {})), version=recorded)
+    recorded = meta.get("prior") or "idm/1"  # files older than the field used the first prior
+    if recorded not in PRIOR_VERSIONS:
+        raise ConfigError(
+            f"policy {path} was trained around prior {recorded!r}, which this code cannot rebuild "
+            f"(known: {', '.join(PRIOR_VERSIONS)})"
+        )
+    prior = make_prior(meta["net"], dict(meta.get("env_overrides", {})), version=recorded)
     actor, _ = make_sac_agent(int(meta["obs_dim"]), Bounded(-1.0, 1.0, (2,)), tuple(meta["hidden"]), prior)
     with torch.no_grad():
         actor(TensorDict({"observation": torch.zeros(1, int(meta["obs_dim"]))}, [1]))
@@ -104,4 +109,4 @@ def load_policy(spec: str | Path, net: str | None = None) -> Policy:
     actor.eval()
     # one small forward pass per decision: extra intra-op threads only fight each other (6x slower)
     torch.set_num_threads(1)
-    return Policy(path=path, meta=meta, _actor=actor)
+    return Policy(path=path, meta=meta, _actor=actor, sac_state=payload.get("sac"))

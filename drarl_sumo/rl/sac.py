@@ -4,19 +4,28 @@
 and twin critics, the SAC loss with target critics, the replay buffer and the collector; then
 collect a batch, store it, update ``utd * frames_per_batch`` times, log, checkpoint, repeat.
 
-A checkpoint (``ckpt.pt`` + the replay buffer in ``buffer/``) holds everything needed to resume:
-network and target weights, ``log_alpha``, the optimisers, the frame and episode counters and the
-RNG states; ``config.json`` beside it is the resolved configuration. Checkpoints load with
+The environment comes from an *env factory* (worker index -> gymnasium env, picklable: the
+workers are spawned processes): :class:`TrafficEnvFactory` for pretraining, the imagination env's
+factory for fine-tuning (:mod:`drarl_sumo.rl.retrain`), which also warm-starts the whole SAC state
+from a policy file and mixes the original's transitions into every batch.
+
+A checkpoint (``ckpt.pt`` + the replay buffer in the folder it names, ``buffer-<frames>/``) holds
+everything needed to resume: network and target weights, ``log_alpha``, the optimisers, the frame
+and episode counters and the RNG states; ``config.json`` beside it is the resolved configuration.
+The buffer is written to a new folder first and ``ckpt.pt`` is replaced atomically afterwards
+(:mod:`drarl_sumo.durable`), so a crash at any moment leaves the previous pair or the new one,
+never a checkpoint with another checkpoint's buffer. Checkpoints load with
 ``torch.load(..., weights_only=True)``.
 """
 
 from __future__ import annotations
 
 import functools
+import io
 import json
 import logging
-import os
 import random
+import shutil
 import time
 from collections import deque
 from collections.abc import Callable
@@ -27,9 +36,10 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDict
-from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.nn import TensorDictModule
 from torch import nn
 
+from drarl_sumo.durable import fsync_tree, write_bytes_atomic, write_text_atomic
 from drarl_sumo.envs.common import OUTCOMES, outcome_rates
 from drarl_sumo.errors import ConfigError
 from drarl_sumo.rl.prior import PRIOR_VERSION
@@ -38,6 +48,17 @@ log = logging.getLogger(__name__)
 
 #: Info keys copied from the gymnasium env into the TorchRL tensordicts.
 INFO_KEYS = ("r_e", "r_p", "r_c", *OUTCOMES)
+
+
+#: Options of earlier versions and the one value each may still hold (None: any; behaviour
+#: cloning only ran with ``bc_updates > 0``, so its weight and decay are moot at 0).
+_RETIRED_OPTIONS: dict[str, Any] = {
+    "actor": "residual",
+    "warmup_policy": "idm",
+    "bc_updates": 0,
+    "bc_weight": None,
+    "bc_decay_frames": None,
+}
 
 
 @dataclass(frozen=True)
@@ -51,7 +72,8 @@ class SACConfig:
         out: output folder (checkpoints, metrics, plots, history).
         num_envs: SUMO worker processes (TorchRL ParallelEnv).
         frames_per_batch: frames collected between update phases.
-        init_random_frames: frames of uniformly random actions before the policy acts.
+        init_random_frames: frames of warm-up before SAC acts: the behaviour prior of
+            :mod:`drarl_sumo.rl.prior` drives them, with noise.
         utd: gradient updates per collected frame.
         batch_size: replay sample size.
         buffer_size: replay capacity [frames].
@@ -62,20 +84,13 @@ class SACConfig:
         alpha_init: initial entropy temperature.
         metrics_every: frames between metrics lines.
         checkpoint_every: frames between checkpoints.
-        actor: ``"residual"`` (the mean action is the IDM prior's plus a learned correction:
-            :class:`~drarl_sumo.rl.prior.PriorResidualNet`) or ``"mlp"`` (a plain MLP).
-        residual_l2: weight of the penalty on a residual actor's correction (see :func:`sac_update`).
+        residual_l2: weight of the penalty on the actor's correction of its prior (the actor's mean
+            action is the IDM prior's plus a learned correction,
+            :class:`~drarl_sumo.rl.prior.PriorResidualNet`; see :func:`sac_update`).
         actor_lr: Adam learning rate of the actor (slower than the critics: the critic must learn
             the consequences of new actions before the actor follows it).
         critic_prefit_updates: critic-only gradient steps on the warm-up data before the actor
             learns (so the first actor updates follow a critic that has seen good drives).
-        warmup_policy: what acts during the first ``init_random_frames`` frames: ``"idm"`` (the
-            behaviour prior of :mod:`drarl_sumo.rl.prior`, with noise) or ``"random"``.
-        bc_updates: gradient steps that clone the warm-up behaviour into the actor (and fit the
-            critics to it) before SAC acts; 0 disables.
-        bc_weight: weight of the behaviour-cloning term added to the actor loss when SAC starts,
-            decaying linearly to 0 over ``bc_decay_frames`` frames.
-        bc_decay_frames: see ``bc_weight``.
         history: record every episode's trajectories (the paper's data D) under ``out/history``.
         torch_threads: intra-op threads of the learner.
         env_overrides: TrafficEnvConfig fields to override (JSON-able).
@@ -98,14 +113,9 @@ class SACConfig:
     alpha_init: float = 0.02
     metrics_every: int = 3_000
     checkpoint_every: int = 15_000
-    actor: str = "residual"
-    warmup_policy: str = "idm"
     critic_prefit_updates: int = 3_000
     residual_l2: float = 10.0
     actor_lr: float = 1e-4
-    bc_updates: int = 0
-    bc_weight: float = 0.0
-    bc_decay_frames: int = 60_000
     history: bool = True
     torch_threads: int = 1
     env_overrides: dict[str, Any] = field(default_factory=dict)
@@ -118,12 +128,8 @@ class SACConfig:
             raise ConfigError(f"frames_per_batch ({self.frames_per_batch}) must be a multiple of num_envs")
         if self.utd <= 0:
             raise ConfigError(f"SACConfig.utd must be > 0, got {self.utd!r}")
-        if self.actor not in ("residual", "mlp"):
-            raise ConfigError(f"SACConfig.actor must be 'residual' or 'mlp', got {self.actor!r}")
-        if self.warmup_policy not in ("idm", "random"):
-            raise ConfigError(
-                f"SACConfig.warmup_policy must be 'idm' or 'random', got {self.warmup_policy!r}"
-            )
+        if self.init_random_frames < 0 or self.critic_prefit_updates < 0:
+            raise ConfigError("SACConfig.init_random_frames and critic_prefit_updates must be >= 0")
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -132,39 +138,70 @@ class SACConfig:
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> SACConfig:
+        """The config of a ``config.json``; files written before the unused options were dropped
+        load as long as those options held the one behaviour that is left."""
+        data = dict(data)
+        for key, only in _RETIRED_OPTIONS.items():
+            if key in data:
+                value = data.pop(key)
+                if only is not None and value != only:
+                    raise ConfigError(
+                        f"SACConfig.{key} = {value!r} is no longer supported (only {only!r} is left)"
+                    )
         known = set(cls.__dataclass_fields__)
         unknown = set(data) - known
         if unknown:
             raise ConfigError(f"unknown SACConfig fields: {sorted(unknown)}")
-        data = dict(data)
         if "hidden" in data:
             data["hidden"] = tuple(data["hidden"])
         return cls(**data)
 
 
 # ------------------------------------------------------------------------- environment
-def make_gym_env(net: str, env_overrides: dict[str, Any], history_dir: str | None, worker: int):
-    """The gymnasium traffic env of one worker (history written by that worker)."""
-    from drarl_sumo.envs.traffic import TrafficEnv, TrafficEnvConfig
-
-    sink = None
-    if history_dir is not None:
-        from drarl_sumo.envs.history_sink import HistorySink
-
-        sink = HistorySink(Path(history_dir), worker=worker)
-    return TrafficEnv(TrafficEnvConfig.from_overrides(net, env_overrides), on_episode_end=sink)
+#: An env factory: worker index -> a fresh gymnasium env (picklable: it runs in spawned workers).
+EnvFactory = Callable[[int], Any]
 
 
-def make_torchrl_env(
-    net: str, env_overrides: dict[str, Any], history_dir: str | None, worker: int, seed: int | None = None
-):
+@dataclass(frozen=True)
+class TrafficEnvFactory:
+    """The pretraining traffic env of a worker (with its history sink when ``history_dir`` is set).
+
+    Attributes:
+        net: shipped network.
+        env_overrides: TrafficEnvConfig fields (JSON-able).
+        history_dir: where each worker writes the episodes' history (None: no history).
+    """
+
+    net: str
+    env_overrides: dict[str, Any] = field(default_factory=dict)
+    history_dir: str | None = None
+
+    def __call__(self, worker: int) -> Any:
+        from drarl_sumo.envs.traffic import TrafficEnv, TrafficEnvConfig
+
+        sink = None
+        if self.history_dir is not None:
+            from drarl_sumo.envs.history_sink import HistorySink
+
+            sink = HistorySink(Path(self.history_dir), worker=worker)
+        return TrafficEnv(TrafficEnvConfig.from_overrides(self.net, self.env_overrides), on_episode_end=sink)
+
+
+def traffic_factory(cfg: SACConfig, *, history: bool | None = None) -> TrafficEnvFactory:
+    """The pretraining env factory of ``cfg`` (history under ``cfg.out/history`` if asked)."""
+    keep = cfg.history if history is None else history
+    return TrafficEnvFactory(
+        cfg.net, dict(cfg.env_overrides), str(Path(cfg.out) / "history") if keep else None
+    )
+
+
+def make_torchrl_env(factory: EnvFactory, worker: int, seed: int | None = None):
     """One TorchRL env (GymWrapper + InitTracker + RewardSum), seeded; importable for spawn workers."""
+    from torchrl.data import Unbounded
     from torchrl.envs import Compose, GymWrapper, InitTracker, RewardSum, TransformedEnv
     from torchrl.envs.gym_like import default_info_dict_reader
 
-    env = GymWrapper(make_gym_env(net, env_overrides, history_dir, worker))
-    from torchrl.data import Unbounded
-
+    env = GymWrapper(factory(worker))
     spec = {k: Unbounded((), dtype=torch.bool if k in OUTCOMES else torch.float32) for k in INFO_KEYS}
     reader = default_info_dict_reader(list(INFO_KEYS), spec=spec)
     env.set_info_dict_reader(reader)
@@ -174,20 +211,12 @@ def make_torchrl_env(
     return env
 
 
-def make_environment(cfg: SACConfig, *, history: bool | None = None, seed_offset: int = 0):
+def make_environment(cfg: SACConfig, factory: EnvFactory, *, seed_offset: int = 0):
     """``cfg.num_envs`` SUMO worker processes behind a TorchRL ParallelEnv."""
     from torchrl.envs import ParallelEnv
 
-    history_dir = str(Path(cfg.out) / "history") if (cfg.history if history is None else history) else None
     factories = [
-        functools.partial(
-            make_torchrl_env,
-            cfg.net,
-            dict(cfg.env_overrides),
-            history_dir,
-            w,
-            cfg.seed * 1000 + seed_offset + w,
-        )
+        functools.partial(make_torchrl_env, factory, w, cfg.seed * 1000 + seed_offset + w)
         for w in range(cfg.num_envs)
     ]
     return ParallelEnv(cfg.num_envs, factories, mp_start_method="spawn")
@@ -195,29 +224,18 @@ def make_environment(cfg: SACConfig, *, history: bool | None = None, seed_offset
 
 # ---------------------------------------------------------------------------- networks
 def make_sac_agent(
-    obs_dim: int, action_spec: Any, hidden: tuple[int, ...], prior: nn.Module | None = None
+    obs_dim: int, action_spec: Any, hidden: tuple[int, ...], prior: nn.Module
 ) -> tuple[nn.Module, nn.Module]:
     """Actor ``pi(a|s)`` (tanh-Gaussian) and critic ``Q(s, a)`` as TorchRL modules.
 
-    With ``prior`` the actor's mean is the prior's action plus a learned correction
-    (:class:`~drarl_sumo.rl.prior.PriorResidualNet`); without, a plain MLP.
+    The actor's mean is the prior's action plus a learned correction
+    (:class:`~drarl_sumo.rl.prior.PriorResidualNet`).
     """
     from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 
     from drarl_sumo.rl.prior import PriorResidualNet
 
-    if prior is not None:
-        actor_net: nn.Module = PriorResidualNet(obs_dim, action_spec.shape[-1], hidden, prior)
-    else:
-        actor_net = nn.Sequential(
-            MLP(
-                in_features=obs_dim,
-                out_features=2 * action_spec.shape[-1],
-                num_cells=list(hidden),
-                activation_class=nn.ReLU,
-            ),
-            NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
-        )
+    actor_net = PriorResidualNet(obs_dim, action_spec.shape[-1], hidden, prior)
     actor = ProbabilisticActor(
         TensorDictModule(actor_net, in_keys=["observation"], out_keys=["loc", "scale"]),
         in_keys=["loc", "scale"],
@@ -343,34 +361,32 @@ class TrainState:
 def save_checkpoint(
     out: Path, loss: nn.Module, optims: dict[str, torch.optim.Optimizer], rb: Any, state: TrainState
 ) -> Path:
-    """Write ``out/ckpt.pt`` and ``out/buffer/`` (atomically: temp names, then rename)."""
+    """Write ``out/ckpt.pt`` and the replay buffer it names (see the module docstring).
+
+    The buffer goes to a folder of its own (``buffer-<frames>``), fsynced, before ``ckpt.pt``
+    is replaced atomically; the previous buffer is removed only after that.
+    """
     out.mkdir(parents=True, exist_ok=True)
-    tmp_buf = out / "buffer.tmp"
-    if tmp_buf.exists():
-        _rmtree(tmp_buf)
-    rb.dumps(tmp_buf)
+    name = f"buffer-{state.frames:09d}"
+    folder = out / name
+    if folder.exists():  # left by a crash before its checkpoint landed
+        shutil.rmtree(folder)
+    rb.dumps(folder)
+    fsync_tree(folder)
     payload = {
         "loss": loss.state_dict(),
         "optimizers": {k: o.state_dict() for k, o in optims.items()},
         "counters": asdict(state),
         "rng": _rng_state(),
+        "buffer": name,
     }
-    tmp = out / "ckpt.pt.tmp"
-    torch.save(payload, tmp)
-    with tmp.open("rb") as fh:
-        os.fsync(fh.fileno())
-    final_buf = out / "buffer"
-    if final_buf.exists():
-        _rmtree(final_buf)
-    tmp_buf.rename(final_buf)
-    tmp.replace(out / "ckpt.pt")
+    blob = io.BytesIO()
+    torch.save(payload, blob)
+    write_bytes_atomic(out / "ckpt.pt", blob.getvalue())
+    for old in out.glob("buffer*"):
+        if old.name != name and old.is_dir():
+            shutil.rmtree(old)
     return out / "ckpt.pt"
-
-
-def _rmtree(path: Path) -> None:
-    import shutil
-
-    shutil.rmtree(path)
 
 
 def load_checkpoint(
@@ -381,7 +397,7 @@ def load_checkpoint(
     loss.load_state_dict(payload["loss"])
     for k, o in optims.items():
         o.load_state_dict(payload["optimizers"][k])
-    rb.loads(out / "buffer")
+    rb.loads(out / str(payload.get("buffer", "buffer")))  # "buffer": checkpoints of earlier versions
     _set_rng_state(payload["rng"])
     return TrainState(**payload["counters"])
 
@@ -393,27 +409,39 @@ def actor_state(actor: nn.Module) -> dict[str, torch.Tensor]:
 
 
 def save_policy(
-    path: Path, cfg: SACConfig, actor: nn.Module, obs_dim: int, extra: dict[str, Any] | None = None
+    path: Path,
+    cfg: SACConfig,
+    actor: nn.Module,
+    obs_dim: int,
+    extra: dict[str, Any] | None = None,
+    loss: nn.Module | None = None,
 ) -> Path:
-    """A small deployable policy file: actor weights + what is needed to rebuild it."""
+    """A small deployable policy file: actor weights + what is needed to rebuild it.
+
+    With ``loss`` the file also carries the whole SAC state (``sac``: actor, twin critics, target
+    critics and ``log_alpha``), so that it can be fine-tuned: TorchRL's ``SACLoss`` re-initialises
+    the critics it is given, so an actor-only file cannot warm-start SAC.
+    """
     meta = {
         "net": cfg.net,
         "hidden": list(cfg.hidden),
         "obs_dim": obs_dim,
         "env_overrides": dict(cfg.env_overrides),
-        "actor": cfg.actor,
-        "prior": PRIOR_VERSION if cfg.actor == "residual" else None,
+        "actor": "residual",
+        "prior": PRIOR_VERSION,
         **(extra or {}),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    torch.save({"actor": actor_state(actor), "meta": json.dumps(meta)}, tmp)
-    tmp.replace(path)
-    return path
+    payload: dict[str, Any] = {"actor": actor_state(actor), "meta": json.dumps(meta)}
+    if loss is not None:
+        payload["sac"] = {k: v.detach().clone() for k, v in loss.state_dict().items()}
+    blob = io.BytesIO()
+    torch.save(payload, blob)
+    return write_bytes_atomic(path, blob.getvalue())
 
 
 # ------------------------------------------------------------------------------ metrics
-def plot_learning_curve(metrics_file: Path, out_png: Path) -> None:
+def plot_learning_curve(metrics_file: Path, out_png: Path, title: str | None = None) -> None:
     """Episode reward and outcome rates over frames, from ``metrics.jsonl``."""
     import matplotlib as mpl
 
@@ -440,7 +468,7 @@ def plot_learning_curve(metrics_file: Path, out_png: Path) -> None:
     a2.set_ylim(-0.02, 1.02)
     a2.legend(fontsize=8)
     a2.grid(alpha=0.3)
-    fig.suptitle(f"SAC pretraining: {rows[-1].get('net', '')}")
+    fig.suptitle(title or f"SAC pretraining: {rows[-1].get('net', '')}")
     fig.tight_layout()
     fig.savefig(out_png, dpi=100)
     plt.close(fig)
@@ -460,7 +488,10 @@ def _episode_stats(batch: TensorDict) -> tuple[list[float], list[str]]:
 class MetricsLog:
     """Recent-episode statistics, one ``metrics.jsonl`` row per call, and the learning curve."""
 
-    def __init__(self, out: Path, net: str, state: TrainState, window: int = 50) -> None:
+    def __init__(
+        self, out: Path, net: str, state: TrainState, window: int = 50, title: str | None = None
+    ) -> None:
+        self.title = title
         self.file = out / "metrics.jsonl"
         self.png = out / "learning_curve.png"
         self.net = net
@@ -497,17 +528,11 @@ class MetricsLog:
         }
         with self.file.open("a") as fh:
             fh.write(json.dumps(row) + "\n")
-        plot_learning_curve(self.file, self.png)
+        plot_learning_curve(self.file, self.png, self.title)
         for values in self.losses.values():
             values.clear()
         self._t, self._frames = now, state.frames
         return row
-
-
-def bc_loss(actor: Any, batch: TensorDict) -> torch.Tensor:
-    """Behaviour cloning: ``-log pi(a_data | s)`` of the batch's actions (kept inside (-1, 1))."""
-    dist = actor.get_dist(batch.select("observation"))
-    return -dist.log_prob(batch["action"].clamp(-0.999, 0.999)).mean()
 
 
 def residual_penalty(actor: Any, batch: TensorDict) -> torch.Tensor:
@@ -525,20 +550,15 @@ def sac_update(
     target: Any,
     optims: dict[str, torch.optim.Optimizer],
     batch: TensorDict,
-    bc_weight: float = 0.0,
     residual_l2: float = 0.0,
 ) -> TensorDict:
     """One SAC gradient step on actor, critics and temperature, then the target-critic update.
 
-    ``bc_weight > 0`` adds ``bc_weight * bc_loss`` to the actor loss (keeps the actor near the
-    behaviour it was cloned from while the critic is still young); ``residual_l2 > 0`` adds
-    ``residual_l2 * mean(delta^2)`` (keeps a residual actor near its prior unless the critic
-    finds a clearly better action).
+    ``residual_l2 > 0`` adds ``residual_l2 * mean(delta^2)`` (keeps the residual actor near its
+    prior unless the critic finds a clearly better action).
     """
     ld = loss(batch)
     total = ld["loss_actor"] + ld["loss_qvalue"] + ld["loss_alpha"]
-    if bc_weight > 0:
-        total = total + bc_weight * bc_loss(loss.actor_network, batch)
     if residual_l2 > 0:
         total = total + residual_l2 * residual_penalty(loss.actor_network, batch)
     for opt in optims.values():
@@ -550,61 +570,96 @@ def sac_update(
     return ld
 
 
-def _bc_weight(cfg: SACConfig, frames: int) -> float:
-    """Weight of the behaviour-cloning term at ``frames`` (0 without the IDM warm-up)."""
-    if cfg.warmup_policy != "idm" or cfg.bc_updates == 0:
-        return 0.0
-    since = frames - cfg.init_random_frames
-    return cfg.bc_weight * max(0.0, 1.0 - since / max(cfg.bc_decay_frames, 1))
-
-
 def pretrain_from_buffer(
     cfg: SACConfig, loss: Any, target: Any, optims: dict[str, torch.optim.Optimizer], rb: Any
 ) -> None:
-    """Fit the critics (and, with ``bc_updates``, clone the actor) to the warm-up data.
+    """Fit the critics to the warm-up data (targets from the current actor; actor and temperature
+    are left alone)."""
+    for _ in range(cfg.critic_prefit_updates):
+        ld = loss(rb.sample())
+        optims["critic"].zero_grad()
+        ld["loss_qvalue"].backward()
+        optims["critic"].step()
+        target.step()
 
-    The critics minimise the SAC critic loss with targets from the current actor; the actor,
-    for ``bc_updates`` steps, minimises :func:`bc_loss`; the temperature is left alone.
+
+#: The transition keys SAC learns from (what a mixed batch keeps of every source).
+SAC_KEYS = (
+    "observation",
+    "action",
+    ("next", "observation"),
+    ("next", "reward"),
+    ("next", "done"),
+    ("next", "terminated"),
+)
+
+
+@dataclass
+class TrainingSetup:
+    """What a run trains in and starts from; the defaults are pretraining's.
+
+    Attributes:
+        env_factory: the env of each worker (None: :func:`traffic_factory` of the config).
+        warm_start: a whole SAC state to start from (a policy file's ``sac`` entry: actor,
+            critics, target critics, ``log_alpha``); None starts fresh.
+        offline: a replay buffer of fixed transitions mixed into every batch (e.g. the original
+            policy driving in normal traffic); None mixes nothing.
+        offline_fraction: share of every batch drawn from ``offline``.
+        run_config: what ``config.json`` holds (None: the SAC config); a resume must match it,
+            ``frames`` aside.
+        title: the progress bar's and the learning curve's title.
     """
-    actor = loss.actor_network
-    for i in range(max(cfg.critic_prefit_updates, cfg.bc_updates)):
-        batch = rb.sample()
-        if i < cfg.bc_updates:
-            optims["actor"].zero_grad()
-            bc_loss(actor, batch).backward()
-            optims["actor"].step()
-        if i < cfg.critic_prefit_updates:
-            ld = loss(batch)
-            optims["critic"].zero_grad()
-            ld["loss_qvalue"].backward()
-            optims["critic"].step()
-            target.step()
+
+    env_factory: EnvFactory | None = None
+    warm_start: dict[str, torch.Tensor] | None = None
+    offline: Any | None = None
+    offline_fraction: float = 0.0
+    run_config: dict[str, Any] | None = None
+    title: str | None = None
+
+    @property
+    def mixing(self) -> bool:
+        return self.offline is not None and self.offline_fraction > 0
 
 
-def _prepare_output(cfg: SACConfig, resume: bool) -> Path:
+def _frames_aside(config: dict[str, Any]) -> dict[str, Any]:
+    """``config`` with every ``frames`` entry (top level and one level down) set to 0."""
+    out = {k: ({**v, "frames": 0} if isinstance(v, dict) and "frames" in v else v) for k, v in config.items()}
+    return {**out, "frames": 0}
+
+
+def _prepare_output(cfg: SACConfig, resume: bool, run_config: dict[str, Any] | None) -> Path:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg_file = out / "config.json"
+    wanted = cfg.to_json() if run_config is None else run_config
     if resume:
         if not (out / "ckpt.pt").is_file():
             raise ConfigError(f"--resume: no checkpoint in {out}")
-        saved = SACConfig.from_json(json.loads(cfg_file.read_text()))
-        if {**saved.to_json(), "frames": 0} != {**cfg.to_json(), "frames": 0}:
+        saved = json.loads(cfg_file.read_text())
+        if run_config is None:
+            saved = SACConfig.from_json(saved).to_json()  # files of earlier versions
+        if _frames_aside(saved) != _frames_aside(json.loads(json.dumps(wanted))):
             raise ConfigError(f"--resume: the configuration differs from the one saved in {cfg_file}")
     elif (out / "ckpt.pt").exists():
         raise ConfigError(f"{out} already holds a training run: use --resume or another --out")
-    cfg_file.write_text(json.dumps(cfg.to_json(), indent=2))
+    write_text_atomic(cfg_file, json.dumps(wanted, indent=2))
     return out
 
 
-def build_learner(cfg: SACConfig) -> tuple[Any, Any, Any, Any, dict[str, torch.optim.Optimizer], int]:
-    """``(actor, loss, target_updater, replay_buffer, optimisers, obs_dim)`` for ``cfg``."""
-    probe = make_torchrl_env(cfg.net, dict(cfg.env_overrides), None, 0)
+def build_learner(
+    cfg: SACConfig, factory: EnvFactory | None = None
+) -> tuple[Any, Any, Any, Any, dict[str, torch.optim.Optimizer], int]:
+    """``(actor, loss, target_updater, replay_buffer, optimisers, obs_dim)`` for ``cfg``.
+
+    The observation size and action spec are read off one env of ``factory`` (no SUMO starts:
+    an env starts SUMO on its first reset).
+    """
+    probe = make_torchrl_env(factory or traffic_factory(cfg, history=False), 0)
     obs_dim = int(probe.observation_spec["observation"].shape[-1])
     action_spec = probe.action_spec
     probe.close()
-    prior = make_prior(cfg.net, cfg.env_overrides) if cfg.actor == "residual" else None
-    actor, qvalue = make_sac_agent(obs_dim, action_spec, cfg.hidden, prior)
+    actor, qvalue = make_sac_agent(obs_dim, action_spec, cfg.hidden, make_prior(cfg.net, cfg.env_overrides))
     with torch.no_grad():  # materialise lazy parameters
         td = TensorDict({"observation": torch.zeros(1, obs_dim), "action": torch.zeros(1, 2)}, [1])
         actor(td.clone())
@@ -620,8 +675,20 @@ def _seed_everything(cfg: SACConfig) -> None:
     random.seed(cfg.seed)
 
 
+def sample_batch(cfg: SACConfig, rb: Any, setup: TrainingSetup) -> TensorDict:
+    """One training batch: from ``rb``, or ``offline_fraction`` of it from ``setup.offline``."""
+    if not setup.mixing:
+        return rb.sample()
+    n_off = round(cfg.batch_size * setup.offline_fraction)
+    parts = [rb.sample(cfg.batch_size - n_off)] if n_off < cfg.batch_size else []
+    if n_off:
+        parts.append(setup.offline.sample(n_off))
+    return torch.cat(parts, 0)
+
+
 def _update_phase(
     cfg: SACConfig,
+    setup: TrainingSetup,
     loss: Any,
     target: Any,
     optims: dict[str, torch.optim.Optimizer],
@@ -631,16 +698,17 @@ def _update_phase(
     new_frames: int,
 ) -> None:
     """``utd * new_frames`` SAC updates on replay samples."""
-    bc_weight = _bc_weight(cfg, state.frames)
     for _ in range(max(1, round(new_frames * cfg.utd))):
-        metrics.add_losses(sac_update(loss, target, optims, rb.sample(), bc_weight, cfg.residual_l2))
+        metrics.add_losses(sac_update(loss, target, optims, sample_batch(cfg, rb, setup), cfg.residual_l2))
         state.updates += 1
 
 
-def _warm_up(cfg: SACConfig, rb: Any, state: TrainState, on_batch: Callable[[TensorDict], None]) -> None:
+def _warm_up(
+    cfg: SACConfig, factory: EnvFactory, rb: Any, state: TrainState, on_batch: Callable[[TensorDict], None]
+) -> None:
     """Fill the replay buffer with the behaviour prior up to ``init_random_frames``."""
     warm = make_collector(
-        make_environment(cfg, seed_offset=state.episodes),
+        make_environment(cfg, factory, seed_offset=state.episodes),
         make_warmup_policy(cfg),
         cfg.frames_per_batch,
         cfg.init_random_frames - state.frames,
@@ -654,33 +722,69 @@ def _warm_up(cfg: SACConfig, rb: Any, state: TrainState, on_batch: Callable[[Ten
         warm.shutdown()
 
 
+def _report(row: dict[str, Any], bar: Any, on_metrics: Callable[[dict[str, Any]], None] | None) -> None:
+    """A metrics row to the caller and the progress bar."""
+    if on_metrics is not None:
+        on_metrics(row)
+    bar.set_postfix(
+        reward=f"{row['episode_reward']:.2f}",
+        passed=f"{row['pass_rate']:.2f}",
+        collided=f"{row['collision_rate']:.2f}",
+    )
+
+
+def _save_all(
+    out: Path,
+    cfg: SACConfig,
+    actor: Any,
+    loss: Any,
+    optims: dict[str, torch.optim.Optimizer],
+    rb: Any,
+    state: TrainState,
+    obs_dim: int,
+) -> None:
+    """The checkpoint, the current policy (with its SAC state) and a numbered copy of the actor."""
+    save_checkpoint(out, loss, optims, rb, state)
+    save_policy(out / "policy.pt", cfg, actor, obs_dim, {"frames": state.frames}, loss)
+    numbered = out / "policies" / f"policy-{state.frames:07d}.pt"
+    save_policy(numbered, cfg, actor, obs_dim, {"frames": state.frames})
+
+
 # --------------------------------------------------------------------------------- main
 def main(
     cfg: SACConfig,
     *,
+    setup: TrainingSetup | None = None,
     resume: bool = False,
     progress: bool = True,
     on_metrics: Callable[[dict[str, Any]], None] | None = None,
 ) -> Path:
-    """Pretrain SAC on ``cfg.net``; returns the output folder.
+    """Train SAC (pretraining on ``cfg.net`` unless ``setup`` says otherwise); returns the output folder.
 
     Args:
         cfg: configuration.
+        setup: the env, the starting state and the mixed-in transitions (None: pretraining).
         resume: continue from ``cfg.out/ckpt.pt`` (the saved config must match, frames aside).
         progress: show a tqdm bar.
         on_metrics: called with every metrics row.
     """
     from tqdm import tqdm
 
-    out = _prepare_output(cfg, resume)
+    setup = setup or TrainingSetup()
+    factory = setup.env_factory or traffic_factory(cfg)
+    out = _prepare_output(cfg, resume, setup.run_config)
     _seed_everything(cfg)
-    actor, loss, target, rb, optims, obs_dim = build_learner(cfg)
+    actor, loss, target, rb, optims, obs_dim = build_learner(cfg, factory)
+    if setup.warm_start is not None:
+        loss.load_state_dict(setup.warm_start)
     state = load_checkpoint(out, loss, optims, rb) if resume else TrainState()
     if state.frames >= cfg.frames:
         return out
-    metrics = MetricsLog(out, cfg.net, state)
+    title = setup.title or f"SAC {cfg.net}"
+    metrics = MetricsLog(out, cfg.net, state, title=title)
     next_metrics = (state.frames // cfg.metrics_every + 1) * cfg.metrics_every
     t0 = time.perf_counter() - state.wall_s
+    keep = (lambda b: b.select(*SAC_KEYS)) if setup.mixing else (lambda b: b)
 
     def count_warmup(batch: TensorDict) -> None:
         nonlocal next_metrics
@@ -689,53 +793,35 @@ def main(
             metrics.write(state, float(loss.log_alpha.detach().exp()), time.perf_counter() - t0)
             next_metrics += cfg.metrics_every
 
-    if cfg.warmup_policy == "idm" and state.frames < cfg.init_random_frames:
-        _warm_up(cfg, rb, state, count_warmup)
+    if state.frames < cfg.init_random_frames:
+        _warm_up(cfg, factory, rb, state, count_warmup)
         pretrain_from_buffer(cfg, loss, target, optims, rb)
-    random_frames = max(0, cfg.init_random_frames - state.frames) if cfg.warmup_policy == "random" else 0
     collector = make_collector(
-        make_environment(cfg, seed_offset=state.episodes),
+        make_environment(cfg, factory, seed_offset=state.episodes),
         actor,
         cfg.frames_per_batch,
         cfg.frames - state.frames,
-        random_frames,
     )
     next_ckpt = (state.frames // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-    bar = tqdm(
-        total=cfg.frames, initial=state.frames, unit="frame", desc=f"SAC {cfg.net}", disable=not progress
-    )
+    bar = tqdm(total=cfg.frames, initial=state.frames, unit="frame", desc=title, disable=not progress)
     try:
         for batch in collector:
             n = batch.numel()
-            rb.extend(batch.reshape(-1))
+            rb.extend(keep(batch.reshape(-1)))
             state.frames += n
             state.episodes += metrics.add_batch(batch)
             bar.update(n)
             if state.frames >= cfg.init_random_frames and len(rb) >= cfg.batch_size:
-                _update_phase(cfg, loss, target, optims, rb, state, metrics, n)
+                _update_phase(cfg, setup, loss, target, optims, rb, state, metrics, n)
                 collector.update_policy_weights_()
             last = state.frames >= cfg.frames
             if state.frames >= next_metrics or last:
                 row = metrics.write(state, float(loss.log_alpha.detach().exp()), time.perf_counter() - t0)
-                if on_metrics is not None:
-                    on_metrics(row)
-                bar.set_postfix(
-                    reward=f"{row['episode_reward']:.2f}",
-                    passed=f"{row['pass_rate']:.2f}",
-                    collided=f"{row['collision_rate']:.2f}",
-                )
+                _report(row, bar, on_metrics)
                 next_metrics += cfg.metrics_every
             if state.frames >= next_ckpt or last:
                 state.wall_s = time.perf_counter() - t0
-                save_checkpoint(out, loss, optims, rb, state)
-                save_policy(out / "policy.pt", cfg, actor, obs_dim, {"frames": state.frames})
-                save_policy(
-                    out / "policies" / f"policy-{state.frames:07d}.pt",
-                    cfg,
-                    actor,
-                    obs_dim,
-                    {"frames": state.frames},
-                )
+                _save_all(out, cfg, actor, loss, optims, rb, state, obs_dim)
                 next_ckpt += cfg.checkpoint_every
     finally:
         bar.close()
