@@ -1,10 +1,11 @@
 """The scripted actors of the scenario families: who behaves abnormally, how, and when.
 
 Every actor is a SUMO object (a person or a vehicle, so SUMO's own agents see it) whose pose the
-script writes with ``moveToXY`` before each SUMO step. Its abnormal behaviour starts at an
-*onset* triggered by the ego, as in reality: the ego's time-to-arrival at the conflict point (a
-rush) or the ego's position on its route (a cut-in). ``onset_time`` is the simulation time of
-that trigger: the ground truth a label carries.
+script writes with ``moveToXY`` before each SUMO step, through :mod:`drarl_sumo.sim.control` (no
+actor calls SUMO itself). Its abnormal behaviour starts at an *onset* triggered by the ego, as in
+reality: the ego's time-to-arrival at the conflict point (a rush) or the ego's position on its
+route (a cut-in). ``onset_time`` is the simulation time of that trigger: the ground truth a label
+carries.
 
 - :class:`RushActor`: a pedestrian or cyclist waiting at the kerb of a crossing on the ego's path.
   ``rush``: at the onset it accelerates across against priority, timed (``arrival_offset_s``)
@@ -27,8 +28,15 @@ from typing import Any
 import numpy as np
 
 from drarl_sumo.errors import ConfigError, SimError
+from drarl_sumo.sim.control import (
+    add_controlled_person,
+    add_controlled_vehicle,
+    place_person,
+    place_vehicle,
+    release_vehicle,
+    vehicle_present,
+)
 from drarl_sumo.sim.ego import Ego, ReferenceLine
-from drarl_sumo.sim.geometry import sumo_from_pose
 from drarl_sumo.sim.netgeom import lane_points, load_net, nearest_lane
 from drarl_sumo.sim.session import SumoSim
 from drarl_sumo.sim.spawn import DriverParamRanges, spawn_vehicle
@@ -128,7 +136,7 @@ class RushActor:
         self._spawn()
 
     def _spawn(self) -> None:
-        ts, sim = self.sim.ts, self.sim
+        sim = self.sim
         x, y, _ = self.path.pose_at(0.0)
         x1, y1, _ = self.path.pose_at(self.path.length_m - 1.0)
         try:
@@ -138,19 +146,14 @@ class RushActor:
             e1 = nearest_lane(sim.config.net, x1, y1, "pedestrian", normal_only=True).edge_id
             walk = sim.walking_route(e0, e1) or (e0, e1)
             vtype = "ped" if self.kind == "pedestrian" else "crossing_bike"
-            ts.person.add(self.id, walk[0], 0.0, typeID=vtype)
-            ts.person.appendWalkingStage(self.id, list(walk), -1.0)
-            sim.register(self.id, self.kind)
-            sim.subscribe(self.id, person=True)
+            add_controlled_person(sim, self.id, walk, vtype=vtype, kind=self.kind)
         except Exception as err:
             raise SimError(f"cannot add the scenario's {self.kind} {self.id!r}: {err}") from err
         self._push()
 
     def _push(self) -> None:
         x, y, yaw = self.path.pose_at(self.u)
-        length = _SIZE[self.kind][0]
-        xf, yf, angle = sumo_from_pose(x, y, yaw, length)
-        self.sim.ts.person.moveToXY(self.id, "", float(xf), float(yf), angle=float(angle), keepRoute=2)
+        place_person(self.sim, self.id, x, y, yaw, _SIZE[self.kind][0], keep_route=2)
 
     def ego_time_to_arrival(self) -> float:
         """The ego front's time to reach the conflict point at its current speed [s] (inf: passed)."""
@@ -253,22 +256,17 @@ class OvertakeActor:
         self._t0 = 0.0
         self._released = False
         self._v_after = 0.0
-        ts = sim.ts
         try:
-            ts.vehicle.add(self.id, sim.route_id(ego.route), typeID="npc", departSpeed="0")
-            ts.vehicle.setSpeedMode(self.id, 0)
-            ts.vehicle.setLaneChangeMode(self.id, 0)
+            # the npc vtype's size (4.5 m x 1.8 m), subscribed when it departs
+            add_controlled_vehicle(sim, self.id, ego.route, vtype="npc", kind="vehicle", subscribe=False)
         except Exception as err:
             raise SimError(f"cannot add the scenario's vehicle {self.id!r}: {err}") from err
-        sim.register(self.id, "vehicle")
         self._push()
 
     def _push(self) -> None:
         x, y, yaw = self.ego.reference.pose_at(self.f.s, self.f.d)
-        xf, yf, angle = sumo_from_pose(x, y, yaw, self.length_m)
-        ts = self.sim.ts
-        ts.vehicle.moveToXY(self.id, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=2)
-        ts.vehicle.setSpeed(self.id, max(self.f.v, 0.0))
+        # keepRoute=2: it leaves its lane for the opposite one
+        place_vehicle(self.sim, self.id, x, y, yaw, self.length_m, keep_route=2, speed_mps=max(self.f.v, 0.0))
 
     def _gap_ahead_m(self) -> float:
         """Bumper gap from the ego's front to this vehicle's rear (negative: not yet ahead)."""
@@ -356,13 +354,9 @@ class OvertakeActor:
         self._push()
 
     def _release(self) -> None:
-        """Hand the vehicle to SUMO's car-following on its lane."""
-        ts = self.sim.ts
+        """Hand the vehicle to SUMO's car-following and lane-change models on its lane."""
         x, y, yaw = self.ego.reference.pose_at(self.f.s, 0.0)
-        xf, yf, angle = sumo_from_pose(x, y, yaw, self.length_m)
-        ts.vehicle.moveToXY(self.id, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=1)
-        ts.vehicle.setSpeedMode(self.id, 31)
-        ts.vehicle.setSpeed(self.id, -1)
+        release_vehicle(self.sim, self.id, x, y, yaw, self.length_m)
         self._released = True
 
     def events(self) -> dict[str, Any]:
@@ -391,7 +385,7 @@ class DebrisActor:
 
     def step(self) -> None:
         if self.placed:
-            if self.id in self.sim.ts.vehicle.getIDList():
+            if vehicle_present(self.sim, self.id):
                 pin_debris(self.sim, self.ego, self.s_m, self.id)
             return
         front = self.ego.state.s + 0.5 * self.ego.length_m
@@ -442,15 +436,10 @@ def place_debris(sim: SumoSim, ego: Ego, s_m: float, obj_id: str) -> str:
     lane = nearest_lane(sim.config.net, x, y, "passenger", normal_only=True)
     if lane.edge_id not in ego.route:
         raise ConfigError(f"debris at s = {s_m} m is not on a normal lane of the ego's route")
-    ts = sim.ts
     try:
-        ts.vehicle.add(obj_id, sim.route_id((lane.edge_id,)), typeID="debris", departSpeed="0")
-        ts.vehicle.setSpeedMode(obj_id, 0)
-        ts.vehicle.setLaneChangeMode(obj_id, 0)
-    except Exception as err:
+        add_controlled_vehicle(sim, obj_id, (lane.edge_id,), vtype="debris", kind="static")
+    except SimError as err:
         raise SimError(f"cannot place debris {obj_id!r} at s = {s_m} m: {err}") from err
-    sim.register(obj_id, "static")
-    sim.subscribe(obj_id)
     pin_debris(sim, ego, s_m, obj_id)
     return obj_id
 
@@ -458,7 +447,5 @@ def place_debris(sim: SumoSim, ego: Ego, s_m: float, obj_id: str) -> str:
 def pin_debris(sim: SumoSim, ego: Ego, s_m: float, obj_id: str) -> None:
     """Hold the debris in place (at rest) for the coming step."""
     x, y, yaw = ego.reference.pose_at(s_m, 0.0)
-    xf, yf, angle = sumo_from_pose(x, y, yaw, 0.8)  # the "debris" vtype is 0.8 m long
-    ts = sim.ts
-    ts.vehicle.moveToXY(obj_id, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=2)
-    ts.vehicle.setSpeed(obj_id, 0.0)
+    # the "debris" vtype is 0.8 m long
+    place_vehicle(sim, obj_id, x, y, yaw, 0.8, keep_route=2, speed_mps=0.0)

@@ -3,7 +3,8 @@
 The ego is a point-mass in Frenet coordinates ``(s, d)`` along the lane centre line of its route
 (``d`` positive to the left). An action is a target longitudinal and lateral acceleration,
 clipped to :class:`EgoLimits`. The resulting pose is written into SUMO with ``moveToXY`` (keeping
-the ego route) before each step, so SUMO's vehicles follow it and its pedestrians see it coming.
+the ego route; :mod:`drarl_sumo.sim.control`) before each step, so SUMO's vehicles follow it and
+its pedestrians see it coming.
 :func:`step_ego` is pure; :class:`Ego` is the SUMO adapter.
 """
 
@@ -17,6 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from drarl_sumo.errors import SimError
+from drarl_sumo.sim.control import add_controlled_vehicle, place_vehicle
 from drarl_sumo.sim.geometry import FloatArray, polyline_arclength, wrap_angle
 from drarl_sumo.sim.session import EGO_ID, SumoSim
 
@@ -205,16 +207,21 @@ class Ego:
         self._cache = (0.0, 0.0, 0.0, 0.0, 0.0)
 
     def spawn(self) -> None:
-        """Add the ego to SUMO at its start state (takes effect with the next step)."""
-        ts = self.sim.ts
-        try:
-            ts.vehicle.add(EGO_ID, self.sim.route_id(self.route), typeID="ego", departSpeed="0")
-        except Exception as err:
-            raise SimError(f"cannot add the ego on route {list(self.route)}: {err}") from err
-        ts.vehicle.setLength(EGO_ID, self.length_m)
-        ts.vehicle.setWidth(EGO_ID, self.width_m)
-        ts.vehicle.setSpeedMode(EGO_ID, 0)
-        ts.vehicle.setLaneChangeMode(EGO_ID, 0)
+        """Add the ego to SUMO at its start state (takes effect with the next step).
+
+        Raises:
+            SimError: SUMO refused the ego on its route.
+        """
+        add_controlled_vehicle(
+            self.sim,
+            EGO_ID,
+            self.route,
+            vtype="ego",
+            kind=None,  # the snapshot leaves the ego out
+            length_m=self.length_m,
+            width_m=self.width_m,
+            subscribe=False,
+        )
         self._spawned = True
         self.push()
 
@@ -239,15 +246,11 @@ class Ego:
         return vx, vy
 
     def push(self) -> None:
-        """Write the current pose into SUMO (effective in the next step)."""
+        """Write the current pose into SUMO (effective in the next step), keeping the ego's route."""
         if not self._spawned:
             raise SimError("the ego has not been spawned")
         x, y, yaw = self.pose()
-        # scalar sumo_from_pose (numpy costs more than the rest of the step here)
-        half = 0.5 * self.length_m
-        angle = (90.0 - math.degrees(yaw)) % 360.0
-        xf, yf = x + half * math.cos(yaw), y + half * math.sin(yaw)
-        self.sim.ts.vehicle.moveToXY(EGO_ID, "", -1, xf, yf, angle=angle, keepRoute=3)
+        place_vehicle(self.sim, EGO_ID, x, y, yaw, self.length_m, keep_route=3)
 
     def apply(self, accel_lon_mps2: float, accel_lat_mps2: float) -> EgoState:
         """Advance the kinematics by one simulation step under an action and push the pose."""

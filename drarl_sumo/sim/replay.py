@@ -21,7 +21,16 @@ import numpy as np
 
 from drarl_sumo.cases import Case
 from drarl_sumo.errors import SimError
-from drarl_sumo.sim.geometry import sumo_from_pose
+from drarl_sumo.sim.control import (
+    LANE_CHANGE_MODE_DEFAULT,  # noqa: F401 - re-exported: it was defined here before
+    SPEED_MODE_DEFAULT,  # noqa: F401 - re-exported: it was defined here before
+    add_controlled_person,
+    add_controlled_vehicle,
+    place_person,
+    place_vehicle,
+    release_person,
+    release_vehicle,
+)
 from drarl_sumo.sim.netbuild import get_layout
 from drarl_sumo.sim.netgeom import (
     edge_nodes,
@@ -33,17 +42,13 @@ from drarl_sumo.sim.netgeom import (
     shortest_path,
 )
 from drarl_sumo.sim.session import EGO_ID, Backend, SimConfig, Snapshot, SumoSim
-from drarl_sumo.sim.spawn import DriverParamRanges, DriverParams, VulnerableParamRanges, apply_driver_params
+from drarl_sumo.sim.spawn import DriverParamRanges, DriverParams, VulnerableParamRanges
 
 _VCLASS = {"vehicle": "passenger", "cyclist": "bicycle", "static": "passenger", "pedestrian": "pedestrian"}
 _VTYPE = {"vehicle": "npc", "cyclist": "bike", "static": "parked"}
 
 #: The replay promise: a replayed object's centre stays this close to its log [m].
 REPLAY_TOLERANCE_M = 0.05
-
-#: SUMO speed mode / lane-change mode restored on release (all checks on; LC2013 default).
-SPEED_MODE_DEFAULT = 31
-LANE_CHANGE_MODE_DEFAULT = 1621
 
 
 @dataclass
@@ -164,19 +169,17 @@ class LogReplay:
         rng = rng or np.random.default_rng([self.sim.config.seed, zlib.crc32(obj_id.encode())])
         logged_speed = float(np.nan_to_num(self.objects.speed[i, frame]))
         if kind == "pedestrian":
-            self._release_person(i, frame)
             speed = max(self.vulnerable_ranges.pedestrian_speed_mps.sample(rng), logged_speed)
-            self.sim.ts.person.setSpeed(obj_id, speed)
+            self._release_person(i, frame, speed)
             return
-        self._release_vehicle(i, frame)
         if kind == "cyclist":
             speed = max(self.vulnerable_ranges.cyclist_speed_mps.sample(rng), logged_speed)
-            self.sim.ts.vehicle.setMaxSpeed(obj_id, speed)
+            self._release_vehicle(i, frame, None, speed)
             return
         if params is None:
             drawn = self.driver_ranges.sample(rng)
             params = replace(drawn, desired_speed_mps=max(drawn.desired_speed_mps, logged_speed))
-        apply_driver_params(self.sim, obj_id, params)
+        self._release_vehicle(i, frame, params, None)
 
     # ---------------------------------------------------------------- measuring
     def measure(self, k: int, snap: Snapshot) -> dict[str, float]:
@@ -214,32 +217,31 @@ class LogReplay:
         obj, oid, kind = self.objects, self.objects.ids[i], self.objects.kinds[i]
         k0 = int(np.argmax(obj.valid[i]))
         x, y = float(obj.x[i, k0]), float(obj.y[i, k0])
-        ts = self.sim.ts
         try:
             if kind == "pedestrian":
                 walk = self._log_walk(i)
                 if not walk:
                     walk = (nearest_lane(self.case.net, x, y, "pedestrian", normal_only=True).edge_id,)
-                ts.person.add(oid, walk[0], 0.0, typeID="ped")
-                ts.person.appendWalkingStage(oid, list(walk), -1.0)
+                add_controlled_person(self.sim, oid, walk, vtype="ped", kind=kind)
             else:
                 route = self._routes.get(oid) or self._log_route(i)
                 vtype = _VTYPE[kind]
                 speed = float(np.nan_to_num(obj.speed[i, k])) if kind != "static" else 0.0
-                speed = min(speed, float(ts.vehicletype.getMaxSpeed(vtype)))
-                ts.vehicle.add(oid, self.sim.route_id(route), typeID=vtype, departSpeed=repr(speed))
-                ts.vehicle.setLength(oid, float(obj.length_m[i]))
-                ts.vehicle.setWidth(oid, float(obj.width_m[i]))
-                ts.vehicle.setSpeedMode(oid, 0)
-                ts.vehicle.setLaneChangeMode(oid, 0)
-                self.sim.subscribe(oid)
+                speed = min(speed, float(self.sim.ts.vehicletype.getMaxSpeed(vtype)))
+                add_controlled_vehicle(
+                    self.sim,
+                    oid,
+                    route,
+                    vtype=vtype,
+                    kind=kind,
+                    length_m=float(obj.length_m[i]),
+                    width_m=float(obj.width_m[i]),
+                    depart_speed_mps=speed,
+                )
         except SimError:
             raise
         except Exception as err:
             raise SimError(f"cannot add replayed {kind} {oid!r}: {err}") from err
-        if kind == "pedestrian":
-            self.sim.subscribe(oid, person=True)
-        self.sim.register(oid, kind)
         self._present.add(oid)
 
     def _remove(self, oid: str, kind: str) -> None:
@@ -248,25 +250,29 @@ class LogReplay:
 
     def _move(self, i: int, k: int) -> None:
         obj, oid = self.objects, self.objects.ids[i]
-        xf, yf, angle = sumo_from_pose(obj.x[i, k], obj.y[i, k], obj.yaw[i, k], obj.length_m[i])
+        x, y, yaw = float(obj.x[i, k]), float(obj.y[i, k]), float(obj.yaw[i, k])
+        length = float(obj.length_m[i])
         if obj.kinds[i] == "pedestrian":
-            self.sim.ts.person.moveToXY(oid, "", float(xf), float(yf), angle=float(angle), keepRoute=2)
+            place_person(self.sim, oid, x, y, yaw, length, keep_route=2)
         else:
-            self.sim.ts.vehicle.moveToXY(
-                oid, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=self._keep_route.get(oid, 2)
-            )
+            place_vehicle(self.sim, oid, x, y, yaw, length, keep_route=self._keep_route.get(oid, 2))
 
     def _move_ego(self, k: int) -> None:
-        ego, ts = self.case.ego, self.sim.ts
+        ego = self.case.ego
         if not self._ego_present:
-            ts.vehicle.add(EGO_ID, self.sim.route_id(self.case.ego_route), typeID="ego", departSpeed="0")
-            ts.vehicle.setLength(EGO_ID, float(ego.length_m))
-            ts.vehicle.setWidth(EGO_ID, float(ego.width_m))
-            ts.vehicle.setSpeedMode(EGO_ID, 0)
-            ts.vehicle.setLaneChangeMode(EGO_ID, 0)
+            add_controlled_vehicle(
+                self.sim,
+                EGO_ID,
+                self.case.ego_route,
+                vtype="ego",
+                kind=None,  # the snapshot leaves the ego out
+                length_m=float(ego.length_m),
+                width_m=float(ego.width_m),
+                subscribe=False,
+            )
             self._ego_present = True
-        xf, yf, angle = sumo_from_pose(ego.x[k], ego.y[k], ego.yaw[k], ego.length_m)
-        ts.vehicle.moveToXY(EGO_ID, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=3)
+        x, y, yaw = float(ego.x[k]), float(ego.y[k]), float(ego.yaw[k])
+        place_vehicle(self.sim, EGO_ID, x, y, yaw, float(ego.length_m), keep_route=3)
 
     def _log_walk(self, i: int) -> tuple[str, ...]:
         """Walking stage of a replayed pedestrian: the sidewalk edges of its logged walk.
@@ -305,48 +311,50 @@ class LogReplay:
         self._routes[oid] = route
         return route
 
-    def _release_vehicle(self, i: int, k: int) -> None:
+    def _release_vehicle(
+        self, i: int, k: int, params: DriverParams | None, max_speed_mps: float | None
+    ) -> None:
+        """Hand vehicle row ``i`` to SUMO at its frame-``k`` pose (see :func:`release_vehicle`)."""
         obj, oid, kind = self.objects, self.objects.ids[i], self.objects.kinds[i]
         vclass = _VCLASS[kind]
         x, y, yaw = float(obj.x[i, k]), float(obj.y[i, k]), float(obj.yaw[i, k])
-        ts = self.sim.ts
+        route: tuple[str, ...] | None = None
+        where = ""
         if self._keep_route.get(oid) != 3:
             # no route from the log: continue from the lane the vehicle is on now
             m = nearest_lane(self.case.net, x, y, vclass, yaw=yaw)
             route = extend_to_sink(self.case.net, m.route_head, get_layout(self.case.net).sinks, vclass)
-            current = ts.vehicle.getRoadID(oid)
+            current = self.sim.ts.vehicle.getRoadID(oid)
             if current and not current.startswith(":") and current != route[0]:
                 leg = shortest_path(self.case.net, current, route[0], vclass)
                 route = (*leg[:-1], *route) if leg else route
-            try:
-                ts.vehicle.setRoute(oid, list(route))
-            except Exception as err:
-                raise SimError(
-                    f"cannot release {oid!r} at frame {k}: route {list(route)} from edge "
-                    f"{current!r} rejected: {err}"
-                ) from err
-        xf, yf, angle = sumo_from_pose(x, y, yaw, obj.length_m[i])
-        # keepRoute=1: snap onto the route's lane centre (a lateral offset would stay for good)
-        ts.vehicle.moveToXY(oid, "", -1, float(xf), float(yf), angle=float(angle), keepRoute=1)
-        ts.vehicle.setSpeedMode(oid, SPEED_MODE_DEFAULT)
-        ts.vehicle.setLaneChangeMode(oid, LANE_CHANGE_MODE_DEFAULT)
-        ts.vehicle.setSpeed(oid, -1)
+            where = f", SUMO had it on edge {current!r}"
+        try:
+            release_vehicle(
+                self.sim,
+                oid,
+                x,
+                y,
+                yaw,
+                float(obj.length_m[i]),
+                route=route,
+                params=params,
+                max_speed_mps=max_speed_mps,
+            )
+        except SimError as err:
+            raise SimError(f"{err} (frame {k}{where})") from err
 
-    def _release_person(self, i: int, k: int) -> None:
+    def _release_person(self, i: int, k: int, speed_mps: float) -> None:
+        """Hand pedestrian row ``i`` to SUMO at its frame-``k`` pose (see :func:`release_person`)."""
         obj, oid = self.objects, self.objects.ids[i]
         edges, arrival_pos = self._person_walk(i, k)
-        ts = self.sim.ts
-        # a fresh walking stage from where the person is: a plain hand-back can leave a person
-        # frozen for good at a walking-area edge (VERIFIED-APIS.md 1b)
+        x, y, yaw = float(obj.x[i, k]), float(obj.y[i, k]), float(obj.yaw[i, k])
         try:
-            ts.person.appendWalkingStage(oid, list(edges), float(arrival_pos))
-            ts.person.removeStage(oid, 0)
-        except Exception as err:
-            raise SimError(
-                f"cannot release pedestrian {oid!r} at frame {k} onto {list(edges)}: {err}"
-            ) from err
-        xf, yf, angle = sumo_from_pose(obj.x[i, k], obj.y[i, k], obj.yaw[i, k], obj.length_m[i])
-        ts.person.moveToXY(oid, edges[0], float(xf), float(yf), angle=float(angle), keepRoute=2)
+            release_person(
+                self.sim, oid, edges, arrival_pos, x, y, yaw, float(obj.length_m[i]), speed_mps=speed_mps
+            )
+        except SimError as err:
+            raise SimError(f"{err} (frame {k})") from err
 
     def _person_walk(self, i: int, k: int) -> tuple[tuple[str, ...], float]:
         """Where a released pedestrian walks: along its logged walk while the log has one, then
