@@ -250,7 +250,7 @@ class _TrainingStartedError(Exception):
 def no_training(monkeypatch: pytest.MonkeyPatch) -> None:
     """Make main() stop where it would start building the learner (and SUMO)."""
 
-    def stop(cfg: SACConfig) -> None:
+    def stop(cfg: SACConfig, factory: Any = None) -> None:
         raise _TrainingStartedError(cfg.out)
 
     monkeypatch.setattr(sac, "build_learner", stop)

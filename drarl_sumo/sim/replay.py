@@ -13,6 +13,7 @@ drive it. Static objects are never released (they stay where the log has them).
 
 from __future__ import annotations
 
+import math
 import time
 import zlib
 from dataclasses import dataclass, field, replace
@@ -33,6 +34,7 @@ from drarl_sumo.sim.control import (
 )
 from drarl_sumo.sim.netbuild import get_layout
 from drarl_sumo.sim.netgeom import (
+    LaneMatch,
     edge_nodes,
     extend_to_sink,
     infer_route,
@@ -113,6 +115,8 @@ class LogReplay:
         self._row = {oid: i for i, oid in enumerate(self.objects.ids)}
         self._present: set[str] = set()
         self.released: dict[str, int] = {}
+        self._parked: dict[str, int] = {}
+        self._coasting: dict[str, _Coast] = {}
         self._ego_present = False
         self.errors = ReplayErrors()
         self._routes: dict[str, tuple[str, ...]] = {}
@@ -127,6 +131,8 @@ class LogReplay:
         # SUMO lets a vehicle arrive when it reaches the end of its (one-edge) route, possibly a
         # frame before the log loses it: forget it, and put it back below if the log still has it
         self._present.difference_update(self.sim.arrived_ids())
+        if self._parked or self._coasting:
+            self.hold_parked()
         for i, oid in enumerate(obj.ids):
             if oid in self.released:
                 continue
@@ -180,6 +186,85 @@ class LogReplay:
             drawn = self.driver_ranges.sample(rng)
             params = replace(drawn, desired_speed_mps=max(drawn.desired_speed_mps, logged_speed))
         self._release_vehicle(i, frame, params, None)
+
+    def can_release(self, obj_id: str, k: int) -> bool:
+        """Whether :meth:`release` (or :meth:`park`) can take ``obj_id`` at frame ``k``: it is in
+        the simulation, or the log has it at ``k``."""
+        i = self._row.get(obj_id)
+        if i is None:
+            raise SimError(f"object {obj_id!r} is not in case {self.case.case_id!r}")
+        return obj_id in self._present or bool(self.objects.valid[i, k])
+
+    def park(self, obj_id: str, k: int) -> None:
+        """Stop replaying ``obj_id``: hold it at rest where the log last had it (at or before ``k``).
+
+        For static objects when the log ends (replay places objects only while it has frames: a
+        static car left alone under speed mode 0 would drive off) and for an object whose
+        release failed. :meth:`apply` and :meth:`hold_parked` keep it there every step.
+        """
+        i = self._row[obj_id]
+        if obj_id not in self._present:
+            if not self.objects.valid[i, k]:
+                raise SimError(f"object {obj_id!r} is not present at frame {k}: cannot park it")
+            self._add(i, k)
+        self.released[obj_id] = k
+        self._parked[obj_id] = k if self.objects.valid[i, k] else self._last_valid(i, k)
+        self._hold(obj_id)
+
+    def retire(self, obj_id: str, k: int) -> None:
+        """Stop replaying ``obj_id`` and take it out of the simulation from frame ``k`` on (a person
+        walking out of the net that cannot be handed to SUMO where it is)."""
+        i = self._row[obj_id]
+        self.released[obj_id] = k
+        self._parked.pop(obj_id, None)
+        self._coasting.pop(obj_id, None)
+        if obj_id in self._present:
+            self._remove(obj_id, self.objects.kinds[i])
+
+    def hold_parked(self) -> None:
+        """Keep every parked object where it was parked and move the coasting persons on (call
+        before each step; :meth:`apply` does; after the log call it alone)."""
+        for obj_id in self._parked:
+            self._hold(obj_id)
+        for obj_id in list(self._coasting):
+            self._coast(obj_id)
+
+    def _coast(self, obj_id: str) -> None:
+        """One step of a person walking straight on to the nearest sidewalk (see _release_person)."""
+        c = self._coasting[obj_id]
+        i = self._row[obj_id]
+        if not str(self.sim.ts.person.getRoadID(obj_id)).startswith(":"):
+            del self._coasting[obj_id]
+            try:
+                edges, arrival = self._person_walk(i, self.released[obj_id], (c.x, c.y, c.yaw))
+                self._hand_person(
+                    i, obj_id, self._connected(edges), arrival, (c.x, c.y, c.yaw), c.walk_speed_mps, -1
+                )
+            except SimError:
+                self.retire(obj_id, self.released[obj_id])  # no walk from there: it leaves
+            return
+        c.steps += 1
+        if c.steps > MAX_COAST_STEPS:
+            self.retire(obj_id, self.released[obj_id])
+            return
+        dt = self.sim.dt
+        c.x += c.speed_mps * dt * math.cos(c.yaw)
+        c.y += c.speed_mps * dt * math.sin(c.yaw)
+        place_person(self.sim, obj_id, c.x, c.y, c.yaw, float(self.objects.length_m[i]), keep_route=2)
+
+    def _hold(self, obj_id: str) -> None:
+        i, k = self._row[obj_id], self._parked[obj_id]
+        obj = self.objects
+        x, y, yaw, length = (
+            float(obj.x[i, k]),
+            float(obj.y[i, k]),
+            float(obj.yaw[i, k]),
+            float(obj.length_m[i]),
+        )
+        if obj.kinds[i] == "pedestrian":
+            place_person(self.sim, obj_id, x, y, yaw, length, keep_route=2)
+        else:
+            place_vehicle(self.sim, obj_id, x, y, yaw, length, keep_route=2, speed_mps=0.0)
 
     # ---------------------------------------------------------------- measuring
     def measure(self, k: int, snap: Snapshot) -> dict[str, float]:
@@ -348,7 +433,37 @@ class LogReplay:
         """Hand pedestrian row ``i`` to SUMO at its frame-``k`` pose (see :func:`release_person`)."""
         obj, oid = self.objects, self.objects.ids[i]
         edges, arrival_pos = self._person_walk(i, k)
+        edges = self._connected(edges)
         x, y, yaw = float(obj.x[i, k]), float(obj.y[i, k]), float(obj.yaw[i, k])
+        if str(self.sim.ts.person.getRoadID(oid)).startswith(":"):
+            # on a crossing or in a walking area: a fresh walking stage would start on an edge the
+            # person is not on, and SUMO ends the run ("Disconnected walk") in the next step. It
+            # walks on in a straight line at its speed (remote-controlled, see _coast) until it
+            # reaches a sidewalk, and is handed over there.
+            # A person standing there (waiting at a kerb) stays where it stands.
+            v = float(np.nan_to_num(obj.speed[i, k]))
+            if v < COAST_MIN_SPEED_MPS:
+                self._parked[oid] = k
+                self._hold(oid)
+                return
+            heading = math.atan2(float(obj.vy[i, k]), float(obj.vx[i, k]))
+            self._coasting[oid] = _Coast(x=x, y=y, yaw=heading, speed_mps=v, walk_speed_mps=speed_mps)
+            place_person(self.sim, oid, x, y, heading, float(obj.length_m[i]), keep_route=2)
+            return
+        self._hand_person(i, oid, edges, arrival_pos, (x, y, yaw), speed_mps, k)
+
+    def _hand_person(
+        self,
+        i: int,
+        oid: str,
+        edges: tuple[str, ...],
+        arrival_pos: float,
+        pose: tuple[float, float, float],
+        speed_mps: float,
+        k: int,
+    ) -> None:
+        x, y, yaw = pose
+        obj = self.objects
         try:
             release_person(
                 self.sim, oid, edges, arrival_pos, x, y, yaw, float(obj.length_m[i]), speed_mps=speed_mps
@@ -356,7 +471,20 @@ class LogReplay:
         except SimError as err:
             raise SimError(f"{err} (frame {k})") from err
 
-    def _person_walk(self, i: int, k: int) -> tuple[tuple[str, ...], float]:
+    def _connected(self, edges: tuple[str, ...]) -> tuple[str, ...]:
+        """``edges`` with SUMO's walking route spliced in wherever two of them do not meet (SUMO
+        ends the simulation on a disconnected walk in the next step); cut where none exists."""
+        out = [edges[0]]
+        for nxt in edges[1:]:
+            leg = self.sim.walking_route(out[-1], nxt)
+            if len(leg) < 2 or leg[0] != out[-1] or leg[-1] != nxt:
+                break
+            out.extend(leg[1:])
+        return tuple(out)
+
+    def _person_walk(
+        self, i: int, k: int, pose: tuple[float, float, float] | None = None
+    ) -> tuple[tuple[str, ...], float]:
         """Where a released pedestrian walks: along its logged walk while the log has one, then
         on through the node it is heading for, on the longest walk from there (so it does not
         stop and vanish in the middle of the net).
@@ -365,17 +493,30 @@ class LogReplay:
             ``(edges, arrival_pos)`` of the new walking stage.
         """
         obj, net = self.objects, self.case.net
-        ahead = np.flatnonzero(obj.valid[i, k:]) + k
         logged: tuple[str, ...] = ()
-        if len(ahead) >= 2:
-            _, logged = infer_walk(net, obj.x[i, ahead], obj.y[i, ahead])
-        end = int(ahead[-1]) if len(ahead) else k
-        x, y, yaw = float(obj.x[i, end]), float(obj.y[i, end]), float(obj.yaw[i, end])
+        if pose is None:
+            ahead = np.flatnonzero(obj.valid[i, k:]) + k
+            if len(ahead) >= 2:
+                _, logged = infer_walk(net, obj.x[i, ahead], obj.y[i, ahead])
+            end = int(ahead[-1]) if len(ahead) else k
+            x, y, yaw = float(obj.x[i, end]), float(obj.y[i, end]), float(obj.yaw[i, end])
+            x0, y0 = float(obj.x[i, k]), float(obj.y[i, k])
+            moving = bool(obj.speed[i, end] > 0.05)
+        else:  # where a coasting person (see _release_person) reached a sidewalk
+            x, y, yaw = pose
+            x0, y0, moving = x, y, True
         here = nearest_lane(net, x, y, "pedestrian", normal_only=True)
+        if _at_dead_end(net, nearest_lane(net, x0, y0, "pedestrian", normal_only=True), x0, y0):
+            # at (or past) the end of a sidewalk at the net's border, walking out of the net:
+            # SUMO 1.28 misplaces such a person on its new walking stage and crashes in the next
+            # step (a segfault: nothing to catch), so refuse before SUMO is touched
+            raise SimError(
+                f"pedestrian {obj.ids[i]!r} is at the end of its sidewalk at the net's border at "
+                f"frame {k} ({x0:.2f}, {y0:.2f}): it cannot be handed to SUMO there"
+            )
         walk = logged if logged and logged[-1] == here.edge_id else (*logged, here.edge_id)
         # the node the walk leaves its last sidewalk through: ahead in the walking direction
         shape = lane_points(net, here.lane_id)
-        moving = obj.speed[i, end] > 0.05
         forward = bool(np.cos(yaw - _polyline_yaw_at(shape, here.offset_m)) >= 0.0) if moving else True
         exit_node = edge_nodes(net, here.edge_id)[1 if forward else 0]
         best: tuple[str, ...] = ()
@@ -385,12 +526,61 @@ class LogReplay:
             tail = self.sim.walking_route(here.edge_id, dest, depart_pos=here.offset_m)
             if len(tail) < 2 or exit_node not in edge_nodes(net, tail[1]):
                 continue  # unreachable, or it turns back through the other end
+            if edge_nodes(net, tail[1]) == edge_nodes(net, tail[0])[::-1]:
+                # a U-turn onto the opposite sidewalk through a dead end's walking area: SUMO 1.28
+                # crashes on such walks; the person walks to the end of its sidewalk instead
+                continue
             if len(tail) > len(best):
                 best = tail
         if best:
             return (*walk, *best[1:]), -1.0
         length = float(np.sum(np.linalg.norm(np.diff(shape, axis=0), axis=1)))
         return walk, (length - 0.1 if forward else 0.1)
+
+
+#: A person released on a crossing or in a walking area slower than this stays where it is [m/s].
+COAST_MIN_SPEED_MPS = 0.3
+
+#: Longest a released person walks on remote-controlled to reach a sidewalk [steps of 0.1 s].
+MAX_COAST_STEPS = 100
+
+
+@dataclass
+class _Coast:
+    """A released person walking straight on from a crossing or walking area (see _release_person)."""
+
+    x: float
+    y: float
+    yaw: float
+    speed_mps: float
+    walk_speed_mps: float
+    steps: int = 0
+
+
+#: A person this close to a sidewalk's end at a dead end is not released [m].
+DEAD_END_MARGIN_M = 1.0
+
+
+def _at_dead_end(net: str, here: LaneMatch, x: float, y: float) -> bool:
+    """Whether ``(x, y)`` is within :data:`DEAD_END_MARGIN_M` of (or past) an end of the sidewalk
+    ``here`` whose node is a dead end of the walking network (its sidewalks lead to one node)."""
+    points = lane_points(net, here.lane_id)
+    p = np.array([x, y])
+    d0, d1 = points[1] - points[0], points[-1] - points[-2]
+    from_start = float(np.dot(p - points[0], d0) / max(np.linalg.norm(d0), 1e-9))
+    to_end = float(np.dot(points[-1] - p, d1) / max(np.linalg.norm(d1), 1e-9))
+    nodes = edge_nodes(net, here.edge_id)
+    for node, gap in ((nodes[0], from_start), (nodes[1], to_end)):
+        if gap > DEAD_END_MARGIN_M:
+            continue
+        neighbours = set()
+        for edge in get_layout(net).pedestrian_edges:
+            a, b = edge_nodes(net, edge)
+            if node in (a, b):
+                neighbours.add(b if a == node else a)
+        if len(neighbours) <= 1:
+            return True
+    return False
 
 
 def _polyline_yaw_at(points: np.ndarray, offset_m: float) -> float:

@@ -1,0 +1,419 @@
+"""The reason-augmented imagination environment (paper §V): a disengagement case replayed in SUMO,
+its reason objects handed to SUMO's interactive models at a switch time.
+
+Same observation, action, decision period, reward terms and outcomes as the pretraining traffic
+env (both are a :class:`~drarl_sumo.envs.base.DrivingEnv`), so the original policy runs in it
+unchanged. Per episode (seeded):
+
+- a training case is drawn; the world starts at frame ``k0``, the logged state when the reason
+  objects first appear (the paper's initial state; frame 0 without reason objects);
+- the ego starts from its logged pose and speed at ``k0`` and is driven by the policy along the
+  case's ego route;
+- objects outside the reason set are log-replayed (``V^r``); a reason object is log-replayed
+  until its switch frame, then released (``V^m``) to SUMO's car-following / lane-change or
+  pedestrian model with parameters drawn from the pretraining ranges (the paper's table) and a
+  route continued from its log (:meth:`~drarl_sumo.sim.replay.LogReplay.release`);
+- the switch (:class:`ImaginationEnvConfig` ``switch``): ``b|d`` (the paper: at ``b`` or at
+  ``d``, a coin per episode), ``b``, ``d``, ``never`` (pure log replay), ``random`` (one frame
+  drawn uniformly in ``[k0, d]`` per episode), ``fixed:<s>`` (``d - s`` seconds);
+- when the log ends (it stops at ``d``) every object still replayed is released, static ones
+  are parked where the log last had them, and the episode goes on in a consistent world.
+
+Passed: the ego's centre gets ``pass_beyond_m`` along its route past where the logged ego was
+at ``d`` (so the ego got through the conflict, not merely survived the log), or to the end of
+its route. Collision, stuck (the one :class:`~drarl_sumo.envs.common.StuckRule`) and timeout as
+in every env; the time limit is the rest of the log plus ``after_log_s``.
+
+Non-reactive log objects: a replayed vehicle or cyclist closing in on the ego from behind in its
+lane (bumper gap under ``follower_gap_s`` of its speed, or ``follower_min_gap_m``) is released to
+SUMO's car-following model right away (counted in ``info["follower_releases"]``), so a
+replayed follower does not drive through an ego that brakes where the logged ego did not. Every
+collision is attributed (``info["collision_type"]``): ``ego_hit_replayed``, ``ego_hit_released``
+(the object's centre ahead of the ego's) or ``replayed_hit_ego``, ``released_hit_ego`` (behind or
+beside), so that the collision rate can be split into what the ego did and what was done to it.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from drarl_sumo.cases import Case
+from drarl_sumo.envs.base import DrivingEnv, EpisodeRecord, EpisodeStart, route_turn
+from drarl_sumo.envs.common import ActionConfig, ObservationConfig, RewardConfig, StuckRule
+from drarl_sumo.envs.traffic import TrafficEnvConfig
+from drarl_sumo.errors import ConfigError, SimError
+from drarl_sumo.reasons import ReasonRecord
+from drarl_sumo.sim.ego import Ego, EgoLimits, EgoState
+from drarl_sumo.sim.netgeom import route_junction_spans, route_reference_line
+from drarl_sumo.sim.replay import LogReplay
+from drarl_sumo.sim.session import SumoSim
+from drarl_sumo.sim.spawn import DriverParamRanges, VulnerableParamRanges
+
+#: Switch rules (``fixed:<seconds before d>`` besides these).
+SWITCH_RULES = ("b|d", "b", "d", "never", "random")
+
+#: Collision attributions.
+COLLISION_TYPES = ("ego_hit_replayed", "ego_hit_released", "replayed_hit_ego", "released_hit_ego")
+
+
+def parse_switch(rule: str) -> tuple[str, float | None]:
+    """``(kind, seconds)`` of a switch rule: ``("fixed", 1.5)`` for ``fixed:1.5``, else ``(rule, None)``.
+
+    Raises:
+        ConfigError: an unknown rule or a bad ``fixed`` value.
+    """
+    if rule in SWITCH_RULES:
+        return rule, None
+    if rule.startswith("fixed:"):
+        try:
+            seconds = float(rule.split(":", 1)[1])
+        except ValueError:
+            seconds = math.nan
+        if not math.isfinite(seconds) or seconds < 0:
+            raise ConfigError(f"switch {rule!r}: fixed needs a number of seconds >= 0 before d")
+        return "fixed", seconds
+    raise ConfigError(f"unknown switch {rule!r} (one of {', '.join(SWITCH_RULES)}, fixed:<seconds>)")
+
+
+@dataclass(frozen=True)
+class ImaginationEnvConfig:
+    """The imagination environment.
+
+    Attributes:
+        net: the cases' network.
+        switch: when reason objects are released (see the module docstring).
+        decision_steps, observation, action, reward, stuck, ego_limits: as the traffic env's
+            (:meth:`from_policy` copies them from the policy's env settings).
+        pass_beyond_m: passed = this far past the logged ego's position at ``d`` [m].
+        after_log_s: the time limit after the log ends [s].
+        follower_gap_s: a replayed follower closer than this time gap is released [s].
+        follower_min_gap_m: ... or closer than this bumper gap [m].
+        driver_ranges, vulnerable_ranges: the interactive models' parameter draws.
+    """
+
+    net: str
+    switch: str = "b|d"
+    decision_steps: int = 3
+    observation: ObservationConfig = field(default_factory=ObservationConfig)
+    action: ActionConfig = field(default_factory=ActionConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    stuck: StuckRule = field(default_factory=StuckRule)
+    ego_limits: EgoLimits = field(
+        default_factory=lambda: EgoLimits(max_speed_mps=13.89, d_min_m=-0.7, d_max_m=0.7)
+    )
+    pass_beyond_m: float = 30.0
+    after_log_s: float = 20.0
+    follower_gap_s: float = 1.0
+    follower_min_gap_m: float = 3.0
+    driver_ranges: DriverParamRanges = field(default_factory=DriverParamRanges)
+    vulnerable_ranges: VulnerableParamRanges = field(default_factory=VulnerableParamRanges)
+
+    def __post_init__(self) -> None:
+        parse_switch(self.switch)
+        if self.decision_steps < 1:
+            raise ConfigError(f"decision_steps must be >= 1, got {self.decision_steps!r}")
+        if self.pass_beyond_m < 0 or self.after_log_s <= 0:
+            raise ConfigError("pass_beyond_m must be >= 0 and after_log_s > 0")
+
+    @classmethod
+    def from_policy(
+        cls, net: str, env_overrides: dict[str, Any] | None = None, **fields: Any
+    ) -> ImaginationEnvConfig:
+        """The config whose observation, action, decision period, reward, stuck rule and ego
+        limits are those of the traffic env a policy was trained in (its ``env_overrides``)."""
+        t = TrafficEnvConfig.from_overrides(net, env_overrides)
+        unknown = set(fields) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ConfigError(f"unknown ImaginationEnvConfig fields: {sorted(unknown)}")
+        copied = {
+            "decision_steps": t.decision_steps,
+            "observation": t.observation,
+            "action": t.action,
+            "reward": t.reward,
+            "stuck": t.stuck,
+            "ego_limits": t.ego_limits,
+        }
+        return cls(net=net, **{**copied, **fields})
+
+
+@dataclass(frozen=True)
+class TrainingCase:
+    """A case and its reason (None: no reasoning; every object is replayed)."""
+
+    case: Case
+    reason: ReasonRecord | None = None
+
+    def __post_init__(self) -> None:
+        if self.reason is None:
+            return
+        if self.reason.case_id != self.case.case_id:
+            raise ConfigError(f"the reason is for case {self.reason.case_id!r}, not {self.case.case_id!r}")
+        ids = set(self.case.objects.ids)
+        for obj in self.reason.objects:
+            if obj.id not in ids:
+                raise ConfigError(f"case {self.case.case_id}: reason object {obj.id!r} is not in the case")
+
+    @property
+    def reason_ids(self) -> tuple[str, ...]:
+        return tuple(o.id for o in self.reason.objects) if self.reason is not None else ()
+
+
+class ImaginationEnv(DrivingEnv):
+    """Gymnasium env built from training cases (see the module docstring).
+
+    Args:
+        config: the environment.
+        cases: the training cases (all on ``config.net``); one is drawn per episode.
+        on_episode_end: called with an :class:`~drarl_sumo.envs.base.EpisodeRecord` per episode.
+    """
+
+    def __init__(
+        self,
+        config: ImaginationEnvConfig,
+        cases: Sequence[TrainingCase],
+        on_episode_end: Callable[[EpisodeRecord], None] | None = None,
+    ) -> None:
+        if not cases:
+            raise ConfigError("the imagination env needs at least one training case")
+        for c in cases:
+            if c.case.net != config.net:
+                raise ConfigError(f"case {c.case.case_id} is on net {c.case.net!r}, not {config.net!r}")
+        self.config = config
+        super().__init__(on_episode_end)
+        self.cases = tuple(cases)
+        # per case: object speeds (N, T) and the rows of vehicles and cyclists (follower checks)
+        self._case_speeds = [np.nan_to_num(c.case.objects.speed) for c in self.cases]
+        self._case_movers = [
+            np.array(
+                [i for i, kd in enumerate(c.case.objects.kinds) if kd in ("vehicle", "cyclist")],
+                dtype=np.int64,
+            )
+            for c in self.cases
+        ]
+        self._switch_kind, self._switch_s = parse_switch(config.switch)
+        self._replay: LogReplay | None = None
+        self.episode: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ the world
+    def _populate(self, sim: SumoSim, rng: np.random.Generator, options: dict[str, Any]) -> EpisodeStart:
+        cfg = self.config
+        index = options.get("case")
+        if index is None:
+            index = int(rng.integers(len(self.cases)))
+        if not 0 <= int(index) < len(self.cases):
+            raise ConfigError(f"options['case'] = {index!r}: there are {len(self.cases)} training cases")
+        tc = self.cases[int(index)]
+        case = tc.case
+        T = case.num_frames
+        kd = min(case.disengagement_frame, T - 1)
+        rows = [case.objects.index_of(oid) for oid in tc.reason_ids]
+        first = case.objects.first_frames()
+        k0 = int(min(first[r] for r in rows)) if rows else 0
+        k0 = min(max(k0, 0), kd)
+        mode, switch_at = self._switch_frames(tc, k0, kd, rng, options.get("mode"))
+        self._case, self._k, self._k_end = case, k0, T - 1
+        self._speeds = self._case_speeds[int(index)]
+        self._movers = self._case_movers[int(index)]
+        self._switch_at = switch_at
+        self._rng = rng
+        self._released_at: dict[str, int] = {}
+        self._follower_releases = 0
+        self._release_failures = 0
+        self._log_over = False
+        self._replay = LogReplay(
+            sim,
+            case,
+            replay_ego=False,
+            driver_ranges=cfg.driver_ranges,
+            vulnerable_ranges=cfg.vulnerable_ranges,
+        )
+        self._releases_due(k0)
+        self._replay.apply(k0)
+        route = tuple(case.ego_route)
+        reference = route_reference_line(cfg.net, route)
+        ex, ey = float(case.ego.x[k0]), float(case.ego.y[k0])
+        s0, d0 = reference.project(ex, ey)
+        lim = cfg.ego_limits
+        v0 = float(min(case.ego.speed[k0], lim.max_speed_mps))
+        start = EgoState(s=s0, d=float(min(max(d0, lim.d_min_m), lim.d_max_m)), v_s=v0, v_d=0.0)
+        ego = Ego(
+            sim,
+            route,
+            reference,
+            limits=lim,
+            start=start,
+            length_m=float(case.ego.length_m),
+            width_m=float(case.ego.width_m),
+        )
+        ego.spawn()
+        s_d, _ = reference.project(float(case.ego.x[kd]), float(case.ego.y[kd]))
+        pass_s = min(s_d + cfg.pass_beyond_m, reference.length_m - ego.length_m)
+        self.episode = {
+            "case": case.case_id,
+            "case_index": int(index),
+            "mode": mode,
+            "k0": k0,
+            "switch_frames": dict(switch_at),
+            "pass_s": pass_s,
+        }
+        return EpisodeStart(
+            ego=ego,
+            route=route,
+            reference=reference,
+            junctions=tuple(route_junction_spans(cfg.net, route)),
+            turn=route_turn(reference),
+            pass_s=pass_s,
+            time_limit_s=(T - 1 - k0) * case.dt + cfg.after_log_s,
+            info={
+                "case": case.case_id,
+                "mode": mode,
+                "seed": self._episode_seed,
+                "start_time": float(case.t[k0]),
+            },
+        )
+
+    def _switch_frames(
+        self, tc: TrainingCase, k0: int, kd: int, rng: np.random.Generator, forced: str | None
+    ) -> tuple[str, dict[str, int]]:
+        """The episode's mode and each reason object's release frame (absent: released at the log's end)."""
+        case = tc.case
+        kind = self._switch_kind
+        if forced is not None:  # options["mode"]: a test or an evaluation may pin it
+            kind, seconds = parse_switch(forced)
+        else:
+            seconds = self._switch_s
+        if kind == "b|d":
+            kind = "b" if rng.random() < 0.5 else "d"
+        out: dict[str, int] = {}
+        if tc.reason is None or kind in ("d", "never"):
+            return kind, out
+        if kind == "b":
+            for obj in tc.reason.objects:
+                out[obj.id] = min(max(_frame_at(case, obj.b_time), k0), kd)
+        elif kind == "random":
+            k = int(rng.integers(k0, kd + 1))
+            out = dict.fromkeys(tc.reason_ids, k)
+        else:  # fixed
+            assert seconds is not None
+            k = min(max(_frame_at(case, case.disengagement_time - seconds), k0), kd)
+            out = dict.fromkeys(tc.reason_ids, k)
+        return kind, out
+
+    def _world_step(self) -> None:
+        replay = self._replay
+        assert replay is not None
+        if self._log_over:
+            replay.hold_parked()
+            return
+        self._k += 1
+        k = self._k
+        self._releases_due(k)
+        self._release_followers(k)
+        if k >= self._k_end:
+            self._end_of_log(k)
+            return
+        replay.apply(k)
+
+    def _releases_due(self, k: int) -> None:
+        """Release the reason objects whose switch frame has come (and that are present)."""
+        replay = self._replay
+        assert replay is not None
+        for oid, frame in self._switch_at.items():
+            if frame <= k and oid not in replay.released and replay.can_release(oid, k):
+                self._release(oid, k)
+
+    def _release(self, oid: str, k: int) -> None:
+        replay = self._replay
+        assert replay is not None
+        rng = np.random.default_rng([self._episode_seed, zlib.crc32(oid.encode())])
+        try:
+            replay.release(oid, k, rng=rng)
+        except SimError:
+            # SUMO cannot take it where the log has it: a person walking out of the net leaves
+            # it; anything else (no route from there) stays parked where it is
+            self._release_failures += 1
+            if self._case.objects.kinds[self._case.objects.index_of(oid)] == "pedestrian":
+                replay.retire(oid, k)
+            else:
+                replay.park(oid, k)
+        self._released_at[oid] = k
+
+    def _release_followers(self, k: int) -> None:
+        """Release replayed vehicles and cyclists closing in on the ego from behind in its lane."""
+        replay, ego, case = self._replay, self._ego, self._case
+        assert replay is not None
+        assert ego is not None
+        obj = case.objects
+        rows = self._movers[obj.valid[self._movers, k]]
+        if len(rows) == 0:
+            return
+        x, y, yaw = ego.pose()
+        c, s = math.cos(yaw), math.sin(yaw)
+        dx, dy = obj.x[rows, k] - x, obj.y[rows, k] - y
+        rx, ry = c * dx + s * dy, -s * dx + c * dy
+        gap = -rx - 0.5 * (ego.length_m + obj.length_m[rows])
+        v = self._speeds[rows, k]
+        limit = np.maximum(self.config.follower_min_gap_m, self.config.follower_gap_s * v)
+        close = (rx < 0.0) & (np.abs(ry) <= 0.5 * (ego.width_m + obj.width_m[rows])) & (v > ego.state.v_s)
+        close &= gap < limit
+        for i in rows[close].tolist():
+            oid = obj.ids[i]
+            if oid not in replay.released:
+                self._release(oid, k)
+                self._follower_releases += 1
+
+    def _end_of_log(self, k: int) -> None:
+        """The log's last frame: release every object still replayed, park the static ones."""
+        replay = self._replay
+        assert replay is not None
+        for i, oid in enumerate(self._case.objects.ids):
+            if oid in replay.released or not replay.can_release(oid, k):
+                continue
+            if self._case.objects.kinds[i] == "static":
+                replay.park(oid, k)
+            else:
+                self._release(oid, k)
+        replay.apply(k)  # whatever could not be released (absent now) stays out
+        self._log_over = True
+
+    # ------------------------------------------------------------------ outcome details
+    def _step_info(self, outcome: str) -> dict[str, Any]:
+        info = {
+            "follower_releases": self._follower_releases,
+            "release_failures": self._release_failures,
+            "log_over": self._log_over,
+            "collision_type": "",
+            "collision_with": "",
+        }
+        if outcome == "collision" and self.last_hits:
+            info["collision_with"] = self.last_hits[0]
+            info["collision_type"] = self._collision_type(self.last_hits[0])
+        return info
+
+    def _collision_type(self, oid: str) -> str:
+        """Who hit whom (see the module docstring)."""
+        replay, ego, sim = self._replay, self._ego, self._sim
+        assert replay is not None
+        assert ego is not None
+        assert sim is not None
+        released = oid in replay.released
+        snap = sim.snapshot()
+        j = snap.index().get(oid)
+        ahead = True
+        if j is not None:
+            x, y, yaw = ego.pose()
+            ahead = math.cos(yaw) * (snap.x[j] - x) + math.sin(yaw) * (snap.y[j] - y) > 0.0
+        if ahead:
+            return "ego_hit_released" if released else "ego_hit_replayed"
+        return "released_hit_ego" if released else "replayed_hit_ego"
+
+
+def _frame_at(case: Case, time_s: float) -> int:
+    """The frame nearest to ``time_s``, clipped to the log."""
+    return case.frame_index(min(max(float(time_s), float(case.t[0])), float(case.t[-1])))

@@ -1,0 +1,302 @@
+"""drarl_sumo.envs.imagination: the reason-augmented imagination env (paper §V).
+
+Mode switching is checked without SUMO. The SUMO checks (gymnasium's and TorchRL's env
+contracts, replay fidelity with switch ``never``, a released follower that stops behind a
+stopped ego, a released rusher that keeps moving) run in ONE spawned child on the shipped sample
+cases (:func:`sumo_isolation.run_isolated`): the child measures, the tests assert.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from sumo_isolation import run_isolated
+
+from drarl_sumo.envs.imagination import (
+    ImaginationEnv,
+    ImaginationEnvConfig,
+    TrainingCase,
+    parse_switch,
+)
+from drarl_sumo.errors import ConfigError
+from drarl_sumo.mcap_io import read_case
+from drarl_sumo.reasons import ObjectReason, ReasonRecord
+
+SAMPLES = Path(__file__).resolve().parent.parent / "scenarios" / "samples"
+
+
+def _sample(family: str) -> tuple[str, str, float]:
+    """``(case file, reason object id, its onset)`` of a shipped sample case."""
+    label = json.loads((SAMPLES / family / "labels.jsonl").read_text().splitlines()[0])
+    obj = label["reason_objects"][0]
+    return str(SAMPLES / family / label["file"]), obj["id"], float(obj["onset_time"])
+
+
+def _reason(case_file: str, obj_id: str, b_time: float) -> ReasonRecord:
+    case = read_case(case_file)
+    kind = case.objects.kinds[case.objects.index_of(obj_id)]
+    d = case.disengagement_time
+    return ReasonRecord(
+        case_id=case.case_id,
+        file=case_file,
+        verdict="policy_failure",
+        d_time=d,
+        objects=(ObjectReason(id=obj_id, kind=kind, b_time=b_time, d_time=d, min_e=0.0, distance_m=10.0),),
+    ).validate()
+
+
+def _training(family: str) -> TrainingCase:
+    file, oid, onset = _sample(family)
+    return TrainingCase(read_case(file), _reason(file, oid, onset))
+
+
+# --- no SUMO ----------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("rule", ["b|d", "b", "d", "never", "random", "fixed:0", "fixed:1.5"])
+def test_switch_rules_parse(rule: str) -> None:
+    kind, seconds = parse_switch(rule)
+    assert kind == rule.split(":", maxsplit=1)[0]
+    assert seconds == (float(rule.split(":")[1]) if ":" in rule else None)
+
+
+@pytest.mark.parametrize("rule", ["sometimes", "fixed:", "fixed:-1", "fixed:nan", "fixed:x"])
+def test_bad_switch_rules_are_config_errors_naming_the_rule(rule: str) -> None:
+    with pytest.raises(ConfigError, match="switch"):
+        ImaginationEnvConfig(net="two_lane_road", switch=rule)
+
+
+def test_the_switch_frame_of_each_mode() -> None:
+    """b: the reason's start; d and never: none (released when the log ends); random: one frame in
+    [k0, d] per episode; fixed:S: d - S seconds; b|d: both, about half each."""
+    tc = _training("cut_in")
+    case, oid = tc.case, tc.reason_ids[0]
+    env = ImaginationEnv(ImaginationEnvConfig.from_policy(case.net, switch="b|d"), [tc])
+    k0 = int(case.objects.first_frames()[case.objects.index_of(oid)])
+    kd = case.disengagement_frame
+    kb = case.frame_index(tc.reason.objects[0].b_time)
+    rng = np.random.default_rng(0)
+    assert env._switch_frames(tc, k0, kd, rng, "b") == ("b", {oid: kb})
+    assert env._switch_frames(tc, k0, kd, rng, "d") == ("d", {})
+    assert env._switch_frames(tc, k0, kd, rng, "never") == ("never", {})
+    assert env._switch_frames(tc, k0, kd, rng, "fixed:2") == (
+        "fixed",
+        {oid: case.frame_index(case.disengagement_time - 2)},
+    )
+    assert env._switch_frames(tc, k0, kd, rng, "fixed:0") == ("fixed", {oid: kd})
+    randoms = [env._switch_frames(tc, k0, kd, rng, "random")[1][oid] for _ in range(200)]
+    assert min(randoms) >= k0
+    assert max(randoms) <= kd
+    assert len(set(randoms)) > 50  # spread over the window
+    modes = [env._switch_frames(tc, k0, kd, rng, None)[0] for _ in range(400)]
+    assert 150 < modes.count("b") < 250
+    assert set(modes) == {"b", "d"}
+
+
+def test_a_case_without_reason_replays_every_object() -> None:
+    tc = TrainingCase(_training("cut_in").case, None)
+    env = ImaginationEnv(ImaginationEnvConfig.from_policy("two_lane_road", switch="b"), [tc])
+    assert env._switch_frames(tc, 0, 10, np.random.default_rng(0), None)[1] == {}
+
+
+def test_bad_training_cases_are_config_errors() -> None:
+    tc = _training("cut_in")
+    file, _, onset = _sample("cut_in")
+    bad = ReasonRecord(
+        case_id=tc.case.case_id,
+        file=file,
+        verdict="policy_failure",
+        d_time=tc.case.disengagement_time,
+        objects=(
+            ObjectReason(
+                id="bg_nobody",
+                kind="vehicle",
+                b_time=onset,
+                d_time=tc.case.disengagement_time,
+                min_e=0.0,
+                distance_m=1.0,
+            ),
+        ),
+    )
+    with pytest.raises(ConfigError, match="not in the case"):
+        TrainingCase(tc.case, bad)
+    other = _training("pedestrian_rush")
+    with pytest.raises(ConfigError, match="not 'case-"):
+        TrainingCase(tc.case, other.reason)
+    with pytest.raises(ConfigError, match="net"):
+        ImaginationEnv(ImaginationEnvConfig.from_policy("intersection"), [tc])
+    with pytest.raises(ConfigError, match="at least one"):
+        ImaginationEnv(ImaginationEnvConfig.from_policy("two_lane_road"), [])
+
+
+# --- SUMO (one child) ----------------------------------------------------------------------------
+
+
+def _contracts(cut_in: TrainingCase, rush: TrainingCase) -> dict[str, Any]:
+    """gymnasium's check_env and TorchRL's check_env_specs (on the factory the retrain uses)."""
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+    from torchrl.envs import check_env_specs
+
+    from drarl_sumo.rl.retrain import ImaginationEnvFactory
+    from drarl_sumo.rl.sac import make_torchrl_env
+
+    out: dict[str, Any] = {}
+    env = ImaginationEnv(ImaginationEnvConfig.from_policy("two_lane_road"), [cut_in])
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            check_env(env, skip_render_check=True)
+        out["gym_warnings"] = [str(w.message) for w in caught if "imagination" in str(w.filename)]
+    finally:
+        env.close()
+    factory = ImaginationEnvFactory(
+        net="intersection",
+        files=(_sample("pedestrian_rush")[0],),
+        reasons=(rush.reason.to_json(),),
+        env_overrides={},
+        env={"switch": "b|d"},
+    )
+    tenv = make_torchrl_env(factory, 0, 3)
+    try:
+        check_env_specs(tenv)
+        out["torchrl_ok"] = True
+    finally:
+        tenv.close()
+    return out
+
+
+def _fidelity(tc: TrainingCase) -> dict[str, Any]:
+    """Switch never, one SUMO step per decision, the ego tracking its logged speed: the replayed
+    objects' largest error while the log lasts."""
+    cfg = ImaginationEnvConfig.from_policy(tc.case.net, switch="never", decision_steps=1)
+    env = ImaginationEnv(cfg, [tc])
+    case = tc.case
+    try:
+        env.reset(seed=0)
+        worst, frames, releases = 0.0, 0, 0
+        done = False
+        while not done and not env._log_over:
+            k = env._k + 1
+            target = float(case.ego.speed[min(k, case.num_frames - 1)])
+            accel = (target - env._ego.state.v_s) / case.dt
+            a0 = accel / (2.5 if accel >= 0 else 6.0)
+            _, _, term, trunc, info = env.step(np.array([np.clip(a0, -1, 1), 0.0], dtype=np.float32))
+            done = term or trunc
+            if env._log_over:
+                break
+            errs = env._replay.measure(env._k, env._sim.snapshot())
+            worst = max([worst, *errs.values()])
+            frames += 1
+            releases = int(info["follower_releases"])
+        return {"worst_m": worst, "frames": frames, "follower_releases": releases, "k0": env.episode["k0"]}
+    finally:
+        env.close()
+
+
+def _released_follower(tc: TrainingCase) -> dict[str, Any]:
+    """cut_in, switch b: the overtaker (behind the ego at b) is released; the ego brakes to a stop.
+    The released car must slow down and stay behind the ego without touching it."""
+    cfg = ImaginationEnvConfig.from_policy(tc.case.net, switch="b")
+    env = ImaginationEnv(cfg, [tc])
+    oid = tc.reason_ids[0]
+    try:
+        env.reset(seed=1)
+        rows = []
+        for _ in range(80):
+            _, _, term, trunc, info = env.step(np.array([-1.0, 0.0], dtype=np.float32))
+            snap = env._sim.snapshot()
+            j = snap.index().get(oid)
+            x, y, yaw = env._ego.pose()
+            if j is not None:
+                rx = np.cos(yaw) * (snap.x[j] - x) + np.sin(yaw) * (snap.y[j] - y)
+                rows.append(
+                    {
+                        "released": oid in env._replay.released,
+                        "speed": float(np.hypot(snap.vx[j], snap.vy[j])),
+                        "rx": float(rx),
+                        "ego_speed": env._ego.state.v_s,
+                    }
+                )
+            if term or trunc:
+                return {"rows": rows, "outcome": info["outcome"], "collision_type": info["collision_type"]}
+        return {"rows": rows, "outcome": "", "collision_type": ""}
+    finally:
+        env.close()
+
+
+def _released_rusher(tc: TrainingCase) -> dict[str, Any]:
+    """pedestrian_rush, switch b: the rusher is released at b and keeps moving."""
+    cfg = ImaginationEnvConfig.from_policy(tc.case.net, switch="b")
+    env = ImaginationEnv(cfg, [tc])
+    oid = tc.reason_ids[0]
+    try:
+        env.reset(seed=2)
+        path = []
+        for _ in range(100):
+            # the ego keeps its speed: it reaches the crossing about when the logged one did
+            _, _, term, trunc, info = env.step(np.array([0.0, 0.0], dtype=np.float32))
+            snap = env._sim.snapshot()
+            j = snap.index().get(oid)
+            if j is not None and oid in env._replay.released:
+                path.append((float(snap.x[j]), float(snap.y[j])))
+            if term or trunc:
+                break
+        return {"path": path, "outcome": info["outcome"]}
+    finally:
+        env.close()
+
+
+def _all_sumo_checks() -> dict[str, Any]:
+    cut_in, rush = _training("cut_in"), _training("pedestrian_rush")
+    return {
+        "contracts": _contracts(cut_in, rush),
+        "fidelity": _fidelity(cut_in),
+        "fidelity_rush": _fidelity(rush),
+        "follower": _released_follower(cut_in),
+        "rusher": _released_rusher(rush),
+    }
+
+
+@pytest.fixture(scope="module")
+def sumo() -> dict[str, Any]:
+    return run_isolated(_all_sumo_checks)
+
+
+@pytest.mark.sumo
+def test_the_env_passes_gymnasium_and_torchrl_contracts(sumo: dict[str, Any]) -> None:
+    assert sumo["contracts"]["gym_warnings"] == []
+    assert sumo["contracts"]["torchrl_ok"]
+
+
+@pytest.mark.sumo
+@pytest.mark.parametrize("which", ["fidelity", "fidelity_rush"])
+def test_switch_never_reproduces_the_log_within_5_cm(sumo: dict[str, Any], which: str) -> None:
+    f = sumo[which]
+    assert f["frames"] > 50
+    assert f["follower_releases"] == 0
+    assert f["worst_m"] <= 0.05
+
+
+@pytest.mark.sumo
+def test_a_follower_released_at_b_stops_behind_a_stopped_ego(sumo: dict[str, Any]) -> None:
+    rows = [r for r in sumo["follower"]["rows"] if r["released"]]
+    assert rows, "the overtaker was never released"
+    assert sumo["follower"]["outcome"] != "collision", sumo["follower"]
+    assert all(r["rx"] < 0 for r in rows)  # always behind the ego
+    stopped = [r for r in rows if r["ego_speed"] < 0.1]
+    assert stopped, "the ego never stopped"
+    assert stopped[-1]["speed"] < 0.5  # it came to a stop behind it
+    assert max(r["speed"] for r in rows) > 1.0  # and it was moving after the release
+
+
+@pytest.mark.sumo
+def test_a_rusher_released_at_b_keeps_moving(sumo: dict[str, Any]) -> None:
+    path = np.asarray(sumo["rusher"]["path"])
+    assert len(path) > 5, sumo["rusher"]
+    assert float(np.linalg.norm(path[-1] - path[0])) > 1.0
