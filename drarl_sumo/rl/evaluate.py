@@ -43,7 +43,8 @@ def evaluate_policy(
 
     Returns:
         ``{pass_rate, collision_rate, stuck_rate, timeout_rate, mean_reward, episodes, net, seed,
-        mean_progress, per_route}``.
+        mean_progress, mean_pass_time_s, per_route}`` (``mean_pass_time_s``: time to pass over the
+        passed episodes [s]).
     """
     from tqdm import tqdm
 
@@ -57,19 +58,23 @@ def evaluate_policy(
     outcomes: list[str] = []
     rewards: list[float] = []
     progress_done: list[float] = []
+    pass_times: list[float] = []
     per_route: dict[str, list[str]] = {}
     try:
         for i in tqdm(range(episodes), desc=f"evaluate {net}", unit="episode", disable=not progress):
             obs, info = env.reset(seed=seed + i)
-            total, done = 0.0, False
+            total, done, steps = 0.0, False, 0
             step_info: dict[str, Any] = {}
             while not done:
                 obs, r, terminated, truncated, step_info = env.step(policy(obs))
                 total += r
+                steps += 1
                 done = terminated or truncated
             outcome = str(step_info["outcome"])
             outcomes.append(outcome)
             rewards.append(total)
+            if outcome == "passed":
+                pass_times.append(steps * cfg.decision_steps * 0.1)
             progress_done.append(float(step_info["progress"]))
             per_route.setdefault(info["route"], []).append(outcome)
             if on_episode is not None:
@@ -91,5 +96,6 @@ def evaluate_policy(
         "net": net,
         "seed": seed,
         "mean_progress": float(np.mean(progress_done)) if progress_done else float("nan"),
+        "mean_pass_time_s": float(np.mean(pass_times)) if pass_times else float("nan"),
         "per_route": {k: outcome_rates(v) | {"episodes": len(v)} for k, v in sorted(per_route.items())},
     }

@@ -827,3 +827,75 @@ def main(
         bar.close()
         collector.shutdown()
     return out
+
+
+# ------------------------------------------------------------------------------ critics
+def fit_critics(
+    policy_spec: str,
+    net: str,
+    *,
+    frames: int,
+    updates: int,
+    seed: int,
+    out: Path,
+    progress: bool = True,
+) -> Path:
+    """Twin critics, target critics and temperature for a trained actor that has none.
+
+    Policy evaluation with SAC's own losses: ``frames`` transitions of the (stochastic) actor in
+    the net's normal traffic, then ``updates`` steps of the critic loss (targets from the frozen
+    actor) and the temperature loss; the actor is not changed. Writes ``out/policy.pt`` with the
+    same actor weights and the whole SAC state, so that it can be fine-tuned.
+    """
+    from tqdm import tqdm
+
+    from drarl_sumo.rl.policy import load_policy
+
+    policy = load_policy(policy_spec, net)
+    payload = torch.load(policy.path, weights_only=True)
+    cfg_file = policy.path.parent / "config.json"
+    base = SACConfig.from_json(json.loads(cfg_file.read_text())) if cfg_file.is_file() else SACConfig(net=net)
+    cfg = SACConfig(
+        **{
+            **base.to_json(),
+            "hidden": tuple(policy.meta["hidden"]),
+            "env_overrides": policy.env_overrides,
+            "frames": frames,
+            "seed": seed,
+            "out": str(out),
+            "num_envs": 1,
+            "history": False,
+            "buffer_size": max(frames, base.batch_size),
+        }
+    )
+    _seed_everything(cfg)
+    factory = TrafficEnvFactory(net, dict(cfg.env_overrides))
+    actor, loss, target, rb, optims, obs_dim = build_learner(cfg, factory)
+    actor.load_state_dict(payload["actor"])  # in place: the loss holds the same tensors
+    collector = make_collector(make_environment(cfg, factory), actor, cfg.frames_per_batch, frames)
+    bar = tqdm(total=frames + updates, unit="step", desc=f"critics {net}", disable=not progress)
+    try:
+        for batch in collector:
+            rb.extend(batch.reshape(-1).select(*SAC_KEYS))
+            bar.update(batch.numel())
+    finally:
+        collector.shutdown()
+    for _ in range(updates):
+        ld = loss(rb.sample())
+        optims["critic"].zero_grad()
+        optims["alpha"].zero_grad()
+        (ld["loss_qvalue"] + ld["loss_alpha"]).backward()
+        optims["critic"].step()
+        optims["alpha"].step()
+        target.step()
+        bar.update(1)
+    bar.close()
+    extra = {k: v for k, v in policy.meta.items() if k not in ("net", "hidden", "obs_dim", "env_overrides")}
+    extra["critics"] = {
+        "frames": frames,
+        "updates": updates,
+        "seed": seed,
+        "alpha": float(loss.log_alpha.exp()),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    return save_policy(out / "policy.pt", cfg, actor, obs_dim, extra, loss)

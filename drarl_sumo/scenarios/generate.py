@@ -221,7 +221,8 @@ def evaluate_suite(
     The pseudo safety driver only watches (``evaluate`` mode). Returns the rates of
     :func:`drarl_sumo.envs.common.outcome_rates` plus ``mean_reward``, ``episodes``,
     ``takeover_rate`` (runs where the driver would have taken over for a policy failure),
-    ``failure_rate`` (collision or such a takeover) and ``per_family``.
+    ``failure_rate`` (collision or such a takeover), ``mean_pass_time_s`` (time to pass over the
+    passed runs: a policy that creeps past passes too, but slower) and ``per_family``.
     """
     from tqdm import tqdm
 
@@ -246,6 +247,7 @@ def evaluate_suite(
                 "reward": result.reward,
                 "takeover": tk is not None and tk.kind == "policy_failure",
                 "failed": result.failed,
+                "time_s": result.steps * env.config.decision_steps * 0.1,
             }
             rows.append(row)
             if on_case is not None:
@@ -254,6 +256,12 @@ def evaluate_suite(
         if env is not None:
             env.close()
     return summarise(rows)
+
+
+def _mean_pass_time(rows: list[dict[str, Any]]) -> float:
+    """Mean time from the first decision to passing, over the passed runs [s] (NaN: none passed)."""
+    times = [r["time_s"] for r in rows if r["outcome"] == "passed" and "time_s" in r]
+    return float(np.mean(times)) if times else float("nan")
 
 
 def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -265,6 +273,7 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "episodes": len(rows),
         "takeover_rate": sum(r["takeover"] for r in rows) / n,
         "failure_rate": sum(r["failed"] for r in rows) / n,
+        "mean_pass_time_s": _mean_pass_time(rows),
     }
     families = sorted({r["family"] for r in rows})
     out["per_family"] = {

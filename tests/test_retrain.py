@@ -1,0 +1,247 @@
+"""drarl_sumo.rl.retrain and ``drarl retrain``: bad inputs (no SUMO), a smoke run of a few hundred
+frames and its resume (one spawned child, :func:`sumo_isolation.run_isolated`)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+from sumo_isolation import run_isolated
+
+from drarl_sumo.cli import main as drarl
+from drarl_sumo.mcap_io import read_case
+from drarl_sumo.reasons import ObjectReason, ReasonRecord
+from drarl_sumo.rl.retrain import RetrainConfig, load_cases, switch_of
+
+SAMPLES = Path(__file__).resolve().parent.parent / "scenarios" / "samples"
+CUT_IN = SAMPLES / "cut_in" / "cases" / "case-982ac81863b31ccb.mcap"
+RUSH = SAMPLES / "pedestrian_rush" / "cases" / "case-c945f616acab46f9.mcap"
+
+
+def _reason_line(case_file: Path, obj_id: str | None, b_time: float | None = None) -> str:
+    case = read_case(case_file)
+    d = case.disengagement_time
+    objects = ()
+    if obj_id is not None:
+        kind = case.objects.kinds[case.objects.index_of(obj_id)] if obj_id in case.objects.ids else "vehicle"
+        objects = (
+            ObjectReason(id=obj_id, kind=kind, b_time=b_time or d, d_time=d, min_e=0.0, distance_m=5.0),
+        )
+    rec = ReasonRecord(
+        case_id=case.case_id,
+        file=str(case_file),
+        verdict="policy_failure" if objects else "casual",
+        d_time=d,
+        objects=objects,
+    )
+    return json.dumps(rec.to_json())
+
+
+@pytest.fixture
+def reasons(tmp_path: Path) -> Path:
+    """The cut-in sample's ground-truth reason as a `drarl reason --json` file."""
+    label = json.loads((SAMPLES / "cut_in" / "labels.jsonl").read_text().splitlines()[0])
+    obj = label["reason_objects"][0]
+    path = tmp_path / "reasons.jsonl"
+    path.write_text(_reason_line(CUT_IN, obj["id"], obj["onset_time"]) + "\n")
+    return path
+
+
+# --- methods and bad inputs (no SUMO) -------------------------------------------------------------
+
+
+def test_each_method_has_its_switch() -> None:
+    assert switch_of("drarl") == "b|d"
+    assert switch_of("sac-replay") == "never"
+    assert switch_of("random-reason") == "random"
+    assert switch_of("frarl:1.5") == "fixed:1.5"
+
+
+def _cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
+    code = drarl(["retrain", *args])
+    err = capsys.readouterr().err.strip()
+    return code, err
+
+
+@pytest.mark.parametrize(
+    ("extra", "expected"),
+    [
+        (["--method", "drarl-ish"], "unknown --method"),
+        (["--method", "frarl:soon"], "fixed"),
+        (["--method", "drarl", "--cases", "nowhere.mcap"], "no such file"),
+    ],
+)
+def test_cli_bad_method_or_cases_exit_2_with_one_line(
+    extra: list[str], expected: str, tmp_path: Path, reasons: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["--cases", str(CUT_IN), "--reasons", str(reasons), "--out", str(tmp_path / "o"), *extra]
+    code, err = _cli(args, capsys)
+    assert code == 2
+    assert len(err.splitlines()) == 1
+    assert expected in err
+
+
+def test_cli_refuses_a_reasons_file_for_other_cases(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    other = tmp_path / "other.jsonl"
+    other.write_text(_reason_line(RUSH, "bg_bike21", 36.5) + "\n")
+    code, err = _cli(
+        ["--cases", str(CUT_IN), "--reasons", str(other), "--method", "drarl", "--out", str(tmp_path)], capsys
+    )
+    assert code == 2
+    assert "holds none of the given cases" in err
+
+
+def test_cli_refuses_an_unknown_object_id(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text(_reason_line(CUT_IN, "bg_nobody", 50.0) + "\n")
+    code, err = _cli(
+        ["--cases", str(CUT_IN), "--reasons", str(bad), "--method", "drarl", "--out", str(tmp_path)], capsys
+    )
+    assert code == 2
+    assert "'bg_nobody' is not in the case" in err
+
+
+def test_cli_refuses_cases_of_two_nets(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, err = _cli(
+        ["--cases", str(CUT_IN), str(RUSH), "--method", "sac-replay", "--out", str(tmp_path)], capsys
+    )
+    assert code == 2
+    assert "2 nets" in err
+
+
+def test_cli_refuses_an_unreadable_case(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap file")
+    code, err = _cli(["--cases", str(junk), "--method", "sac-replay", "--out", str(tmp_path / "o")], capsys)
+    assert code == 2
+    assert "junk.mcap" in err
+
+
+def test_cli_refuses_a_policy_of_another_net(
+    tmp_path: Path, reasons: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from drarl_sumo.rl.policy import original_policy_path
+
+    policy = str(original_policy_path("intersection"))
+    args = ["--cases", str(CUT_IN), "--reasons", str(reasons), "--method", "drarl", "--policy", policy]
+    code, err = _cli([*args, "--out", str(tmp_path / "o")], capsys)
+    assert code == 2
+    assert "trained on net 'intersection'" in err
+
+
+def test_cli_refuses_a_policy_without_its_sac_state(
+    tmp_path: Path, reasons: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from drarl_sumo.rl.policy import original_policy_path
+
+    payload = torch.load(original_policy_path("two_lane_road"), weights_only=True)
+    payload.pop("sac", None)
+    torch.save(payload, tmp_path / "actor_only.pt")
+    args = ["--cases", str(CUT_IN), "--reasons", str(reasons), "--method", "drarl"]
+    code, err = _cli(
+        [*args, "--policy", str(tmp_path / "actor_only.pt"), "--out", str(tmp_path / "o")], capsys
+    )
+    assert code == 2
+    assert "no SAC state" in err
+
+
+def test_drarl_skips_casual_cases_and_refuses_when_all_are(tmp_path: Path) -> None:
+    casual = tmp_path / "casual.jsonl"
+    casual.write_text(_reason_line(CUT_IN, None) + "\n")
+    from drarl_sumo.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="reasoned casual"):
+        load_cases([str(CUT_IN)], "drarl", str(casual))
+    # the baselines use every case, casual or not
+    assert len(load_cases([str(CUT_IN)], "random-reason", str(casual)).training) == 1
+
+
+# --- a smoke run (SUMO, one child) ------------------------------------------------------------------
+
+
+def _smoke(out: str, reasons: str) -> dict[str, Any]:
+    """300 frames of drarl on the cut-in sample, then a resume to 400."""
+    from dataclasses import replace
+
+    from drarl_sumo.rl.policy import load_policy
+    from drarl_sumo.rl.retrain import retrain
+
+    cases = load_cases([str(CUT_IN)], "drarl", reasons)
+    cfg = RetrainConfig(
+        method="drarl",
+        frames=300,
+        seed=0,
+        out=out,
+        offline_frames=200,
+        batch_size=64,
+        metrics_every=100,
+        checkpoint_every=100,
+    )
+    retrain(cfg, cases, progress=False)
+    shutil.copytree(out, out + "-first")
+    retrain(replace(cfg, frames=400), cases, resume=True, progress=False)
+    policy = load_policy(out, "two_lane_road")
+    return {"meta": policy.meta, "has_sac": policy.sac_state is not None}
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    root = tmp_path_factory.mktemp("retrain")
+    label = json.loads((SAMPLES / "cut_in" / "labels.jsonl").read_text().splitlines()[0])
+    obj = label["reason_objects"][0]
+    reasons = root / "reasons.jsonl"
+    reasons.write_text(_reason_line(CUT_IN, obj["id"], obj["onset_time"]) + "\n")
+    out = root / "run"
+    result = run_isolated(_smoke, str(out), str(reasons))
+    return {"out": out, "first": Path(str(out) + "-first"), **result}
+
+
+@pytest.mark.sumo
+def test_a_retrain_writes_a_loadable_policy_config_metrics_and_curve(smoke: dict[str, Any]) -> None:
+    out = smoke["out"]
+    assert smoke["has_sac"]
+    assert smoke["meta"]["frames"] == 400
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["method"] == "drarl"
+    assert cfg["switch"] == "b|d"
+    assert cfg["seed"] == 0
+    assert [c["case_id"] for c in cfg["cases"]] == ["case-982ac81863b31ccb"]
+    assert cfg["cases"][0]["reason"]["objects"][0]["id"] == "bg_veh24"
+    assert cfg["offline_fraction"] > 0  # the forgetting guard is on and its share recorded
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["frames"] for r in rows] == [100, 200, 300, 400]
+    assert (out / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
+    assert (out / "offline" / "DONE").is_file()
+
+
+@pytest.mark.sumo
+def test_a_retrain_resumes_where_it_stopped(smoke: dict[str, Any]) -> None:
+    first = torch.load(smoke["first"] / "ckpt.pt", weights_only=True)["counters"]
+    last = torch.load(smoke["out"] / "ckpt.pt", weights_only=True)["counters"]
+    assert first["frames"] == 300
+    assert last["frames"] == 400
+    assert last["updates"] > first["updates"]
+
+
+@pytest.mark.sumo
+def test_evaluate_policy_loads_a_retrained_policy(smoke: dict[str, Any]) -> None:
+    """The folder is what `drarl evaluate-policy --policy DIR` takes (checked without SUMO: it loads)."""
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            f"from drarl_sumo.rl.policy import load_policy; load_policy({str(smoke['out'])!r}, 'two_lane_road')",  # noqa: E501
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
