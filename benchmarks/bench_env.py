@@ -15,6 +15,10 @@ chatter, including the worker processes', goes to stderr):
 * ``env_parallel`` (one per net): a TorchRL ``ParallelEnv`` of 2 spawn workers of
   :func:`~drarl_sumo.rl.sac.make_torchrl_env` (``decision_steps=1``), random-action
   ``rollout(break_when_any_done=False)`` of ``--steps`` env steps in total.
+* ``imagination_single`` (per switch rule): :class:`~drarl_sumo.envs.imagination.ImaginationEnv`
+  on the shipped cut-in sample (25 objects, 20 s), ``decision_steps=1``, random actions, the
+  same timing as ``env_single`` (resets inside the loop); ``imagination_decision`` the same with
+  the policy's decision period.
 * ``sac_updates``: SAC gradient updates per second (loss, backward, three Adam steps, target
   update, replay sampling included) on random data of the real observation size, for hidden
   (256, 256) and (128, 128), batch 256, with 1 and 2 torch threads.
@@ -43,6 +47,7 @@ import os
 import platform
 import sys
 import time
+from pathlib import Path
 from typing import IO, Any
 
 NETS = ("intersection", "two_lane_road")
@@ -131,6 +136,45 @@ def bench_env_single(net: str, steps: int, overrides: dict[str, Any], name: str)
         "sim_s_per_wall_s": round(sim_s / wall_s, 2),
         "sumo_s_per_wall_s": round((sim_s + timed["resets"] * warmup_s) / wall_s, 2),
     }
+
+
+SAMPLE_CASE = Path(__file__).resolve().parent.parent / "scenarios" / "samples" / "cut_in"
+
+
+def bench_imagination(steps: int, switch: str, decision_steps: int) -> dict[str, Any]:
+    """Random actions on one ImaginationEnv built from the cut-in sample, in this process."""
+    from drarl_sumo.envs.imagination import ImaginationEnv, ImaginationEnvConfig, TrainingCase
+    from drarl_sumo.mcap_io import read_case
+    from drarl_sumo.reasons import ObjectReason, ReasonRecord
+
+    label = json.loads((SAMPLE_CASE / "labels.jsonl").read_text().splitlines()[0])
+    case = read_case(SAMPLE_CASE / label["file"])
+    obj = label["reason_objects"][0]
+    d = case.disengagement_time
+    kind = case.objects.kinds[case.objects.index_of(obj["id"])]
+    reason = ReasonRecord(
+        case.case_id,
+        "",
+        "policy_failure",
+        d,
+        (ObjectReason(obj["id"], kind, obj["onset_time"], d, 0.0, 0.0),),
+    )
+    cfg = ImaginationEnvConfig.from_policy(case.net, switch=switch, decision_steps=decision_steps)
+    env = ImaginationEnv(cfg, [TrainingCase(case, reason)])
+    name = "imagination_single" if decision_steps == 1 else "imagination_decision"
+    row = {
+        "benchmark": name,
+        "net": case.net,
+        "switch": switch,
+        "objects": case.objects.num_objects,
+        "decision_steps": decision_steps,
+        **_common(),
+    }
+    try:
+        timed = _timed_steps(env, _sampled_actions(env.action_space, steps))
+    finally:
+        env.close()
+    return {**row, **timed, "sim_s_per_wall_s": round(steps * decision_steps * 0.1 / timed["wall_s"], 2)}
 
 
 def _rollout_rates(env: Any, steps_per_worker: int) -> tuple[int, int, float]:
@@ -436,6 +480,11 @@ def main(argv: list[str] | None = None) -> int:
         row = bench_env_parallel(net, args.steps)
         drarl[net, "parallel"] = row["sim_s_per_wall_s"]
         emit(row)
+    for switch in ("never", "b|d"):
+        log(f"imagination_single switch={switch}, {args.steps} steps")
+        emit(bench_imagination(args.steps, switch, 1))
+    log(f"imagination_decision switch=b|d, {args.steps} steps")
+    emit(bench_imagination(args.steps, "b|d", 3))
     for hidden, batch in SAC_SETTINGS:
         for threads in SAC_THREADS:
             log(f"sac_updates hidden={hidden} batch={batch} threads={threads}, {args.updates} updates")
