@@ -28,7 +28,7 @@ from drarl_sumo.scenarios.driver import (
 )
 from drarl_sumo.scenarios.generate import opaque_case_id, summarise
 from drarl_sumo.scenarios.labels import CaseLabel, ReasonObject, read_labels, write_labels
-from drarl_sumo.scenarios.runner import ScenarioResult, accept
+from drarl_sumo.scenarios.runner import POST_TAKEOVER_S, ScenarioResult, accept
 from drarl_sumo.scenarios.spec import FamilySpec, ScenarioSpec, family_names, load_family
 from drarl_sumo.sim.ego import ReferenceLine
 
@@ -308,8 +308,9 @@ def test_generate_gives_valid_labelled_cases(generated: dict[str, dict], family:
             "ids"
         ]
         assert case["t0"] <= case["d"] <= case["t1"]
-        assert case["d"] == pytest.approx(case["t1"])  # the recording ends at the disengagement
-        assert case["frames"] <= 201  # record_s = 20 s at 0.1 s
+        # the recording goes on for POST_TAKEOVER_S after the takeover (less when a collision ends it)
+        assert 0.0 <= case["t1"] - case["d"] <= POST_TAKEOVER_S + 1e-6
+        assert case["frames"] <= 201 + round(POST_TAKEOVER_S / 0.1)  # record_s = 20 s at 0.1 s
         if family in ("pedestrian_rush", "cut_in"):
             assert len(lab["reason_objects"]) == 1
             reason = lab["reason_objects"][0]

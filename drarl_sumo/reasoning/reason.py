@@ -415,6 +415,9 @@ def reason_case(
     config = ReasonConfig() if config is None else config
     if model.features is None:
         raise ConfigError("the predictor has no feature settings (train it with `drarl predictor fit`)")
+    if case.num_frames > case.disengagement_frame + 1:
+        # frames after the takeover (the driver's): the reasoning looks up to the takeover only
+        case = case.window(0, case.disengagement_frame + 1)
     scores = score_pairs(case, model, config, keep_samples=keep_samples)
     flagged = trace_back(case, scores, config.e_o, config.persistence)
     objects, reactions = split_reactions(case, flagged, config.reaction_radius_m)

@@ -4,8 +4,13 @@
 observation, action, reward, random background traffic: the interactive models the policy trained
 with) plus the scenario's scripted actor and the pseudo safety driver. Two modes:
 
-- ``generate``: the driver's takeover ends the episode (outcome ``takeover``); the case is the
-  last ``record_s`` seconds before it (a collision counts as a takeover at that moment).
+- ``generate``: the driver takes over (a collision counts as a takeover at that moment) and
+  drives on for :data:`POST_TAKEOVER_S` (braking hard in its lane, as a safety driver does)
+  while the recorder keeps running; then the episode ends (outcome ``takeover``, or the
+  collision that still happened). The case is the last ``record_s`` seconds before the takeover
+  plus those seconds after it: a fleet's recorder does not stop at the takeover, and what the
+  abnormal object did right after it is what an imagination env must replay. The reasoning
+  looks only up to the takeover.
 - ``evaluate``: the driver only watches (its first would-be takeover for a policy failure is
   reported); the episode ends as any traffic episode does (collision | passed | stuck | timeout).
 """
@@ -26,6 +31,12 @@ from drarl_sumo.scenarios.driver import DriverConfig, PseudoSafetyDriver, Takeov
 from drarl_sumo.scenarios.labels import CaseLabel, ReasonObject
 from drarl_sumo.scenarios.spec import ScenarioSpec
 from drarl_sumo.sim.session import Snapshot
+
+#: Seconds recorded after the takeover (the driver brakes; everything else goes on as it does).
+POST_TAKEOVER_S = 3.0
+
+#: The safety driver's action after a takeover: full braking, no steering.
+TAKEOVER_ACTION = np.array([-1.0, 0.0], dtype=np.float32)
 
 #: Creation stamp of generated cases: fixed, so that the same seed gives byte-identical files.
 GENERATED_AT = "2026-01-01T00:00:00+00:00"
@@ -107,9 +118,18 @@ class ScenarioEnv(TrafficEnv):
             self.takeover = self._check_driver(snap)
             if self.takeover is None and outcome == "collision":
                 self.takeover = Takeover(snap.time_s, "policy_failure", ttc_s=0.0)
-        if self.takeover is not None and outcome in ("", "stuck", "timeout"):
+            if self.takeover is not None:
+                self._record_until = self.takeover.time_s + POST_TAKEOVER_S
+        if self.takeover is None or outcome in ("collision", "passed"):
+            return outcome
+        if outcome in ("stuck", "timeout") or snap.time_s >= self._record_until - 1e-6:
             return "takeover"
-        return outcome
+        return ""  # the driver drives on, the recorder keeps running
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self.mode == "generate" and self.takeover is not None:
+            action = TAKEOVER_ACTION  # the safety driver has the wheel
+        return super().step(action)
 
     def _check_driver(self, snap: Snapshot) -> Takeover | None:
         ego = self._ego
@@ -240,7 +260,8 @@ def accept(result: ScenarioResult) -> bool:
 
 
 def case_of(result: ScenarioResult, vehicle_id: str) -> tuple[Case, CaseLabel]:
-    """The case (last ``record_s`` seconds up to the disengagement) and its label."""
+    """The case (the last ``record_s`` seconds up to the disengagement and the
+    :data:`POST_TAKEOVER_S` after it) and its label."""
     rec, spec = result.record, result.spec
     if rec is None:
         raise ConfigError(f"scenario {spec.case_id} has no recording")
@@ -269,10 +290,12 @@ def case_of(result: ScenarioResult, vehicle_id: str) -> tuple[Case, CaseLabel]:
     )
     k_end = full.frame_index(full.disengagement_time) + 1
     k0 = max(0, k_end - round(spec.record_s / rec.dt))
-    case = full.window(k0, k_end).validate()
+    k_stop = k_end + round(POST_TAKEOVER_S / rec.dt)
+    case = full.window(k0, k_stop).validate()
     reasons = reason_objects(result)
     case_ids = set(case.objects.ids)
-    reasons = tuple(r for r in reasons if r.id in case_ids and case.t[0] <= r.onset_time <= case.t[-1])
+    d = case.disengagement_time
+    reasons = tuple(r for r in reasons if r.id in case_ids and case.t[0] <= r.onset_time <= d)
     label = CaseLabel(case.case_id, spec.family, "", reasons)
     return case, label
 
