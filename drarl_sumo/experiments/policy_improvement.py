@@ -104,11 +104,22 @@ def _run_dir(cfg: ExperimentConfig, family: str, method: str, seed: int) -> Path
     return Path(cfg.out) / family / method.replace(":", "_") / f"seed{seed}"
 
 
-def check_datasets(cfg: ExperimentConfig) -> None:
-    """Every suite the experiment needs exists (with the command that makes a missing one)."""
+def suite_complete(folder: Path) -> bool:
+    """Whether ``drarl generate`` finished the suite in ``folder`` (all ``n`` cases accepted)."""
+    report = folder / "generate.json"
+    if not report.is_file():
+        return False
+    data = json.loads(report.read_text())
+    return int(data.get("accepted", 0)) >= int(data.get("n") or 0) > 0
+
+
+def check_datasets(cfg: ExperimentConfig, only: tuple[str, ...] = ("suite", "unseen", "mild")) -> None:
+    """The suites the experiment needs exist (with the command that makes a missing one)."""
     for fam in cfg.families:
         for name, folder in cfg.suites(fam).items():
-            if not (folder / "labels.jsonl").is_file():
+            if name not in only:
+                continue
+            if not suite_complete(folder):
                 gen = fam + ("_mild" if name == "mild" else "")
                 seed = 2 if name == "unseen" else 1
                 command = f"drarl generate {gen} --n 100 --seed {seed} --out {folder}"
@@ -150,6 +161,8 @@ def evaluate(cfg: ExperimentConfig, family: str, policy: str, folder: Path, prog
     file = folder / "evaluation.json"
     done: dict[str, Any] = json.loads(file.read_text()) if file.is_file() else {}
     for name, suite in cfg.suites(family).items():
+        if name not in done and not suite_complete(suite):
+            continue  # not generated yet: evaluated on a later run of the command
         if name not in done:
             t0 = time.perf_counter()
             done[name] = evaluate_suite(policy, suite, progress=progress)
@@ -180,7 +193,7 @@ def run_all(
 
     from drarl_sumo.rl.retrain import RetrainConfig, load_cases, retrain
 
-    check_datasets(cfg)
+    check_datasets(cfg, only=("suite",))  # the training cases; the other suites when they exist
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / "experiment.json", json.dumps(_cfg_json(cfg), indent=1))

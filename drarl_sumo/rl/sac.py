@@ -895,7 +895,7 @@ def fit_critics(
         "frames": frames,
         "updates": updates,
         "seed": seed,
-        "alpha": float(loss.log_alpha.exp()),
+        "alpha": float(loss.log_alpha.detach().exp()),
     }
     out.mkdir(parents=True, exist_ok=True)
     return save_policy(out / "policy.pt", cfg, actor, obs_dim, extra, loss)
