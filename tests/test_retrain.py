@@ -189,7 +189,23 @@ def _smoke(out: str, reasons: str) -> dict[str, Any]:
     shutil.copytree(out, out + "-first")
     retrain(replace(cfg, frames=400), cases, resume=True, progress=False)
     policy = load_policy(out, "two_lane_road")
-    return {"meta": policy.meta, "has_sac": policy.sac_state is not None}
+    # critics for an actor that has none: the actor comes out unchanged, with the whole SAC state
+    from drarl_sumo.rl.policy import original_policy_path
+    from drarl_sumo.rl.sac import fit_critics
+
+    fitted = fit_critics(
+        "original", "two_lane_road", frames=100, updates=10, seed=0, out=Path(out + "-critics")
+    )
+    a = torch.load(fitted, weights_only=True)
+    b = torch.load(original_policy_path("two_lane_road"), weights_only=True)
+    same_actor = all(torch.equal(a["actor"][k], b["actor"][k]) for k in b["actor"])
+    return {
+        "meta": policy.meta,
+        "has_sac": policy.sac_state is not None,
+        "critics_same_actor": same_actor,
+        "critics_keys": sorted(a["sac"]),
+        "critics_meta": json.loads(a["meta"])["critics"],
+    }
 
 
 @pytest.fixture(scope="module")
@@ -220,6 +236,15 @@ def test_a_retrain_writes_a_loadable_policy_config_metrics_and_curve(smoke: dict
     assert [r["frames"] for r in rows] == [100, 200, 300, 400]
     assert (out / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
     assert (out / "offline" / "DONE").is_file()
+
+
+@pytest.mark.sumo
+def test_fit_critics_keeps_the_actor_and_adds_the_sac_state(smoke: dict[str, Any]) -> None:
+    assert smoke["critics_same_actor"]
+    assert "log_alpha" in smoke["critics_keys"]
+    assert any(k.startswith("target_qvalue_network_params") for k in smoke["critics_keys"])
+    assert smoke["critics_meta"]["frames"] == 100
+    assert smoke["critics_meta"]["updates"] == 10
 
 
 @pytest.mark.sumo

@@ -188,6 +188,7 @@ class ImaginationEnv(DrivingEnv):
         super().__init__(on_episode_end)
         self.cases = tuple(cases)
         # per case: object speeds (N, T) and the rows of vehicles and cyclists (follower checks)
+        self._inferred: list[dict[str, Any]] = [{} for _ in self.cases]  # LogReplay's per case
         self._case_speeds = [np.nan_to_num(c.case.objects.speed) for c in self.cases]
         self._case_movers = [
             np.array(
@@ -232,6 +233,7 @@ class ImaginationEnv(DrivingEnv):
             replay_ego=False,
             driver_ranges=cfg.driver_ranges,
             vulnerable_ranges=cfg.vulnerable_ranges,
+            inferred=self._inferred[int(index)],
         )
         self._releases_due(k0)
         self._replay.apply(k0)

@@ -71,7 +71,8 @@ class RetrainConfig:
         policy: ``original`` or a policy file / folder to start from.
         offline_fraction: share of every batch from the starting policy's normal driving.
         offline_frames: how many such transitions are collected.
-        frames_per_batch, utd, batch_size, actor_lr, lr: SAC settings of the fine-tuning.
+        frames_per_batch, utd, batch_size, buffer_size, actor_lr, lr: SAC settings of the
+            fine-tuning (the buffer holds every frame of a default run).
         metrics_every, checkpoint_every: frames between metrics rows / checkpoints.
         num_envs: imagination env worker processes.
         env: ImaginationEnvConfig fields besides those copied from the policy (JSON-able).
@@ -87,6 +88,7 @@ class RetrainConfig:
     frames_per_batch: int = 100
     utd: float = 0.5
     batch_size: int = 256
+    buffer_size: int = 100_000
     actor_lr: float = 5e-5
     lr: float = 3e-4
     metrics_every: int = 1_000
@@ -317,7 +319,7 @@ def retrain(cfg: RetrainConfig, cases: CaseSet, *, resume: bool = False, progres
         critic_prefit_updates=0,
         utd=cfg.utd,
         batch_size=cfg.batch_size,
-        buffer_size=max(cfg.frames, cfg.batch_size),
+        buffer_size=cfg.buffer_size,
         hidden=tuple(policy.meta["hidden"]),
         lr=cfg.lr,
         actor_lr=cfg.actor_lr,

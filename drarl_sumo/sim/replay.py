@@ -17,6 +17,7 @@ import math
 import time
 import zlib
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -105,6 +106,7 @@ class LogReplay:
         replay_ego: bool = True,
         driver_ranges: DriverParamRanges | None = None,
         vulnerable_ranges: VulnerableParamRanges | None = None,
+        inferred: dict[str, Any] | None = None,
     ) -> None:
         if sim.config.net != case.net:
             raise SimError(f"case is on net {case.net!r} but the simulation runs {sim.config.net!r}")
@@ -121,6 +123,10 @@ class LogReplay:
         self.errors = ReplayErrors()
         self._routes: dict[str, tuple[str, ...]] = {}
         self._keep_route: dict[str, int] = {}
+        # routes and walks inferred from the log depend on the case only: a caller replaying the
+        # same case again (every episode of an imagination env) passes the same dict, and the
+        # inference (most of a reset's time) runs once per object
+        self._inferred: dict[str, Any] = {} if inferred is None else inferred
         self.driver_ranges = driver_ranges or DriverParamRanges()
         self.vulnerable_ranges = vulnerable_ranges or VulnerableParamRanges()
 
@@ -367,10 +373,12 @@ class LogReplay:
         person lags behind its log); and SUMO 1.28 can crash when ``person.moveToXY`` puts a
         person onto a crossing its walk does not lead through.
         """
-        obj = self.objects
-        v = obj.valid[i]
-        _, edges = infer_walk(self.case.net, obj.x[i, v], obj.y[i, v])
-        return edges
+        key = ("walk", self.objects.ids[i])
+        if key not in self._inferred:
+            obj = self.objects
+            v = obj.valid[i]
+            self._inferred[key] = infer_walk(self.case.net, obj.x[i, v], obj.y[i, v])[1]
+        return self._inferred[key]
 
     def _log_route(self, i: int) -> tuple[str, ...]:
         """Route of a replayed vehicle: the edges its logged track drives along, on to a sink.
@@ -381,18 +389,21 @@ class LogReplay:
         replayed with ``keepRoute=2`` (nearest edge) and gets its route at release.
         """
         obj, oid = self.objects, self.objects.ids[i]
-        vclass = _VCLASS[obj.kinds[i]]
-        v = obj.valid[i]
-        route = infer_route(self.case.net, obj.x[i, v], obj.y[i, v], obj.yaw[i, v], vclass)
-        if route:
-            route = extend_to_sink(self.case.net, route, get_layout(self.case.net).sinks, vclass)
-            self._keep_route[oid] = 3
-        else:
-            m = nearest_lane(
-                self.case.net, float(obj.x[i, v][0]), float(obj.y[i, v][0]), vclass, normal_only=True
-            )
-            route = (m.edge_id,)
-            self._keep_route[oid] = 2
+        key = ("route", oid)
+        if key not in self._inferred:
+            vclass = _VCLASS[obj.kinds[i]]
+            v = obj.valid[i]
+            route = infer_route(self.case.net, obj.x[i, v], obj.y[i, v], obj.yaw[i, v], vclass)
+            if route:
+                route = extend_to_sink(self.case.net, route, get_layout(self.case.net).sinks, vclass)
+                keep = 3
+            else:
+                m = nearest_lane(
+                    self.case.net, float(obj.x[i, v][0]), float(obj.y[i, v][0]), vclass, normal_only=True
+                )
+                route, keep = (m.edge_id,), 2
+            self._inferred[key] = (route, keep)
+        route, self._keep_route[oid] = self._inferred[key]
         self._routes[oid] = route
         return route
 
