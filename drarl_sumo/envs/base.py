@@ -44,7 +44,7 @@ from drarl_sumo.envs.common import (
     road_is_free_rel,
 )
 from drarl_sumo.errors import SimError
-from drarl_sumo.sim.ego import Ego, ReferenceLine
+from drarl_sumo.sim.ego import Ego, EgoLimits, ReferenceLine
 from drarl_sumo.sim.geometry import boxes_overlap
 from drarl_sumo.sim.record import TrackRecorder
 from drarl_sumo.sim.session import SimConfig, Snapshot, SumoSim
@@ -413,6 +413,12 @@ class DrivingEnv(gym.Env):
             )
         )
         self._recorder = None
+
+
+def driving_ego_limits() -> EgoLimits:
+    """The ego's limits in every driving env: urban top speed (50 km/h), lateral offset inside
+    the 3.2 m lane."""
+    return EgoLimits(max_speed_mps=13.89, d_min_m=-0.7, d_max_m=0.7)
 
 
 def route_turn(reference: ReferenceLine) -> float:

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from drarl_sumo.cases import Case
-from drarl_sumo.envs.base import DrivingEnv, EpisodeRecord, EpisodeStart, route_turn
+from drarl_sumo.envs.base import DrivingEnv, EpisodeRecord, EpisodeStart, driving_ego_limits, route_turn
 from drarl_sumo.envs.common import ActionConfig, ObservationConfig, RewardConfig, StuckRule
 from drarl_sumo.envs.traffic import TrafficEnvConfig
 from drarl_sumo.errors import ConfigError, SimError
@@ -104,9 +104,7 @@ class ImaginationEnvConfig:
     action: ActionConfig = field(default_factory=ActionConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     stuck: StuckRule = field(default_factory=StuckRule)
-    ego_limits: EgoLimits = field(
-        default_factory=lambda: EgoLimits(max_speed_mps=13.89, d_min_m=-0.7, d_max_m=0.7)
-    )
+    ego_limits: EgoLimits = field(default_factory=driving_ego_limits)
     pass_beyond_m: float = 30.0
     after_log_s: float = 20.0
     follower_gap_s: float = 1.0

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from drarl_sumo.envs.base import DrivingEnv, EpisodeRecord, EpisodeStart, route_turn
+from drarl_sumo.envs.base import DrivingEnv, EpisodeRecord, EpisodeStart, driving_ego_limits, route_turn
 from drarl_sumo.envs.common import ActionConfig, ObservationConfig, RewardConfig, StuckRule
 from drarl_sumo.errors import ConfigError, SimError
 from drarl_sumo.sim.ego import Ego, EgoLimits, EgoState
@@ -65,9 +65,7 @@ class TrafficEnvConfig:
     action: ActionConfig = field(default_factory=ActionConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     stuck: StuckRule = field(default_factory=StuckRule)
-    ego_limits: EgoLimits = field(
-        default_factory=lambda: EgoLimits(max_speed_mps=13.89, d_min_m=-0.7, d_max_m=0.7)
-    )
+    ego_limits: EgoLimits = field(default_factory=driving_ego_limits)
 
     def __post_init__(self) -> None:
         if self.decision_steps < 1:
