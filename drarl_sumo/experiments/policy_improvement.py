@@ -158,6 +158,7 @@ def evaluate(cfg: ExperimentConfig, family: str, policy: str, folder: Path, prog
     from drarl_sumo.rl.policy import load_policy
     from drarl_sumo.scenarios.generate import evaluate_suite
 
+    folder.mkdir(parents=True, exist_ok=True)
     file = folder / "evaluation.json"
     done: dict[str, Any] = json.loads(file.read_text()) if file.is_file() else {}
     for name, suite in cfg.suites(family).items():
@@ -411,7 +412,8 @@ def _plot_curves(cfg: ExperimentConfig, png: Path) -> None:
         ax.set_ylabel("pass rate (last 50 episodes)")
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
     if any_curve:
         fig.tight_layout()
         fig.savefig(png, dpi=100)

@@ -1,0 +1,123 @@
+"""drarl_sumo.experiments.policy_improvement without SUMO: the evaluations are faked, the
+bookkeeping is real (folders, caching, resuming, incomplete suites, the tables and figures)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from drarl_sumo.errors import ConfigError
+from drarl_sumo.experiments import policy_improvement as pi
+
+
+def _suite(folder: Path, n: int, accepted: int) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "generate.json").write_text(json.dumps({"n": n, "accepted": accepted}))
+    (folder / "labels.jsonl").write_text("")
+    return folder
+
+
+def _rates(pass_rate: float) -> dict[str, Any]:
+    return {
+        "pass_rate": pass_rate,
+        "collision_rate": 1 - pass_rate,
+        "stuck_rate": 0.0,
+        "timeout_rate": 0.0,
+        "mean_reward": 5 * pass_rate,
+        "mean_pass_time_s": 12.0,
+    }
+
+
+@pytest.fixture
+def fakes(monkeypatch: pytest.MonkeyPatch) -> list[tuple[str, str]]:
+    """Fake closed-loop evaluations; returns the log of calls ``(kind, what)``."""
+    calls: list[tuple[str, str]] = []
+
+    def suite(policy: str, folder: Path, progress: bool = True) -> dict[str, Any]:
+        calls.append(("suite", Path(folder).name))
+        return _rates(0.5)
+
+    def traffic(policy: Any, net: str, episodes: int, seed: int, **_: Any) -> dict[str, Any]:
+        calls.append(("traffic", net))
+        return _rates(0.99)
+
+    class _Policy:
+        env_overrides: dict[str, Any] = {}  # noqa: RUF012
+
+    import drarl_sumo.rl.evaluate as ev
+    import drarl_sumo.rl.policy as pol
+    import drarl_sumo.scenarios.generate as gen
+
+    monkeypatch.setattr(gen, "evaluate_suite", suite)
+    monkeypatch.setattr(ev, "evaluate_policy", traffic)
+    monkeypatch.setattr(pol, "load_policy", lambda spec, net=None: _Policy())
+    return calls
+
+
+def test_evaluate_makes_its_folder_caches_each_part_and_waits_for_incomplete_suites(
+    tmp_path: Path, fakes: list[tuple[str, str]]
+) -> None:
+    data = tmp_path / "data"
+    _suite(data / "pedestrian_rush", 100, 100)
+    _suite(data / "pedestrian_rush_mild", 100, 40)  # still being generated
+    cfg = pi.ExperimentConfig(out=str(tmp_path / "out"), families=("pedestrian_rush",), datasets=str(data))
+    folder = tmp_path / "out" / "pedestrian_rush" / "original"  # does not exist yet
+    first = pi.evaluate(cfg, "pedestrian_rush", "original", folder, progress=False)
+    assert set(first) == {"suite", "traffic"}  # unseen missing, mild incomplete: left for later
+    assert json.loads((folder / "evaluation.json").read_text()).keys() == first.keys()
+    _suite(data / "pedestrian_rush_mild", 100, 100)
+    _suite(data / "pedestrian_rush_seed2", 100, 100)
+    calls_before = len(fakes)
+    second = pi.evaluate(cfg, "pedestrian_rush", "original", folder, progress=False)
+    assert set(second) == {"suite", "unseen", "mild", "traffic"}
+    # only the two new parts ran
+    assert fakes[calls_before:] == [("suite", "pedestrian_rush_seed2"), ("suite", "pedestrian_rush_mild")]
+
+
+def test_a_missing_training_suite_names_the_command_that_makes_it(tmp_path: Path) -> None:
+    cfg = pi.ExperimentConfig(out=str(tmp_path), families=("cut_in",), datasets=str(tmp_path / "none"))
+    with pytest.raises(ConfigError, match="drarl generate cut_in --n 100 --seed 1"):
+        pi.check_datasets(cfg, only=("suite",))
+
+
+def test_unknown_families_are_config_errors(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="casual"):
+        pi.ExperimentConfig(out=str(tmp_path), families=("casual",))
+
+
+def test_the_runs_are_table_methods_per_seed_then_the_fixed_moments(tmp_path: Path) -> None:
+    cfg = pi.ExperimentConfig(out=str(tmp_path), families=("cut_in",), seeds=2)
+    runs = cfg.runs()
+    assert runs[:6] == [
+        ("cut_in", "sac-replay", 0),
+        ("cut_in", "random-reason", 0),
+        ("cut_in", "drarl", 0),
+        ("cut_in", "sac-replay", 1),
+        ("cut_in", "random-reason", 1),
+        ("cut_in", "drarl", 1),
+    ]
+    assert runs[6:] == [("cut_in", f"frarl:{s:g}", 0) for s in (0, 1, 2, 3)]
+
+
+def test_the_report_tables_finished_runs_with_mean_and_sd(tmp_path: Path) -> None:
+    cfg = pi.ExperimentConfig(out=str(tmp_path), families=("pedestrian_rush",), seeds=2)
+    full = {"suite": _rates(0.8), "unseen": _rates(0.7), "mild": _rates(1.0), "traffic": _rates(0.99)}
+    for seed, p in ((0, 0.8), (1, 0.9)):
+        folder = tmp_path / "pedestrian_rush" / "drarl" / f"seed{seed}"
+        folder.mkdir(parents=True)
+        (folder / "evaluation.json").write_text(json.dumps({**full, "suite": _rates(p)}))
+    half = tmp_path / "pedestrian_rush" / "sac-replay" / "seed0"
+    half.mkdir(parents=True)
+    (half / "evaluation.json").write_text(json.dumps({"suite": _rates(0.5)}))  # unfinished: left out
+    results = pi.write_report(cfg)
+    rows = results["pedestrian_rush"]["methods"]
+    assert set(rows) == {"drarl"}
+    assert len(rows["drarl"]) == 2
+    table = (tmp_path / "table3.md").read_text()
+    assert "| drarl | 2 | 85 ± 7% |" in table
+    assert "82% / 0%" in table  # the paper's row beside it
+    assert (tmp_path / "frarl.png").read_bytes()[:4] == b"\x89PNG"
+    assert json.loads((tmp_path / "results.json").read_text()) == json.loads(json.dumps(results))
