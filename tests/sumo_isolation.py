@@ -39,10 +39,15 @@ def run_isolated(fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
             the cause); ``concurrent.futures.process.BrokenProcessPool`` when the child died;
             ``TimeoutError`` after :data:`TIMEOUT_S`.
     """
+    return run_isolated_within(TIMEOUT_S, fn, *args, **kwargs)
+
+
+def run_isolated_within(timeout_s: float, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+    """:func:`run_isolated` with its own bound [s] (a child that trains, on a busy machine)."""
     ctx = multiprocessing.get_context("spawn")
     pool = ProcessPoolExecutor(max_workers=1, mp_context=ctx)
     try:
-        return pool.submit(fn, *args, **kwargs).result(timeout=TIMEOUT_S)
+        return pool.submit(fn, *args, **kwargs).result(timeout=timeout_s)
     except TimeoutError:
         # a hung SUMO would block shutdown(wait=True): end our own worker first
         for proc in list(getattr(pool, "_processes", {}).values()):

@@ -5,14 +5,12 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
 import torch
-from sumo_isolation import run_isolated
+from sumo_isolation import run_isolated_within
 
 from drarl_sumo.cli import main as drarl
 from drarl_sumo.mcap_io import read_case
@@ -168,7 +166,7 @@ def test_drarl_skips_casual_cases_and_refuses_when_all_are(tmp_path: Path) -> No
 
 
 def _smoke(out: str, reasons: str) -> dict[str, Any]:
-    """300 frames of drarl on the cut-in sample, then a resume to 400."""
+    """200 frames of drarl on the cut-in sample, then a resume to 300."""
     from dataclasses import replace
 
     from drarl_sumo.rl.policy import load_policy
@@ -177,24 +175,26 @@ def _smoke(out: str, reasons: str) -> dict[str, Any]:
     cases = load_cases([str(CUT_IN)], "drarl", reasons)
     cfg = RetrainConfig(
         method="drarl",
-        frames=300,
+        frames=200,
         seed=0,
         out=out,
-        offline_frames=200,
-        batch_size=64,
+        offline_frames=100,
+        batch_size=32,
+        inline_env=True,  # no worker start-up: SUMO runs in this child
+        utd=0.1,  # 30 updates in all: an update costs ~0.1 s on a busy machine
         metrics_every=100,
         checkpoint_every=100,
     )
     retrain(cfg, cases, progress=False)
     shutil.copytree(out, out + "-first")
-    retrain(replace(cfg, frames=400), cases, resume=True, progress=False)
+    retrain(replace(cfg, frames=300), cases, resume=True, progress=False)
     policy = load_policy(out, "two_lane_road")
     # critics for an actor that has none: the actor comes out unchanged, with the whole SAC state
     from drarl_sumo.rl.policy import original_policy_path
     from drarl_sumo.rl.sac import fit_critics
 
     fitted = fit_critics(
-        "original", "two_lane_road", frames=100, updates=10, seed=0, out=Path(out + "-critics")
+        "original", "two_lane_road", frames=50, updates=5, seed=0, out=Path(out + "-critics")
     )
     a = torch.load(fitted, weights_only=True)
     b = torch.load(original_policy_path("two_lane_road"), weights_only=True)
@@ -216,7 +216,7 @@ def smoke(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     reasons = root / "reasons.jsonl"
     reasons.write_text(_reason_line(CUT_IN, obj["id"], obj["onset_time"]) + "\n")
     out = root / "run"
-    result = run_isolated(_smoke, str(out), str(reasons))
+    result = run_isolated_within(300.0, _smoke, str(out), str(reasons))  # it trains: on a busy machine 2 min
     return {"out": out, "first": Path(str(out) + "-first"), **result}
 
 
@@ -224,7 +224,7 @@ def smoke(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 def test_a_retrain_writes_a_loadable_policy_config_metrics_and_curve(smoke: dict[str, Any]) -> None:
     out = smoke["out"]
     assert smoke["has_sac"]
-    assert smoke["meta"]["frames"] == 400
+    assert smoke["meta"]["frames"] == 300
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["method"] == "drarl"
     assert cfg["switch"] == "b|d"
@@ -233,7 +233,7 @@ def test_a_retrain_writes_a_loadable_policy_config_metrics_and_curve(smoke: dict
     assert cfg["cases"][0]["reason"]["objects"][0]["id"] == "bg_veh24"
     assert cfg["offline_fraction"] > 0  # the forgetting guard is on and its share recorded
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
-    assert [r["frames"] for r in rows] == [100, 200, 300, 400]
+    assert [r["frames"] for r in rows] == [100, 200, 300]
     assert (out / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
     assert (out / "offline" / "DONE").is_file()
 
@@ -243,30 +243,24 @@ def test_fit_critics_keeps_the_actor_and_adds_the_sac_state(smoke: dict[str, Any
     assert smoke["critics_same_actor"]
     assert "log_alpha" in smoke["critics_keys"]
     assert any(k.startswith("target_qvalue_network_params") for k in smoke["critics_keys"])
-    assert smoke["critics_meta"]["frames"] == 100
-    assert smoke["critics_meta"]["updates"] == 10
+    assert smoke["critics_meta"]["frames"] == 50
+    assert smoke["critics_meta"]["updates"] == 5
 
 
 @pytest.mark.sumo
 def test_a_retrain_resumes_where_it_stopped(smoke: dict[str, Any]) -> None:
     first = torch.load(smoke["first"] / "ckpt.pt", weights_only=True)["counters"]
     last = torch.load(smoke["out"] / "ckpt.pt", weights_only=True)["counters"]
-    assert first["frames"] == 300
-    assert last["frames"] == 400
+    assert first["frames"] == 200
+    assert last["frames"] == 300
     assert last["updates"] > first["updates"]
 
 
 @pytest.mark.sumo
 def test_evaluate_policy_loads_a_retrained_policy(smoke: dict[str, Any]) -> None:
-    """The folder is what `drarl evaluate-policy --policy DIR` takes (checked without SUMO: it loads)."""
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-c",
-            f"from drarl_sumo.rl.policy import load_policy; load_policy({str(smoke['out'])!r}, 'two_lane_road')",  # noqa: E501
-        ],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-    assert proc.returncode == 0, proc.stderr
+    """The folder is what `drarl evaluate-policy --policy DIR` loads (loading starts no SUMO)."""
+    from drarl_sumo.rl.policy import load_policy
+
+    policy = load_policy(smoke["out"], "two_lane_road")
+    assert policy.meta["frames"] == 300
+    assert policy.sac_state is not None

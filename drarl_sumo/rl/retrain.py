@@ -75,6 +75,7 @@ class RetrainConfig:
             fine-tuning (the buffer holds every frame of a default run).
         metrics_every, checkpoint_every: frames between metrics rows / checkpoints.
         num_envs: imagination env worker processes.
+        inline_env: one env in the learner's process instead (see ``SACConfig.inline_env``).
         env: ImaginationEnvConfig fields besides those copied from the policy (JSON-able).
     """
 
@@ -94,6 +95,7 @@ class RetrainConfig:
     metrics_every: int = 1_000
     checkpoint_every: int = 2_500
     num_envs: int = 1
+    inline_env: bool = False
     env: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -314,6 +316,7 @@ def retrain(cfg: RetrainConfig, cases: CaseSet, *, resume: bool = False, progres
         seed=cfg.seed,
         out=cfg.out,
         num_envs=cfg.num_envs,
+        inline_env=cfg.inline_env,
         frames_per_batch=cfg.frames_per_batch,
         init_random_frames=0,
         critic_prefit_updates=0,

@@ -93,6 +93,9 @@ class SACConfig:
             learns (so the first actor updates follow a critic that has seen good drives).
         history: record every episode's trajectories (the paper's data D) under ``out/history``.
         torch_threads: intra-op threads of the learner.
+        inline_env: run a single env (``num_envs = 1``) in the learner's process (TorchRL
+            ``SerialEnv``) instead of a worker process: no worker start-up (tests), but SUMO and
+            the learner then share one core.
         env_overrides: TrafficEnvConfig fields to override (JSON-able).
     """
 
@@ -118,6 +121,7 @@ class SACConfig:
     actor_lr: float = 1e-4
     history: bool = True
     torch_threads: int = 1
+    inline_env: bool = False
     env_overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -212,13 +216,16 @@ def make_torchrl_env(factory: EnvFactory, worker: int, seed: int | None = None):
 
 
 def make_environment(cfg: SACConfig, factory: EnvFactory, *, seed_offset: int = 0):
-    """``cfg.num_envs`` SUMO worker processes behind a TorchRL ParallelEnv."""
-    from torchrl.envs import ParallelEnv
+    """``cfg.num_envs`` SUMO worker processes behind a TorchRL ParallelEnv (or, with
+    ``inline_env`` and one env, that env in this process)."""
+    from torchrl.envs import ParallelEnv, SerialEnv
 
     factories = [
         functools.partial(make_torchrl_env, factory, w, cfg.seed * 1000 + seed_offset + w)
         for w in range(cfg.num_envs)
     ]
+    if cfg.inline_env and cfg.num_envs == 1:
+        return SerialEnv(1, factories)
     return ParallelEnv(cfg.num_envs, factories, mp_start_method="spawn")
 
 
@@ -866,6 +873,7 @@ def fit_critics(
             "num_envs": 1,
             "history": False,
             "buffer_size": max(frames, base.batch_size),
+            "frames_per_batch": min(base.frames_per_batch, frames),
         }
     )
     _seed_everything(cfg)
