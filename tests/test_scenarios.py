@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sumo_isolation import run_isolated
+from sumo_isolation import run_isolated, run_isolated_within
 
 from drarl_sumo import cli
 from drarl_sumo.errors import CaseFormatError, ConfigError
@@ -277,15 +277,32 @@ def generate_and_check(family: str, n: int, seed: int, out: str) -> dict:
     }
 
 
+def generate_many(jobs: list[tuple[str, int, int, str]]) -> list[dict]:
+    """:func:`generate_and_check` for each ``(family, n, seed, out)``, in one spawned process
+    (one start-up for all: each generation opens and closes its own SUMO)."""
+    return [generate_and_check(*job) for job in jobs]
+
+
 @pytest.fixture(scope="module")
 def generated(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict]:
     root = tmp_path_factory.mktemp("gen")
+    jobs = [(f, 2 if f in ("pedestrian_rush", "casual") else 1, 5, str(root / f)) for f in FAMILIES]
     out = {}
-    for family in FAMILIES:
-        n = 2 if family in ("pedestrian_rush", "casual") else 1
-        out[family] = run_isolated(generate_and_check, family, n, 5, str(root / family))
-        out[family]["folder"] = str(root / family)
+    for (family, *_, folder), result in zip(
+        jobs, run_isolated_within(300.0, generate_many, jobs), strict=True
+    ):
+        out[family] = {**result, "folder": folder}
     return out
+
+
+@pytest.fixture(scope="module")
+def regenerated(generated: dict[str, dict], tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict]:
+    """The two abnormal families generated again with the same seed, and pedestrian_rush with another."""
+    root = tmp_path_factory.mktemp("again")
+    jobs = [(f, len(generated[f]["labels"]), 5, str(root / f)) for f in ("pedestrian_rush", "cut_in")]
+    jobs.append(("pedestrian_rush", 1, 6, str(root / "other")))
+    again = run_isolated_within(300.0, generate_many, jobs)
+    return {"pedestrian_rush": again[0], "cut_in": again[1], "other": again[2]}
 
 
 @pytest.mark.parametrize("family", FAMILIES)
@@ -325,11 +342,11 @@ def test_generate_refuses_to_mix_datasets(generated: dict[str, dict]) -> None:
 
 
 @pytest.mark.parametrize("family", ["pedestrian_rush", "cut_in"])
-def test_generate_is_deterministic(generated: dict[str, dict], tmp_path: Path, family: str) -> None:
-    n = len(generated[family]["labels"])
-    again = run_isolated(generate_and_check, family, n, 5, str(tmp_path / "again"))
-    assert again["digest"] == generated[family]["digest"]
-    other = run_isolated(generate_and_check, "pedestrian_rush", 1, 6, str(tmp_path / "other"))
+def test_generate_is_deterministic(
+    generated: dict[str, dict], regenerated: dict[str, dict], family: str
+) -> None:
+    assert regenerated[family]["digest"] == generated[family]["digest"]
+    other = regenerated["other"]  # another seed, other cases
     assert other["labels"][0]["case_id"] != generated["pedestrian_rush"]["labels"][0]["case_id"]
 
 
