@@ -22,6 +22,7 @@ later episode; one env per process (libsumo), so parallel envs run in worker pro
 
 from __future__ import annotations
 
+import abc
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -92,7 +93,7 @@ class EpisodeStart:
     info: dict[str, Any]
 
 
-class DrivingEnv(gym.Env):
+class DrivingEnv(gym.Env, abc.ABC):
     """Gymnasium env: the ego drives, SUMO moves the world (see the module docstring).
 
     Subclasses set ``self.config`` (with ``net``, ``decision_steps``, ``observation``, ``action``,
@@ -122,9 +123,9 @@ class DrivingEnv(gym.Env):
         self.last_hits: tuple[str, ...] = ()
 
     # ------------------------------------------------------------------ the hooks
+    @abc.abstractmethod
     def _populate(self, sim: SumoSim, rng: np.random.Generator, options: dict[str, Any]) -> EpisodeStart:
         """Fill the freshly (re)loaded simulation and spawn the ego (before the first step)."""
-        raise NotImplementedError
 
     def _world_step(self) -> None:
         """Move the world for the coming SUMO step (after the ego's pose is pushed)."""
