@@ -432,3 +432,23 @@ def test_idm_prior_output_is_in_range_for_any_observation_and_batch_shape() -> N
     assert bool(torch.isfinite(a).all())
     assert prior(obs[0, 0]).shape == (2,)
     assert EGO_FEATURES + cfg.k_nearest * OBJECT_FEATURES == n
+
+
+def test_a_mixed_batch_draws_its_share_from_each_buffer_without_warnings() -> None:
+    """The two buffers are sampled with explicit sizes (a size fixed at construction as well made
+    TorchRL warn at every one of the thousands of draws of a fine-tuning run)."""
+    import warnings
+
+    from tensordict import TensorDict
+
+    cfg = sac.SACConfig(net="intersection", batch_size=8, buffer_size=32)
+    online, offline = sac.make_replay_buffer(cfg), sac.make_replay_buffer(cfg)
+    online.extend(TensorDict({"source": torch.zeros(20)}, [20]))
+    offline.extend(TensorDict({"source": torch.ones(20)}, [20]))
+    setup = sac.TrainingSetup(offline=offline, offline_fraction=0.25)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        batch = sac.sample_batch(cfg, online, setup)
+        plain = sac.sample_batch(cfg, online, sac.TrainingSetup())
+    assert batch.shape == (8,) and float(batch["source"].sum()) == 2.0
+    assert plain.shape == (8,) and float(plain["source"].sum()) == 0.0

@@ -73,6 +73,8 @@ class RetrainConfig:
         offline_frames: how many such transitions are collected.
         frames_per_batch, utd, batch_size, buffer_size, actor_lr, lr: SAC settings of the
             fine-tuning (the buffer holds every frame of a default run).
+        residual_l2: weight of the penalty on the actor's correction of its IDM prior (None:
+            the starting policy's pretraining value).
         metrics_every, checkpoint_every: frames between metrics rows / checkpoints.
         num_envs: imagination env worker processes.
         inline_env: one env in the learner's process instead (see ``SACConfig.inline_env``).
@@ -92,6 +94,7 @@ class RetrainConfig:
     buffer_size: int = 100_000
     actor_lr: float = 5e-5
     lr: float = 3e-4
+    residual_l2: float | None = None
     metrics_every: int = 1_000
     checkpoint_every: int = 2_500
     num_envs: int = 1
@@ -328,7 +331,7 @@ def retrain(cfg: RetrainConfig, cases: CaseSet, *, resume: bool = False, progres
         actor_lr=cfg.actor_lr,
         gamma=float(base.get("gamma", 0.98)),
         tau=float(base.get("tau", 0.005)),
-        residual_l2=float(base.get("residual_l2", 10.0)),
+        residual_l2=float(base.get("residual_l2", 10.0)) if cfg.residual_l2 is None else cfg.residual_l2,
         metrics_every=cfg.metrics_every,
         checkpoint_every=cfg.checkpoint_every,
         history=False,
@@ -385,7 +388,7 @@ def normal_driving(
         make_environment,
     )
 
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(frames), batch_size=sac_cfg.batch_size)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(frames))  # sampled with explicit sizes
     if (folder / "DONE").is_file():
         rb.loads(folder)
         return rb

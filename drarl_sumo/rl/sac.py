@@ -290,10 +290,14 @@ def make_optimizers(cfg: SACConfig, loss: nn.Module) -> dict[str, torch.optim.Op
 
 
 def make_replay_buffer(cfg: SACConfig):
-    """Uniform replay over the most recent ``buffer_size`` frames."""
+    """Uniform replay over the most recent ``buffer_size`` frames.
+
+    No batch size is fixed here: every ``sample`` names its own (a mixed batch draws two sizes,
+    and a size given at both places makes TorchRL warn at every draw).
+    """
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-    return TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size), batch_size=cfg.batch_size)
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size))
 
 
 def make_collector(
@@ -583,7 +587,7 @@ def pretrain_from_buffer(
     """Fit the critics to the warm-up data (targets from the current actor; actor and temperature
     are left alone)."""
     for _ in range(cfg.critic_prefit_updates):
-        ld = loss(rb.sample())
+        ld = loss(rb.sample(cfg.batch_size))
         optims["critic"].zero_grad()
         ld["loss_qvalue"].backward()
         optims["critic"].step()
@@ -685,7 +689,7 @@ def _seed_everything(cfg: SACConfig) -> None:
 def sample_batch(cfg: SACConfig, rb: Any, setup: TrainingSetup) -> TensorDict:
     """One training batch: from ``rb``, or ``offline_fraction`` of it from ``setup.offline``."""
     if not setup.mixing:
-        return rb.sample()
+        return rb.sample(cfg.batch_size)
     n_off = round(cfg.batch_size * setup.offline_fraction)
     parts = [rb.sample(cfg.batch_size - n_off)] if n_off < cfg.batch_size else []
     if n_off:
@@ -889,7 +893,7 @@ def fit_critics(
     finally:
         collector.shutdown()
     for _ in range(updates):
-        ld = loss(rb.sample())
+        ld = loss(rb.sample(cfg.batch_size))
         optims["critic"].zero_grad()
         optims["alpha"].zero_grad()
         (ld["loss_qvalue"] + ld["loss_alpha"]).backward()
