@@ -97,6 +97,26 @@ def test_the_switch_frame_of_each_mode() -> None:
     assert set(modes) == {"b", "d"}
 
 
+def test_an_episode_starts_when_a_reason_object_comes_into_view() -> None:
+    """The rusher waits at its kerb from the log's first frame, 200 m down the road: the episode
+    starts when it is first within the observation radius of the logged ego (or the radius
+    given), and at its first frame in the log with an infinite radius."""
+    tc = _training("pedestrian_rush")
+    case = tc.case
+    row = case.objects.index_of(tc.reason_ids[0])
+    dist = np.hypot(case.objects.x[row] - case.ego.x, case.objects.y[row] - case.ego.y)
+    for radius, expected_radius in ((None, 50.0), (30.0, 30.0)):
+        env = ImaginationEnv(ImaginationEnvConfig.from_policy(case.net, appearance_radius_m=radius), [tc])
+        k0 = env._appearance_frame(tc)
+        assert dist[k0] <= expected_radius < dist[k0 - 1]
+    first = int(case.objects.first_frames()[row])
+    assert dist[first] > 50.0  # in the log long before it is in view
+    far = ImaginationEnv(ImaginationEnvConfig.from_policy(case.net, appearance_radius_m=float("inf")), [tc])
+    assert far._appearance_frame(tc) == first
+    with pytest.raises(ConfigError, match="appearance_radius_m"):
+        ImaginationEnvConfig(net=case.net, appearance_radius_m=0.0)
+
+
 def test_a_case_without_reason_replays_every_object() -> None:
     tc = TrainingCase(_training("cut_in").case, None)
     env = ImaginationEnv(ImaginationEnvConfig.from_policy("two_lane_road", switch="b"), [tc])

@@ -6,7 +6,12 @@ env (both are a :class:`~drarl_sumo.envs.base.DrivingEnv`), so the original poli
 unchanged. Per episode (seeded):
 
 - a training case is drawn; the world starts at frame ``k0``, the logged state when the reason
-  objects first appear (the paper's initial state; frame 0 without reason objects);
+  objects first appear (the paper's initial state; frame 0 without reason objects). "Appear"
+  means to the policy: the first frame a reason object is within ``appearance_radius_m`` of the
+  logged ego (default: the observation radius, beyond which the policy cannot see it). A log
+  holds the whole world, so a rusher waiting at a kerb 200 m down the road is in it from its
+  first frame; starting there would give the ego 20 s of unrelated driving in which its timing
+  drifts from the log's, and the replayed reason would then miss it by seconds;
 - the ego starts from its logged pose and speed at ``k0`` and is driven by the policy along the
   case's ego route;
 - objects outside the reason set are log-replayed (``V^r``); a reason object is log-replayed
@@ -90,6 +95,8 @@ class ImaginationEnvConfig:
         switch: when reason objects are released (see the module docstring).
         decision_steps, observation, action, reward, stuck, ego_limits: as the traffic env's
             (:meth:`from_policy` copies them from the policy's env settings).
+        appearance_radius_m: a reason object appears when it is this close to the logged ego
+            [m] (None: the observation radius; ``inf``: its first frame in the log).
         pass_beyond_m: passed = this far past the logged ego's position at ``d`` [m].
         after_log_s: the time limit after the log ends [s].
         follower_gap_s: a replayed follower closer than this time gap is released [s].
@@ -105,6 +112,7 @@ class ImaginationEnvConfig:
     reward: RewardConfig = field(default_factory=RewardConfig)
     stuck: StuckRule = field(default_factory=StuckRule)
     ego_limits: EgoLimits = field(default_factory=driving_ego_limits)
+    appearance_radius_m: float | None = None
     pass_beyond_m: float = 30.0
     after_log_s: float = 20.0
     follower_gap_s: float = 1.0
@@ -116,6 +124,8 @@ class ImaginationEnvConfig:
         parse_switch(self.switch)
         if self.decision_steps < 1:
             raise ConfigError(f"decision_steps must be >= 1, got {self.decision_steps!r}")
+        if self.appearance_radius_m is not None and not self.appearance_radius_m > 0:
+            raise ConfigError(f"appearance_radius_m must be > 0, got {self.appearance_radius_m!r}")
         if self.pass_beyond_m < 0 or self.after_log_s <= 0:
             raise ConfigError("pass_beyond_m must be >= 0 and after_log_s > 0")
 
@@ -211,10 +221,7 @@ class ImaginationEnv(DrivingEnv):
         case = tc.case
         T = case.num_frames
         kd = min(case.disengagement_frame, T - 1)
-        rows = [case.objects.index_of(oid) for oid in tc.reason_ids]
-        first = case.objects.first_frames()
-        k0 = int(min(first[r] for r in rows)) if rows else 0
-        k0 = min(max(k0, 0), kd)
+        k0 = min(max(self._appearance_frame(tc), 0), kd)
         mode, switch_at = self._switch_frames(tc, k0, kd, rng, options.get("mode"))
         self._case, self._k, self._k_end = case, k0, T - 1
         self._speeds = self._case_speeds[int(index)]
@@ -277,6 +284,23 @@ class ImaginationEnv(DrivingEnv):
                 "start_time": float(case.t[k0]),
             },
         )
+
+    def _appearance_frame(self, tc: TrainingCase) -> int:
+        """The first frame a reason object is within the appearance radius of the logged ego
+        (0 without reason objects; its first frame in the log if it never comes that close)."""
+        case = tc.case
+        rows = [case.objects.index_of(oid) for oid in tc.reason_ids]
+        if not rows:
+            return 0
+        obj = case.objects
+        radius = self.config.appearance_radius_m
+        if radius is None:
+            radius = self.config.observation.radius_m
+        dist = np.hypot(obj.x[rows] - case.ego.x[None, :], obj.y[rows] - case.ego.y[None, :])
+        near = obj.valid[rows] & (np.nan_to_num(dist, nan=np.inf) <= radius)
+        if near.any():
+            return int(np.argmax(near.any(axis=0)))
+        return int(obj.first_frames()[rows].min())
 
     def _switch_frames(
         self, tc: TrainingCase, k0: int, kd: int, rng: np.random.Generator, forced: str | None
