@@ -60,6 +60,7 @@ def cmd_reproduce_policy_improvement(args: argparse.Namespace) -> int:
         out=args.out,
         families=tuple(args.families),
         seeds=args.seeds,
+        first_seed=args.first_seed,
         frames=args.frames,
         datasets=args.datasets,
         traffic_episodes=args.traffic_episodes,
@@ -128,6 +129,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--families", nargs="+", default=list(FAMILIES), choices=list(FAMILIES))
     p.add_argument("--seeds", type=positive_int, default=3, help="training seeds per Table III method")
+    p.add_argument(
+        "--first-seed", type=nonneg_int, default=0, help="seeds FIRST .. FIRST+SEEDS-1 (FRARL: FIRST)"
+    )
     p.add_argument("--frames", type=positive_int, default=15_000, help="env frames per run")
     p.add_argument("--datasets", default="data/datasets", help="folder of the suites (see README)")
     p.add_argument(

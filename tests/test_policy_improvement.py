@@ -100,6 +100,10 @@ def test_the_runs_are_table_methods_per_seed_then_the_fixed_moments(tmp_path: Pa
         ("cut_in", "drarl", 1),
     ]
     assert runs[6:] == [("cut_in", f"frarl:{s:g}", 0) for s in (0, 1, 2, 3)]
+    later = pi.ExperimentConfig(out=str(tmp_path), families=("cut_in",), seeds=2, first_seed=101).runs()
+    assert [r[2] for r in later] == [101] * 3 + [102] * 3 + [101] * 4
+    with pytest.raises(ConfigError, match="first_seed"):
+        pi.ExperimentConfig(out=str(tmp_path), first_seed=-1)
 
 
 def test_the_report_tables_finished_runs_with_mean_and_sd(tmp_path: Path) -> None:

@@ -52,7 +52,9 @@ class ExperimentConfig:
     Attributes:
         out: output folder.
         families: which of :data:`FAMILIES`.
-        seeds: training seeds per Table III method (``0 .. seeds - 1``).
+        seeds: training seeds per Table III method (``first_seed .. first_seed + seeds - 1``).
+        first_seed: the first of them; the FRARL runs use it (the tuning runs used seed 0, the
+            reported ones are seeds drawn after every choice was fixed, see README).
         frames: env frames per run.
         train_cases: training cases drawn from a family's suite.
         case_seed: seed of that draw.
@@ -65,6 +67,7 @@ class ExperimentConfig:
     out: str
     families: tuple[str, ...] = tuple(FAMILIES)
     seeds: int = 3
+    first_seed: int = 0
     frames: int = 15_000
     train_cases: int = 5
     case_seed: int = 0
@@ -80,6 +83,8 @@ class ExperimentConfig:
             raise ConfigError(f"--families: unknown {sorted(unknown)} (known: {', '.join(FAMILIES)})")
         if self.seeds < 1 or self.frames < 1 or self.train_cases < 1:
             raise ConfigError("seeds, frames and train cases must be >= 1")
+        if self.first_seed < 0:
+            raise ConfigError(f"first_seed must be >= 0, got {self.first_seed!r}")
 
     def suites(self, family: str) -> dict[str, Path]:
         """The four evaluations' suites (traffic is not a folder)."""
@@ -94,9 +99,9 @@ class ExperimentConfig:
         """``(family, method, seed)`` of every run, Table III methods first."""
         out = []
         for fam in self.families:
-            for seed in range(self.seeds):
+            for seed in range(self.first_seed, self.first_seed + self.seeds):
                 out.extend((fam, m, seed) for m in TABLE_METHODS)
-            out.extend((fam, f"frarl:{s:g}", 0) for s in self.frarl)
+            out.extend((fam, f"frarl:{s:g}", self.first_seed) for s in self.frarl)
         return out
 
 
