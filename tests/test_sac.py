@@ -450,5 +450,7 @@ def test_a_mixed_batch_draws_its_share_from_each_buffer_without_warnings() -> No
         warnings.simplefilter("error")
         batch = sac.sample_batch(cfg, online, setup)
         plain = sac.sample_batch(cfg, online, sac.TrainingSetup())
-    assert batch.shape == (8,) and float(batch["source"].sum()) == 2.0
-    assert plain.shape == (8,) and float(plain["source"].sum()) == 0.0
+    assert batch.shape == (8,)
+    assert float(batch["source"].sum()) == 2.0
+    assert plain.shape == (8,)
+    assert float(plain["source"].sum()) == 0.0
