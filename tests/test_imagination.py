@@ -98,9 +98,9 @@ def test_the_switch_frame_of_each_mode() -> None:
 
 
 def test_an_episode_starts_when_a_reason_object_comes_into_view() -> None:
-    """The rusher waits at its kerb from the log's first frame, 200 m down the road: the episode
-    starts when it is first within the observation radius of the logged ego (or the radius
-    given), and at its first frame in the log with an infinite radius."""
+    """The rusher waits at its kerb from the log's first frame, 200 m down the road: by default
+    the episode starts there; with a radius (None: the observation's), when it is first within
+    that distance of the logged ego."""
     tc = _training("pedestrian_rush")
     case = tc.case
     row = case.objects.index_of(tc.reason_ids[0])
@@ -111,10 +111,56 @@ def test_an_episode_starts_when_a_reason_object_comes_into_view() -> None:
         assert dist[k0] <= expected_radius < dist[k0 - 1]
     first = int(case.objects.first_frames()[row])
     assert dist[first] > 50.0  # in the log long before it is in view
-    far = ImaginationEnv(ImaginationEnvConfig.from_policy(case.net, appearance_radius_m=float("inf")), [tc])
-    assert far._appearance_frame(tc) == first
+    default = ImaginationEnv(ImaginationEnvConfig.from_policy(case.net), [tc])
+    assert default._appearance_frame(tc) == first
     with pytest.raises(ConfigError, match="appearance_radius_m"):
         ImaginationEnvConfig(net=case.net, appearance_radius_m=0.0)
+
+
+class _FakeEgo:
+    """An ego at a given pose and speed (what ``_release_followers`` reads)."""
+
+    def __init__(self, x: float, y: float, yaw: float, v: float, length_m: float, width_m: float) -> None:
+        self._pose = (x, y, yaw)
+        self.state = type("S", (), {"v_s": v})()
+        self.length_m, self.width_m = length_m, width_m
+
+    def pose(self) -> tuple[float, float, float]:
+        return self._pose
+
+
+@pytest.mark.parametrize(("ego_behind_log_m", "released"), [(0.0, False), (0.3, False), (2.0, True)])
+def test_a_follower_is_released_only_when_the_ego_is_closer_to_it_than_the_logged_ego(
+    ego_behind_log_m: float, released: bool
+) -> None:
+    """A replayed car 2.5 m behind the logged ego and faster than it (an overtaker closing in to
+    swing out): behind an ego where the log has it, it stays replayed (released, it would just
+    follow the ego and the cut-in would never happen: the defect this guards); behind an ego that
+    is 2 m back from its logged position (it braked where the log did not), it is released."""
+    from dataclasses import replace
+
+    tc = _training("cut_in")
+    case, oid = tc.case, tc.reason_ids[0]
+    i, k = case.objects.index_of(oid), 50
+    ego = case.ego
+    c, s = np.cos(ego.yaw[k]), np.sin(ego.yaw[k])
+    back = 2.5 + 0.5 * (ego.length_m + case.objects.length_m[i])
+    x, y, valid = case.objects.x.copy(), case.objects.y.copy(), case.objects.valid.copy()
+    x[i, k], y[i, k], valid[i, k] = ego.x[k] - c * back, ego.y[k] - s * back, True
+    moved = replace(case, objects=replace(case.objects, x=x, y=y, valid=valid))
+    env = ImaginationEnv(ImaginationEnvConfig.from_policy(case.net), [TrainingCase(moved, tc.reason)])
+    env._case, env._movers = moved, np.array([i])
+    env._speeds = np.full((moved.objects.num_objects, moved.num_frames), float(ego.speed[k]) + 2.0)
+    env._replay = type("R", (), {"released": {}})()
+    env._follower_releases = 0
+    env._release = env._replay.released.__setitem__
+    d = ego_behind_log_m
+    env._ego = _FakeEgo(
+        ego.x[k] - c * d, ego.y[k] - s * d, ego.yaw[k], float(ego.speed[k]), ego.length_m, ego.width_m
+    )
+    env._release_followers(k)
+    assert (oid in env._replay.released) is released
+    assert env._follower_releases == int(released)
 
 
 def test_a_case_without_reason_replays_every_object() -> None:

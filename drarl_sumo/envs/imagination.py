@@ -6,12 +6,12 @@ env (both are a :class:`~drarl_sumo.envs.base.DrivingEnv`), so the original poli
 unchanged. Per episode (seeded):
 
 - a training case is drawn; the world starts at frame ``k0``, the logged state when the reason
-  objects first appear (the paper's initial state; frame 0 without reason objects). "Appear"
-  means to the policy: the first frame a reason object is within ``appearance_radius_m`` of the
-  logged ego (default: the observation radius, beyond which the policy cannot see it). A log
-  holds the whole world, so a rusher waiting at a kerb 200 m down the road is in it from its
-  first frame; starting there would give the ego 20 s of unrelated driving in which its timing
-  drifts from the log's, and the replayed reason would then miss it by seconds;
+  objects first appear in the log (the paper's initial state; frame 0 without reason objects).
+  ``appearance_radius_m`` starts later instead, at the first frame a reason object is within
+  that distance of the logged ego (None: the observation radius, where the policy first sees
+  it). Not the default: a world started mid-log has persons standing in walking areas, and SUMO
+  puts a person added there up to 2 m off its logged spot (measured on the rush sample), while a
+  world started at the log's first frame has every object enter where it entered in the log;
 - the ego starts from its logged pose and speed at ``k0`` and is driven by the policy along the
   case's ego route;
 - objects outside the reason set are log-replayed (``V^r``); a reason object is log-replayed
@@ -30,9 +30,13 @@ its route. Collision, stuck (the one :class:`~drarl_sumo.envs.common.StuckRule`)
 in every env; the time limit is the rest of the log plus ``after_log_s``.
 
 Non-reactive log objects: a replayed vehicle or cyclist closing in on the ego from behind in its
-lane (bumper gap under ``follower_gap_s`` of its speed, or ``follower_min_gap_m``) is released to
+lane (bumper gap under ``follower_gap_s`` of its speed, or ``follower_min_gap_m``) *and* closer
+to the ego than it was to the logged ego at that frame (by ``follower_slack_m``) is released to
 SUMO's car-following model right away (counted in ``info["follower_releases"]``), so a
-replayed follower does not drive through an ego that brakes where the logged ego did not. Every
+replayed follower does not drive through an ego that brakes where the logged ego did not. A
+follower doing what the log has it do behind an ego where the log has the ego stays replayed:
+the overtaker of a cut-in closes in before it swings out, and releasing it there would erase
+the very behaviour the case is about (it then just follows the ego). Every
 collision is attributed (``info["collision_type"]``): ``ego_hit_replayed``, ``ego_hit_released``
 (the object's centre ahead of the ego's) or ``replayed_hit_ego``, ``released_hit_ego`` (behind or
 beside), so that the collision rate can be split into what the ego did and what was done to it.
@@ -96,11 +100,12 @@ class ImaginationEnvConfig:
         decision_steps, observation, action, reward, stuck, ego_limits: as the traffic env's
             (:meth:`from_policy` copies them from the policy's env settings).
         appearance_radius_m: a reason object appears when it is this close to the logged ego
-            [m] (None: the observation radius; ``inf``: its first frame in the log).
+            [m] (``inf``, the default: its first frame in the log; None: the observation radius).
         pass_beyond_m: passed = this far past the logged ego's position at ``d`` [m].
         after_log_s: the time limit after the log ends [s].
         follower_gap_s: a replayed follower closer than this time gap is released [s].
         follower_min_gap_m: ... or closer than this bumper gap [m].
+        follower_slack_m: ... and closer by this much than to the logged ego at that frame [m].
         driver_ranges, vulnerable_ranges: the interactive models' parameter draws.
     """
 
@@ -112,11 +117,12 @@ class ImaginationEnvConfig:
     reward: RewardConfig = field(default_factory=RewardConfig)
     stuck: StuckRule = field(default_factory=StuckRule)
     ego_limits: EgoLimits = field(default_factory=driving_ego_limits)
-    appearance_radius_m: float | None = None
+    appearance_radius_m: float | None = math.inf
     pass_beyond_m: float = 30.0
     after_log_s: float = 20.0
     follower_gap_s: float = 1.0
     follower_min_gap_m: float = 3.0
+    follower_slack_m: float = 0.5
     driver_ranges: DriverParamRanges = field(default_factory=DriverParamRanges)
     vulnerable_ranges: VulnerableParamRanges = field(default_factory=VulnerableParamRanges)
 
@@ -378,14 +384,16 @@ class ImaginationEnv(DrivingEnv):
         if len(rows) == 0:
             return
         x, y, yaw = ego.pose()
-        c, s = math.cos(yaw), math.sin(yaw)
-        dx, dy = obj.x[rows, k] - x, obj.y[rows, k] - y
-        rx, ry = c * dx + s * dy, -s * dx + c * dy
+        rx, ry = _in_frame(obj.x[rows, k], obj.y[rows, k], x, y, yaw)
         gap = -rx - 0.5 * (ego.length_m + obj.length_m[rows])
+        # the same follower's gap to the ego where the log has it
+        lrx, _ = _in_frame(obj.x[rows, k], obj.y[rows, k], case.ego.x[k], case.ego.y[k], case.ego.yaw[k])
+        logged_gap = -lrx - 0.5 * (ego.length_m + obj.length_m[rows])
         v = self._speeds[rows, k]
-        limit = np.maximum(self.config.follower_min_gap_m, self.config.follower_gap_s * v)
+        cfg = self.config
+        limit = np.maximum(cfg.follower_min_gap_m, cfg.follower_gap_s * v)
         close = (rx < 0.0) & (np.abs(ry) <= 0.5 * (ego.width_m + obj.width_m[rows])) & (v > ego.state.v_s)
-        close &= gap < limit
+        close &= (gap < limit) & (gap < logged_gap - cfg.follower_slack_m)
         for i in rows[close].tolist():
             oid = obj.ids[i]
             if oid not in replay.released:
@@ -436,6 +444,15 @@ class ImaginationEnv(DrivingEnv):
         if ahead:
             return "ego_hit_released" if released else "ego_hit_replayed"
         return "released_hit_ego" if released else "replayed_hit_ego"
+
+
+def _in_frame(
+    px: np.ndarray, py: np.ndarray, x: float, y: float, yaw: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points ``(px, py)`` in the frame of a pose ``(x, y, yaw)``: (ahead, left) [m]."""
+    c, s = math.cos(float(yaw)), math.sin(float(yaw))
+    dx, dy = px - float(x), py - float(y)
+    return c * dx + s * dy, -s * dx + c * dy
 
 
 def _frame_at(case: Case, time_s: float) -> int:
