@@ -7,7 +7,9 @@ CLI's rule: a :class:`~drarl_sumo.errors.DrarlError` with one line naming the pr
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
+from typing import Any
 
 
 def cmd_retrain(args: argparse.Namespace) -> int:
@@ -21,6 +23,7 @@ def cmd_retrain(args: argparse.Namespace) -> int:
         out=args.out,
         policy=args.policy,
         num_envs=args.envs,
+        **settings(args.set),
     )
     if args.policy != "original" and not Path(args.policy).exists():
         raise FileNotFoundError(2, "no such policy file or folder", args.policy)
@@ -35,6 +38,34 @@ def cmd_retrain(args: argparse.Namespace) -> int:
         f"(metrics {out / 'metrics.jsonl'})"
     )
     return 0
+
+
+#: RetrainConfig fields the command line sets with its own options (not with --set).
+_OWN_OPTIONS = ("method", "frames", "seed", "out", "policy", "num_envs")
+
+
+def settings(pairs: list[str]) -> dict[str, Any]:
+    """``--set KEY=VALUE`` pairs as RetrainConfig fields (VALUE is JSON, else a string).
+
+    Raises:
+        ConfigError: no ``=``, an unknown field, or one of the command's own options.
+    """
+    from drarl_sumo.errors import ConfigError
+    from drarl_sumo.rl.retrain import RetrainConfig
+
+    known = set(RetrainConfig.__dataclass_fields__) - set(_OWN_OPTIONS)
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep:
+            raise ConfigError(f"--set {pair!r}: expected KEY=VALUE")
+        if key not in known:
+            raise ConfigError(f"--set {key}: not a retrain setting (known: {', '.join(sorted(known))})")
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw
+    return out
 
 
 def cmd_fit_critics(args: argparse.Namespace) -> int:
@@ -99,6 +130,14 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--envs", type=positive_int, default=1, help="SUMO worker processes")
     p.add_argument("--predictor", default=None, help="predictor to reason with when --reasons is not given")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a retrain setting (RetrainConfig field, VALUE as JSON), e.g. residual_l2=1.0 or "
+        "env='{\"appearance_radius_m\": null}'; recorded in config.json",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_retrain)
 

@@ -61,6 +61,14 @@ def test_each_method_has_its_switch() -> None:
     assert switch_of("frarl:1.5") == "fixed:1.5"
 
 
+def test_set_reads_json_values_into_retrain_settings() -> None:
+    from drarl_sumo.cli_retrain import settings
+
+    got = settings(["residual_l2=1.5", 'env={"appearance_radius_m": null}', "offline_frames=0"])
+    assert got == {"residual_l2": 1.5, "env": {"appearance_radius_m": None}, "offline_frames": 0}
+    assert RetrainConfig(method="drarl", **got).residual_l2 == 1.5
+
+
 def _cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
     code = drarl(["retrain", *args])
     err = capsys.readouterr().err.strip()
@@ -73,6 +81,10 @@ def _cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]
         (["--method", "drarl-ish"], "unknown --method"),
         (["--method", "frarl:soon"], "fixed"),
         (["--method", "drarl", "--cases", "nowhere.mcap"], "no such file"),
+        (["--method", "drarl", "--set", "residual_l2"], "expected KEY=VALUE"),
+        (["--method", "drarl", "--set", "warp=9"], "--set warp: not a retrain setting"),
+        (["--method", "drarl", "--set", "seed=3"], "--set seed: not a retrain setting"),
+        (["--method", "drarl", "--set", "residual_l2=-"], "residual_l2"),
     ],
 )
 def test_cli_bad_method_or_cases_exit_2_with_one_line(

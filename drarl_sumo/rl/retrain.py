@@ -107,6 +107,10 @@ class RetrainConfig:
             raise ConfigError("frames must be > 0 and offline_frames >= 0")
         if not 0.0 <= self.offline_fraction < 1.0:
             raise ConfigError(f"offline_fraction must be in [0, 1), got {self.offline_fraction!r}")
+        if self.residual_l2 is not None and not (
+            isinstance(self.residual_l2, int | float) and self.residual_l2 >= 0
+        ):
+            raise ConfigError(f"residual_l2 must be a number >= 0, got {self.residual_l2!r}")
 
     def to_json(self) -> dict[str, Any]:
         from dataclasses import asdict
