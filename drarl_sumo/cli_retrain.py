@@ -98,6 +98,11 @@ def cmd_reproduce_policy_improvement(args: argparse.Namespace) -> int:
     )
     run_all(cfg, progress=not args.quiet)
     print(f"policy improvement: {Path(args.out) / 'table3.md'} (results {Path(args.out) / 'results.json'})")
+    if args.ship:
+        from drarl_sumo.experiments.policy_improvement import ship_policies
+
+        for fam, seed in ship_policies(cfg, args.ship).items():
+            print(f"shipped the median DRARL policy of {fam} (seed {seed}) to {Path(args.ship) / fam}")
     return 0
 
 
@@ -177,5 +182,11 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         "--traffic-episodes", type=positive_int, default=200, help="normal-traffic episodes per policy"
     )
     p.add_argument("--out", required=True, help="output folder (a finished part is never redone)")
+    p.add_argument(
+        "--ship",
+        default=None,
+        metavar="DIR",
+        help="then copy each family's median DRARL run to DIR/<family> (e.g. drarl_sumo/assets/drarl)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_reproduce_policy_improvement)

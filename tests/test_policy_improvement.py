@@ -125,3 +125,41 @@ def test_the_report_tables_finished_runs_with_mean_and_sd(tmp_path: Path) -> Non
     assert "82% / 0%" in table  # the paper's row beside it
     assert (tmp_path / "frarl.png").read_bytes()[:4] == b"\x89PNG"
     assert json.loads((tmp_path / "results.json").read_text()) == json.loads(json.dumps(results))
+
+
+def _finished_run(root: Path, family: str, method: str, seed: int, suite_pass: float) -> Path:
+    folder = root / family / method.replace(":", "_") / f"seed{seed}"
+    folder.mkdir(parents=True)
+    full = {"suite": _rates(suite_pass), "unseen": _rates(0.7), "mild": _rates(1.0), "traffic": _rates(0.99)}
+    (folder / "evaluation.json").write_text(json.dumps(full))
+    for name in ("policy.pt", "config.json", "metrics.jsonl", "learning_curve.png"):
+        (folder / name).write_text(f"{name} of seed {seed}")
+    return folder
+
+
+def test_the_median_drarl_seed_is_shipped_with_its_command(tmp_path: Path) -> None:
+    cfg = pi.ExperimentConfig(out=str(tmp_path / "exp"), families=("cut_in",), seeds=3, first_seed=101)
+    for seed, p in ((101, 0.9), (102, 0.6), (103, 0.8)):
+        _finished_run(tmp_path / "exp", "cut_in", "drarl", seed, p)
+    assert pi.median_seed(pi.collect(cfg), "cut_in") == "103"
+    assert pi.median_seed(pi.collect(cfg), "pedestrian_rush") is None
+    shipped = pi.ship_policies(cfg, tmp_path / "assets")
+    assert shipped == {"cut_in": "103"}
+    folder = tmp_path / "assets" / "cut_in"
+    assert (folder / "policy.pt").read_text() == "policy.pt of seed 103"
+    assert json.loads((folder / "evaluation.json").read_text())["suite"]["pass_rate"] == 0.8
+    command = (folder / "COMMAND.md").read_text()
+    assert "--first-seed 101" in command
+    assert "seed 103" in command
+    assert sorted(p.name for p in folder.iterdir()) == sorted([*pi.SHIPPED_FILES, "COMMAND.md"])
+
+
+def test_the_frarl_points_are_those_of_the_first_seed(tmp_path: Path) -> None:
+    cfg = pi.ExperimentConfig(out=str(tmp_path), families=("cut_in",), seeds=1, first_seed=101)
+    for moment, p in ((0, 0.5), (2, 0.7)):
+        _finished_run(tmp_path, "cut_in", f"frarl:{moment}", 101, p)
+    _finished_run(tmp_path, "cut_in", "frarl:1", 7, 0.1)  # not a run of this experiment
+    xs, reward, passed = pi.frarl_points(cfg, pi.collect(cfg), "cut_in")
+    assert xs == [0.0, 2.0]
+    assert passed == [0.5, 0.7]
+    assert reward == [2.5, 3.5]

@@ -335,6 +335,57 @@ def table3(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def median_seed(results: dict[str, Any], family: str, method: str = "drarl") -> str | None:
+    """The training seed of ``method`` whose suite pass rate is the median of the finished seeds
+    (the lower median for an even count; ties by seed), or None when none finished."""
+    seeds = results.get(family, {}).get("methods", {}).get(method, {})
+    if not seeds:
+        return None
+    ranked = sorted(seeds, key=lambda s: (seeds[s].get("pass", math.nan), int(s)))
+    return ranked[(len(ranked) - 1) // 2]
+
+
+#: What a shipped policy folder holds (copied from the run), besides COMMAND.md.
+SHIPPED_FILES = ("policy.pt", "config.json", "evaluation.json", "metrics.jsonl", "learning_curve.png")
+
+
+def ship_policies(cfg: ExperimentConfig, dest: str | Path) -> dict[str, str]:
+    """Copy each family's median DRARL run to ``dest/<family>/`` (what :data:`SHIPPED_FILES` lists,
+    written atomically per file) with ``COMMAND.md``; returns family -> shipped seed."""
+    import shutil
+
+    results = collect(cfg)
+    shipped: dict[str, str] = {}
+    for fam in cfg.families:
+        seed = median_seed(results, fam)
+        if seed is None:
+            continue
+        src = _run_dir(cfg, fam, "drarl", int(seed))
+        folder = Path(dest) / fam
+        folder.mkdir(parents=True, exist_ok=True)
+        for name in SHIPPED_FILES:
+            tmp = folder / f".{name}.tmp"
+            shutil.copyfile(src / name, tmp)
+            tmp.replace(folder / name)
+        seeds = sorted(results[fam]["methods"]["drarl"], key=int)
+        row = results[fam]["methods"]["drarl"][seed]
+        command = (
+            f"drarl reproduce policy-improvement --families {fam} --seeds {cfg.seeds} "
+            f"--first-seed {cfg.first_seed} --frames {cfg.frames} --out {cfg.out}"
+        )
+        write_text_atomic(
+            folder / "COMMAND.md",
+            f"# DRARL policy, {SCENARIO[fam]} (`{fam}`)\n\n"
+            f"The median of the DRARL training seeds {', '.join(seeds)} by suite pass rate: seed {seed} "
+            f"(suite pass {row.get('pass', math.nan):.2f}, collision {row.get('collision', math.nan):.2f}).\n"
+            f"Made by (copied from `{src}`):\n\n    {command}\n\n"
+            f"Reproduce its row on a suite: `drarl evaluate-policy --policy drarl_sumo/assets/drarl/{fam} "
+            f"--suite {cfg.suites(fam)['suite']}`\n",
+        )
+        shipped[fam] = seed
+    return shipped
+
+
 def write_report(cfg: ExperimentConfig) -> dict[str, Any]:
     """``table3.md``, ``results.json``, ``frarl.png`` and ``curves.png`` from what is finished."""
     results = collect(cfg)
@@ -344,6 +395,22 @@ def write_report(cfg: ExperimentConfig) -> dict[str, Any]:
     _plot_frarl(cfg, results, out / "frarl.png")
     _plot_curves(cfg, out / "curves.png")
     return results
+
+
+def frarl_points(
+    cfg: ExperimentConfig, results: dict[str, Any], family: str
+) -> tuple[list[float], list[float], list[float]]:
+    """The FRARL figure's points of a family: (moments before d, mean rewards, pass rates) of the
+    finished fixed-moment runs (their seed is ``first_seed``)."""
+    methods = results.get(family, {}).get("methods", {})
+    xs, reward, passed = [], [], []
+    for s in cfg.frarl:
+        r = methods.get(f"frarl:{s:g}", {}).get(str(cfg.first_seed))
+        if r:
+            xs.append(s)
+            reward.append(r["reward"])
+            passed.append(r["pass"])
+    return xs, reward, passed
 
 
 def _plot_frarl(cfg: ExperimentConfig, results: dict[str, Any], png: Path) -> None:
@@ -358,13 +425,7 @@ def _plot_frarl(cfg: ExperimentConfig, results: dict[str, Any], png: Path) -> No
     fig, axes = plt.subplots(2, len(fams), figsize=(5 * len(fams), 6), squeeze=False)
     for j, fam in enumerate(fams):
         methods = results[fam]["methods"]
-        xs, reward, passed = [], [], []
-        for s in cfg.frarl:
-            r = methods.get(f"frarl:{s:g}", {}).get("0")
-            if r:
-                xs.append(s)
-                reward.append(r["reward"])
-                passed.append(r["pass"])
+        xs, reward, passed = frarl_points(cfg, results, fam)
         d = list(methods.get("drarl", {}).values())
         for i, (vals, key, label) in enumerate(
             ((reward, "reward", "mean reward"), (passed, "pass", "pass rate"))
@@ -404,7 +465,7 @@ def _plot_curves(cfg: ExperimentConfig, png: Path) -> None:
                 continue
             any_curve = True
             colour = colours.get(method, "tab:blue")
-            label = method if seed == 0 else None
+            label = method if seed == cfg.first_seed else None
             ax.plot(
                 [r["frames"] for r in rows],
                 [r["pass_rate"] for r in rows],
