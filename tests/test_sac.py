@@ -454,3 +454,32 @@ def test_a_mixed_batch_draws_its_share_from_each_buffer_without_warnings() -> No
     assert float(batch["source"].sum()) == 2.0
     assert plain.shape == (8,)
     assert float(plain["source"].sum()) == 0.0
+
+
+def test_the_collection_actor_narrows_the_noise_and_shares_the_parameters() -> None:
+    """explore_scale: the same mean action, the spread times the factor, and the very same
+    parameters (an update of the actor is an update of the collection policy)."""
+    from tensordict import TensorDict
+    from torchrl.data import Bounded
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    obs_dim = observation_size(ObservationConfig())
+    actor, _ = sac.make_sac_agent(obs_dim, Bounded(-1.0, 1.0, (2,)), (32, 32), IDMPrior(noise_std=0.0))
+    x = torch.randn(4000, obs_dim) * 0.3
+    with torch.no_grad():
+        actor(TensorDict({"observation": x[:1]}, [1]))
+    assert sac.collection_actor(actor, 1.0) is actor
+    narrow = sac.collection_actor(actor, 0.1)
+    assert all(p is q for p, q in zip(actor.parameters(), narrow.parameters(), strict=True))
+
+    def act(policy: Any, kind: ExplorationType) -> torch.Tensor:
+        with torch.no_grad(), set_exploration_type(kind):
+            return policy(TensorDict({"observation": x}, [len(x)]))["action"]
+
+    mean = act(actor, ExplorationType.DETERMINISTIC)
+    torch.testing.assert_close(act(narrow, ExplorationType.DETERMINISTIC), mean)
+    wide = float((act(actor, ExplorationType.RANDOM) - mean).std())
+    small = float((act(narrow, ExplorationType.RANDOM) - mean).std())
+    assert 0.05 < small / wide < 0.2
+    with pytest.raises(ConfigError, match="explore_scale"):
+        sac.SACConfig(net="intersection", explore_scale=0.0)

@@ -75,6 +75,12 @@ class RetrainConfig:
             fine-tuning (the buffer holds every frame of a default run).
         residual_l2: weight of the penalty on the actor's correction of its IDM prior (None:
             the starting policy's pretraining value).
+        explore_scale: the actor's standard deviation is multiplied by this while frames are
+            collected (``SACConfig.explore_scale``). A replayed reason runs on the log's clock,
+            so a few tenths of a second of ego timing decide whether it meets the ego at all:
+            with the pretrained policy's own noise (a median standard deviation of 0.63 pre-tanh
+            on the rush cases' longitudinal action) the ego drifts off the log and the replayed
+            rush misses it, whatever the policy does about the pedestrian.
         metrics_every, checkpoint_every: frames between metrics rows / checkpoints.
         num_envs: imagination env worker processes.
         inline_env: one env in the learner's process instead (see ``SACConfig.inline_env``).
@@ -95,6 +101,7 @@ class RetrainConfig:
     actor_lr: float = 5e-5
     lr: float = 3e-4
     residual_l2: float | None = None
+    explore_scale: float = 1.0
     metrics_every: int = 1_000
     checkpoint_every: int = 2_500
     num_envs: int = 1
@@ -340,6 +347,7 @@ def retrain(cfg: RetrainConfig, cases: CaseSet, *, resume: bool = False, progres
         checkpoint_every=cfg.checkpoint_every,
         history=False,
         env_overrides=policy.env_overrides,
+        explore_scale=cfg.explore_scale,
     )
     factory = ImaginationEnvFactory(
         net=cases.net,

@@ -96,6 +96,10 @@ class SACConfig:
         inline_env: run a single env (``num_envs = 1``) in the learner's process (TorchRL
             ``SerialEnv``) instead of a worker process: no worker start-up (tests), but SUMO and
             the learner then share one core.
+        explore_scale: the actor's standard deviation is multiplied by this while frames are
+            collected (the loss, the critics' targets and the saved policy use the actor as it
+            is). 1 in pretraining; fine-tuning in a replayed case needs less: see
+            :mod:`drarl_sumo.rl.retrain`.
         env_overrides: TrafficEnvConfig fields to override (JSON-able).
     """
 
@@ -122,9 +126,12 @@ class SACConfig:
     history: bool = True
     torch_threads: int = 1
     inline_env: bool = False
+    explore_scale: float = 1.0
     env_overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if not self.explore_scale > 0:
+            raise ConfigError(f"SACConfig.explore_scale must be > 0, got {self.explore_scale!r}")
         for name in ("frames", "num_envs", "frames_per_batch", "batch_size", "buffer_size"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"SACConfig.{name} must be > 0, got {getattr(self, name)!r}")
@@ -261,6 +268,38 @@ def make_sac_agent(
         in_keys=["observation", "action"],
     )
     return actor, qvalue
+
+
+class _ScaledExploration(nn.Module):
+    """An actor network whose ``scale`` output is multiplied by ``factor`` (same parameters)."""
+
+    def __init__(self, net: nn.Module, factor: float) -> None:
+        super().__init__()
+        self.net, self.factor = net, float(factor)
+
+    def forward(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        loc, scale = self.net(observation)
+        return loc, scale * self.factor
+
+
+def collection_actor(actor: nn.Module, factor: float) -> nn.Module:
+    """The policy that collects frames: ``actor`` itself, or (``factor != 1``) the same network
+    with its standard deviation times ``factor`` (sharing the parameters, so it follows every
+    update of ``actor``)."""
+    if factor == 1.0:
+        return actor
+    from torchrl.modules import ProbabilisticActor, TanhNormal
+
+    net = actor.module[0].module  # ProbabilisticActor > TensorDictModule > PriorResidualNet
+    spec = actor.spec.get("action", actor.spec)
+    return ProbabilisticActor(
+        TensorDictModule(_ScaledExploration(net, factor), in_keys=["observation"], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"],
+        spec=spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
+        return_log_prob=False,
+    )
 
 
 def make_loss_module(cfg: SACConfig, actor: nn.Module, qvalue: nn.Module):
@@ -809,7 +848,7 @@ def main(
         pretrain_from_buffer(cfg, loss, target, optims, rb)
     collector = make_collector(
         make_environment(cfg, factory, seed_offset=state.episodes),
-        actor,
+        collection_actor(actor, cfg.explore_scale),
         cfg.frames_per_batch,
         cfg.frames - state.frames,
     )
