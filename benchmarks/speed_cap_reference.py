@@ -31,6 +31,8 @@ import numpy as np
 #: Observed-region of the rule, in the ego frame [m].
 AHEAD_M = (0.0, 25.0)
 ACROSS_M = 6.0
+#: (column, outcome) of the rates printed.
+RATES = (("pass", "passed"), ("collision", "collision"), ("stuck", "stuck"), ("timeout", "timeout"))
 #: The ego counts as stopped at contact below this speed [m/s].
 STOPPED_MPS = 0.5
 
@@ -106,7 +108,7 @@ def run(suite: str, cap_mps: float, cases: int | None) -> dict:
         "suite": suite,
         "cap_mps": cap_mps if math.isfinite(cap_mps) else None,
         "cases": len(outcomes),
-        **{f"{k}_rate": counts.get(k, 0) / n for k in ("pass", "collision", "stuck", "timeout")},
+        **{f"{name}_rate": counts.get(outcome, 0) / n for name, outcome in RATES},
         "mean_pass_time_s": float(np.mean(pass_times)) if pass_times else None,
         "collisions_ego_stopped": int(sum(v < STOPPED_MPS for v in contact_speeds)),
         "median_collision_speed_mps": float(np.median(contact_speeds)) if contact_speeds else None,

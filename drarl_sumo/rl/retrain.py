@@ -101,7 +101,7 @@ class RetrainConfig:
     actor_lr: float = 5e-5
     lr: float = 3e-4
     residual_l2: float | None = None
-    explore_scale: float = 1.0
+    explore_scale: float = 0.1
     metrics_every: int = 1_000
     checkpoint_every: int = 2_500
     num_envs: int = 1
