@@ -102,17 +102,24 @@ def run(suite: str, cap_mps: float, cases: int | None) -> dict:
     finally:
         if env is not None:
             env.close()
-    n = max(len(outcomes), 1)
-    counts = Counter(outcomes)
     return {
         "suite": suite,
         "cap_mps": cap_mps if math.isfinite(cap_mps) else None,
+        **summarise(outcomes, pass_times, contact_speeds),
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }
+
+
+def summarise(outcomes: list[str], pass_times: list[float], contact_speeds: list[float]) -> dict:
+    """The row's numbers from the runs' outcomes, times to pass [s] and speeds at contact [m/s]."""
+    n = max(len(outcomes), 1)
+    counts = Counter(outcomes)
+    return {
         "cases": len(outcomes),
         **{f"{name}_rate": counts.get(outcome, 0) / n for name, outcome in RATES},
         "mean_pass_time_s": float(np.mean(pass_times)) if pass_times else None,
         "collisions_ego_stopped": int(sum(v < STOPPED_MPS for v in contact_speeds)),
         "median_collision_speed_mps": float(np.median(contact_speeds)) if contact_speeds else None,
-        "wall_s": round(time.perf_counter() - t0, 1),
     }
 
 
