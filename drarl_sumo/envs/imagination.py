@@ -302,6 +302,8 @@ class ImaginationEnv(DrivingEnv):
         radius = self.config.appearance_radius_m
         if radius is None:
             radius = self.config.observation.radius_m
+        if math.isinf(radius):  # the default: no distances to compute at every reset
+            return int(obj.first_frames()[rows].min())
         dist = np.hypot(obj.x[rows] - case.ego.x[None, :], obj.y[rows] - case.ego.y[None, :])
         near = obj.valid[rows] & (np.nan_to_num(dist, nan=np.inf) <= radius)
         if near.any():

@@ -352,7 +352,7 @@ SHIPPED_FILES = ("policy.pt", "config.json", "evaluation.json", "metrics.jsonl",
 def ship_policies(cfg: ExperimentConfig, dest: str | Path) -> dict[str, str]:
     """Copy each family's median DRARL run to ``dest/<family>/`` (what :data:`SHIPPED_FILES` lists,
     written atomically per file) with ``COMMAND.md``; returns family -> shipped seed."""
-    import shutil
+    from drarl_sumo.durable import write_bytes_atomic
 
     results = collect(cfg)
     shipped: dict[str, str] = {}
@@ -364,9 +364,7 @@ def ship_policies(cfg: ExperimentConfig, dest: str | Path) -> dict[str, str]:
         folder = Path(dest) / fam
         folder.mkdir(parents=True, exist_ok=True)
         for name in SHIPPED_FILES:
-            tmp = folder / f".{name}.tmp"
-            shutil.copyfile(src / name, tmp)
-            tmp.replace(folder / name)
+            write_bytes_atomic(folder / name, (src / name).read_bytes())
         seeds = sorted(results[fam]["methods"]["drarl"], key=int)
         row = results[fam]["methods"]["drarl"][seed]
         command = (
