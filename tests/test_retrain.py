@@ -101,7 +101,9 @@ def test_cli_refuses_a_reasons_file_for_other_cases(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     other = tmp_path / "other.jsonl"
-    other.write_text(_reason_line(RUSH, "bg_bike21", 36.5) + "\n")
+    label = json.loads((SAMPLES / "pedestrian_rush" / "labels.jsonl").read_text().splitlines()[0])
+    truth = label["reason_objects"][0]
+    other.write_text(_reason_line(RUSH, truth["id"], truth["onset_time"]) + "\n")
     code, err = _cli(
         ["--cases", str(CUT_IN), "--reasons", str(other), "--method", "drarl", "--out", str(tmp_path)], capsys
     )

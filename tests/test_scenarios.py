@@ -18,7 +18,7 @@ from sumo_isolation import run_isolated, run_isolated_within
 
 from drarl_sumo import cli
 from drarl_sumo.errors import CaseFormatError, ConfigError
-from drarl_sumo.scenarios.actors import time_to_cover
+from drarl_sumo.scenarios.actors import RushActor, time_to_cover
 from drarl_sumo.scenarios.driver import (
     DriverConfig,
     PseudoSafetyDriver,
@@ -176,6 +176,35 @@ def test_time_to_cover_matches_the_kinematics() -> None:
     assert time_to_cover(1.0, 2.0, 10.0) == pytest.approx(1.0)  # 1 m at 2 m/s^2 from rest
     assert time_to_cover(10.0, 2.0, 2.0) == pytest.approx(1.0 + 9.0 / 2.0)  # 1 m to top speed, then 9 m
     assert time_to_cover(0.0, 2.0, 2.0) == 0.0
+
+
+def _rush_trigger(gap_m: float, v_mps: float, judged_mps: float | None) -> RushActor:
+    """A rush actor's onset test alone (no SUMO): the ego ``gap_m`` before the conflict at ``v_mps``."""
+    from types import SimpleNamespace
+
+    actor = object.__new__(RushActor)
+    actor.p = {"arrival_offset_s": 0.0}
+    actor.t_reach, actor.s_conflict = 1.0, 100.0
+    actor.onset_gap_m = None if judged_mps is None else judged_mps * actor.t_reach
+    state = SimpleNamespace(s=100.0 - gap_m - 2.0, v_s=v_mps)
+    actor.ego = SimpleNamespace(state=state, length_m=4.0)  # type: ignore[assignment]
+    return actor
+
+
+def test_the_rusher_judges_the_gap_by_distance_so_a_slower_ego_gets_more_time() -> None:
+    # judged at 10 m/s with 1 s to reach the path: it goes when the ego is 10 m away, at any speed
+    for v in (2.0, 6.0, 14.0):
+        assert _rush_trigger(9.9, v, 10.0).onset_due()
+        assert not _rush_trigger(10.5, v, 10.0).onset_due()
+    assert not _rush_trigger(-0.5, 10.0, 10.0).onset_due(), "the ego is past the crossing"
+    # the old trigger (a spec without judged_speed_mps) adapts to the speed: 1 s to arrival
+    assert _rush_trigger(9.9, 10.0, None).onset_due()
+    assert not _rush_trigger(9.9, 6.0, None).onset_due()
+    assert _rush_trigger(5.9, 6.0, None).onset_due()
+    # both rush families draw the judged speed
+    for fam in ("pedestrian_rush", "pedestrian_rush_mild"):
+        draws = [load_family(fam).sample(np.random.default_rng(s)) for s in range(20)]
+        assert all(8.0 <= d["judged_speed_mps"] <= 12.0 for d in draws)
 
 
 def _result(family: str, takeover: Takeover | None, onset: float | None, actor: str | None = "bg_ped3"):

@@ -3,13 +3,16 @@
 Every actor is a SUMO object (a person or a vehicle, so SUMO's own agents see it) whose pose the
 script writes with ``moveToXY`` before each SUMO step, through :mod:`drarl_sumo.sim.control` (no
 actor calls SUMO itself). Its abnormal behaviour starts at an *onset* triggered by the ego, as in
-reality: the ego's time-to-arrival at the conflict point (a rush) or the ego's position on its
-route (a cut-in). ``onset_time`` is the simulation time of that trigger: the ground truth a label
+reality: the ego's distance to the conflict point (a rush; the older time-to-arrival trigger is
+kept for specs without ``judged_speed_mps``) or the ego's position on its route (a cut-in). ``onset_time`` is the simulation time of that trigger: the ground truth a label
 carries.
 
 - :class:`RushActor`: a pedestrian or cyclist waiting at the kerb of a crossing on the ego's path.
-  ``rush``: at the onset it accelerates across against priority, timed (``arrival_offset_s``)
-  to reach the ego's path about when the ego does. ``mild``: a slight start (a step or two
+  ``rush``: at the onset it accelerates across against priority. It judges the gap by distance,
+  as pedestrians do: it starts when the ego is as far from the conflict point as a car at
+  ``judged_speed_mps`` would be ``t_reach + arrival_offset_s`` before it (``t_reach``: its own
+  time to reach the ego's path), so an ego near that speed arrives with it, and a slower one
+  has the time to brake or to let it pass. ``mild``: a slight start (a step or two
   towards the kerb), then it waits until the ego is past the crossing and crosses normally.
 - :class:`OvertakeActor`: a vehicle following the ego on the two-lane road. ``cut_in``: at the
   onset it swings out into the opposite lane, passes the ego and, with an oncoming car on its
@@ -78,7 +81,9 @@ class RushActor:
         params: the case's parameters: ``kind`` (pedestrian|cyclist), ``crossing`` (a crossing
             lane id), ``side`` (near|far: the ego's right or left kerb), ``lateral_m`` (offset
             along the road inside the crossing's width), ``curb_offset_m`` (how far back from the
-            kerb it waits), ``rush_speed_mps``, ``rush_accel_mps2``, ``arrival_offset_s``;
+            kerb it waits), ``rush_speed_mps``, ``rush_accel_mps2``, ``arrival_offset_s``,
+            ``judged_speed_mps`` (optional: without it the onset is the old time-to-arrival
+            trigger, which adapts to the ego's speed, so that braking early buys nothing);
             mild only: ``nudge_speed_mps``, ``nudge_s``.
         mild: the mild variant.
     """
@@ -128,6 +133,10 @@ class RushActor:
         self.t_reach = time_to_cover(
             self.reach_m, float(params["rush_accel_mps2"]), float(params["rush_speed_mps"])
         )
+        judged = params.get("judged_speed_mps")
+        lead_s = self.t_reach + float(params["arrival_offset_s"])
+        #: the ego front's distance to the conflict point at the onset [m] (None: time-to-arrival)
+        self.onset_gap_m = None if judged is None else max(float(judged) * lead_s, 0.0)
         self.u = 0.0  # arc length along the path
         self.v = 0.0
         self.phase = "waiting"
@@ -155,13 +164,23 @@ class RushActor:
         x, y, yaw = self.path.pose_at(self.u)
         place_person(self.sim, self.id, x, y, yaw, _SIZE[self.kind][0], keep_route=2)
 
+    def ego_gap(self) -> float:
+        """The ego front's distance along its route to the conflict point [m] (< 0: passed)."""
+        st = self.ego.state
+        return self.s_conflict - (st.s + 0.5 * self.ego.length_m)
+
     def ego_time_to_arrival(self) -> float:
         """The ego front's time to reach the conflict point at its current speed [s] (inf: passed)."""
-        st = self.ego.state
-        gap = self.s_conflict - (st.s + 0.5 * self.ego.length_m)
+        gap = self.ego_gap()
         if gap < 0:
             return math.inf
-        return gap / max(st.v_s, 0.1)
+        return gap / max(self.ego.state.v_s, 0.1)
+
+    def onset_due(self) -> bool:
+        """Whether the ego is close enough for the onset (by distance, or by time-to-arrival)."""
+        if self.onset_gap_m is not None:
+            return 0.0 <= self.ego_gap() <= self.onset_gap_m
+        return self.ego_time_to_arrival() <= self.t_reach + float(self.p["arrival_offset_s"])
 
     def _ego_cleared(self) -> bool:
         """Whether the ego's rear bumper is past the crossing (half its 4 m width plus 1 m)."""
@@ -186,9 +205,7 @@ class RushActor:
     def step(self) -> None:
         """Advance one SUMO step (call before ``sim.step()``)."""
         now, dt = self.sim.time_s, self.sim.dt
-        if self.phase == "waiting" and self.ego_time_to_arrival() <= self.t_reach + float(
-            self.p["arrival_offset_s"]
-        ):
+        if self.phase == "waiting" and self.onset_due():
             self.phase = "nudge" if self.mild else "rush"
             self.onset_time = now + dt  # takes effect in the coming step
             self._phase_t0 = now
@@ -206,7 +223,12 @@ class RushActor:
 
     def events(self) -> dict[str, Any]:
         """What happened (for the scenario's record)."""
-        return {"onset_time": self.onset_time, "t_reach_s": self.t_reach, "s_conflict_m": self.s_conflict}
+        return {
+            "onset_time": self.onset_time,
+            "t_reach_s": self.t_reach,
+            "s_conflict_m": self.s_conflict,
+            "onset_gap_m": self.onset_gap_m,
+        }
 
 
 @dataclass
