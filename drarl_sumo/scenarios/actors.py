@@ -4,8 +4,8 @@ Every actor is a SUMO object (a person or a vehicle, so SUMO's own agents see it
 script writes with ``moveToXY`` before each SUMO step, through :mod:`drarl_sumo.sim.control` (no
 actor calls SUMO itself). Its abnormal behaviour starts at an *onset* triggered by the ego, as in
 reality: the ego's distance to the conflict point (a rush; the older time-to-arrival trigger is
-kept for specs without ``judged_speed_mps``) or the ego's position on its route (a cut-in). ``onset_time`` is the simulation time of that trigger: the ground truth a label
-carries.
+kept for specs without ``judged_speed_mps``) or the ego's position on its route (a cut-in).
+``onset_time`` is the simulation time of that trigger: the ground truth a label carries.
 
 - :class:`RushActor`: a pedestrian or cyclist waiting at the kerb of a crossing on the ego's path.
   ``rush``: at the onset it accelerates across against priority. It judges the gap by distance,
