@@ -21,6 +21,7 @@ from drarl_sumo.envs.imagination import (
     ImaginationEnvConfig,
     TrainingCase,
     parse_switch,
+    waiting_until,
 )
 from drarl_sumo.errors import ConfigError
 from drarl_sumo.mcap_io import read_case
@@ -318,9 +319,48 @@ def _released_rusher(tc: TrainingCase) -> dict[str, Any]:
         env.close()
 
 
+def _rusher_on_clock(tc: TrainingCase, clock: str, action: float) -> dict[str, Any]:
+    """pedestrian_rush, switch d, the ego braking (-1) or keeping its speed (0): how far the
+    reason object ends up from where the log has it wait, and whether the ego set it off."""
+    from drarl_sumo.envs.common import StuckRule
+
+    cfg = ImaginationEnvConfig.from_policy(
+        tc.case.net, switch="d", reason_clock=clock, stuck=StuckRule(duration_s=60.0)
+    )
+    env = ImaginationEnv(cfg, [tc])
+    oid = tc.reason_ids[0]
+    obj = tc.case.objects
+    i = obj.index_of(oid)
+    j = waiting_until(obj.speed[i], obj.valid[i], tc.case.disengagement_frame, tc.case.dt, 0.3, 1.0)
+    assert j is not None
+    waited = np.array([obj.x[i, j], obj.y[i, j]])
+    try:
+        env.reset(seed=3)
+        last, info = waited, {}
+        for _ in range(100):
+            _, _, term, trunc, info = env.step(np.array([action, 0.0], dtype=np.float32))
+            snap = env._sim.snapshot()
+            k = snap.index().get(oid)
+            if k is not None:
+                last = np.array([snap.x[k], snap.y[k]])
+            if term or trunc:
+                break
+        return {
+            "from_wait_m": float(np.linalg.norm(last - waited)),
+            "trigger": info.get("held_triggers", {}).get(oid),
+            "held": env.episode["held"],
+            "ego_speed": env._ego.state.v_s,
+        }
+    finally:
+        env.close()
+
+
 def _all_sumo_checks() -> dict[str, Any]:
     cut_in, rush = _training("cut_in"), _training("pedestrian_rush")
     return {
+        "clock_ego_stopped": _rusher_on_clock(rush, "ego", -1.0),
+        "clock_log_stopped": _rusher_on_clock(rush, "log", -1.0),
+        "clock_ego_driving": _rusher_on_clock(rush, "ego", 0.0),
         "contracts": _contracts(cut_in, rush),
         "fidelity": _fidelity(cut_in),
         "fidelity_rush": _fidelity(rush),
@@ -366,3 +406,30 @@ def test_a_rusher_released_at_b_keeps_moving(sumo: dict[str, Any]) -> None:
     path = np.asarray(sumo["rusher"]["path"])
     assert len(path) > 5, sumo["rusher"]
     assert float(np.linalg.norm(path[-1] - path[0])) > 1.0
+
+
+@pytest.mark.sumo
+def test_a_waiting_rusher_waits_for_the_ego_on_the_egos_clock(sumo: dict[str, Any]) -> None:
+    stopped, log, driving = sumo["clock_ego_stopped"], sumo["clock_log_stopped"], sumo["clock_ego_driving"]
+    assert stopped["held"], "the sample's rusher waited at the kerb: it must be on the ego's clock"
+    # the ego stops far from the crossing: on the log's clock the rusher runs anyway ...
+    assert log["from_wait_m"] > 2.0, log
+    # ... on the ego's clock it keeps waiting where it was
+    assert stopped["ego_speed"] < 0.1, stopped
+    assert stopped["trigger"] is None, stopped
+    assert stopped["from_wait_m"] < 0.3, stopped
+    # an ego that drives on sets it off, and it rushes
+    assert driving["trigger"] is not None, driving
+    assert driving["from_wait_m"] > 2.0, driving
+
+
+def test_waiting_until_finds_the_end_of_the_last_wait() -> None:
+    ones = np.ones(8, dtype=bool)
+    speed = np.array([0.0, 0.1, 0.0, 0.2, 2.0, 3.0, 3.0, 3.0])
+    assert waiting_until(speed, ones, 7, 0.5, 0.3, 1.0) == 3  # 2 frames of 0.5 s still, then off
+    assert waiting_until(speed, ones, 2, 0.5, 0.3, 1.0) == 2  # still waiting at k_end
+    assert waiting_until(np.full(8, 5.0), ones, 7, 0.5, 0.3, 1.0) is None  # always moving
+    assert waiting_until(speed, ones, 7, 0.5, 0.3, 3.0) is None  # never still for 3 s
+    gaps = ones.copy()
+    gaps[2] = False  # not in the log is not waiting
+    assert waiting_until(speed, gaps, 7, 0.5, 0.3, 1.0) == 1

@@ -21,8 +21,17 @@ unchanged. Per episode (seeded):
 - the switch (:class:`ImaginationEnvConfig` ``switch``): ``b|d`` (the paper: at ``b`` or at
   ``d``, a coin per episode), ``b``, ``d``, ``never`` (pure log replay), ``random`` (one frame
   drawn uniformly in ``[k0, d]`` per episode), ``fixed:<s>`` (``d - s`` seconds);
+- the reason objects' clock (``reason_clock``): a reason object that waited in the log (at
+  most ``wait_speed_mps`` for ``wait_min_s``) before it moved, like a pedestrian at the kerb,
+  waits until the ego is where the logged ego was when it started moving, then plays its log
+  from there in real time (``"ego"``, the default). It reacted to the ego in the log, so it
+  reacts to the ego here: on the log's clock (``"log"``) an ego that is early or late by a second
+  "avoids" a rusher without having learnt anything about it (the tuning runs, README), and a
+  faster ego even beats it to the crossing. Moving reason objects (a cut-in's overtaker) and
+  every other object stay on the log's clock; with switch ``never`` every object does;
 - when the log ends (it stops at ``d``) every object still replayed is released, static ones
-  are parked where the log last had them, and the episode goes on in a consistent world.
+  are parked where the log last had them, and the episode goes on in a consistent world (a
+  reason object on the ego's clock plays the rest of its log first, then it is released).
 
 Passed: the ego's centre gets ``pass_beyond_m`` along its route past where the logged ego was
 at ``d`` (so the ego got through the conflict, not merely survived the log), or to the end of
@@ -67,6 +76,9 @@ from drarl_sumo.sim.spawn import DriverParamRanges, VulnerableParamRanges
 #: Switch rules (``fixed:<seconds before d>`` besides these).
 SWITCH_RULES = ("b|d", "b", "d", "never", "random")
 
+#: Whose clock a waiting reason object runs on (see the module docstring).
+REASON_CLOCKS = ("ego", "log")
+
 #: Collision attributions.
 COLLISION_TYPES = ("ego_hit_replayed", "ego_hit_released", "replayed_hit_ego", "released_hit_ego")
 
@@ -106,6 +118,10 @@ class ImaginationEnvConfig:
         follower_gap_s: a replayed follower closer than this time gap is released [s].
         follower_min_gap_m: ... or closer than this bumper gap [m].
         follower_slack_m: ... and closer by this much than to the logged ego at that frame [m].
+        reason_clock: ``"ego"`` (reason objects that waited start when the ego gets where the
+            logged ego was as they started) or ``"log"`` (see the module docstring).
+        wait_speed_mps: a reason object at most this fast is waiting [m/s].
+        wait_min_s: ... for at least this long before it moves [s].
         driver_ranges, vulnerable_ranges: the interactive models' parameter draws.
     """
 
@@ -123,6 +139,9 @@ class ImaginationEnvConfig:
     follower_gap_s: float = 1.0
     follower_min_gap_m: float = 3.0
     follower_slack_m: float = 0.5
+    reason_clock: str = "ego"
+    wait_speed_mps: float = 0.3
+    wait_min_s: float = 1.0
     driver_ranges: DriverParamRanges = field(default_factory=DriverParamRanges)
     vulnerable_ranges: VulnerableParamRanges = field(default_factory=VulnerableParamRanges)
 
@@ -134,6 +153,10 @@ class ImaginationEnvConfig:
             raise ConfigError(f"appearance_radius_m must be > 0, got {self.appearance_radius_m!r}")
         if self.pass_beyond_m < 0 or self.after_log_s <= 0:
             raise ConfigError("pass_beyond_m must be >= 0 and after_log_s > 0")
+        if self.reason_clock not in REASON_CLOCKS:
+            raise ConfigError(f"reason_clock must be one of {REASON_CLOCKS}, got {self.reason_clock!r}")
+        if self.wait_speed_mps < 0 or self.wait_min_s <= 0:
+            raise ConfigError("wait_speed_mps must be >= 0 and wait_min_s > 0")
 
     @classmethod
     def from_policy(
@@ -213,6 +236,7 @@ class ImaginationEnv(DrivingEnv):
         ]
         self._switch_kind, self._switch_s = parse_switch(config.switch)
         self._replay: LogReplay | None = None
+        self._holds: dict[str, _Hold] = {}
         self.episode: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ the world
@@ -230,6 +254,7 @@ class ImaginationEnv(DrivingEnv):
         k0 = min(max(self._appearance_frame(tc), 0), kd)
         mode, switch_at = self._switch_frames(tc, k0, kd, rng, options.get("mode"))
         self._case, self._k, self._k_end = case, k0, T - 1
+        self._n = k0  # world frames since the log's first (runs on after the log ends)
         self._speeds = self._case_speeds[int(index)]
         self._movers = self._case_movers[int(index)]
         self._switch_at = switch_at
@@ -246,7 +271,7 @@ class ImaginationEnv(DrivingEnv):
             vulnerable_ranges=cfg.vulnerable_ranges,
             inferred=self._inferred[int(index)],
         )
-        self._releases_due(k0)
+        self._releases_due(k0, {})
         self._replay.apply(k0)
         route = tuple(case.ego_route)
         reference = route_reference_line(cfg.net, route)
@@ -265,6 +290,7 @@ class ImaginationEnv(DrivingEnv):
             width_m=float(case.ego.width_m),
         )
         ego.spawn()
+        self._holds = self._waiting_holds(tc, k0, kd, mode, reference)
         s_d, _ = reference.project(float(case.ego.x[kd]), float(case.ego.y[kd]))
         pass_s = min(s_d + cfg.pass_beyond_m, reference.length_m - ego.length_m)
         self.episode = {
@@ -274,6 +300,7 @@ class ImaginationEnv(DrivingEnv):
             "k0": k0,
             "switch_frames": dict(switch_at),
             "pass_s": pass_s,
+            "held": {oid: h.frame for oid, h in self._holds.items()},
         }
         return EpisodeStart(
             ego=ego,
@@ -310,6 +337,38 @@ class ImaginationEnv(DrivingEnv):
             return int(np.argmax(near.any(axis=0)))
         return int(obj.first_frames()[rows].min())
 
+    def _waiting_holds(
+        self, tc: TrainingCase, k0: int, kd: int, mode: str, reference: Any
+    ) -> dict[str, _Hold]:
+        """The reason objects on the ego's clock: where each waits and where the ego sets it off."""
+        if self.config.reason_clock != "ego" or mode == "never":
+            return {}
+        case, cfg = tc.case, self.config
+        obj = case.objects
+        out: dict[str, _Hold] = {}
+        for oid in tc.reason_ids:
+            i = obj.index_of(oid)
+            j = waiting_until(obj.speed[i], obj.valid[i], kd, case.dt, cfg.wait_speed_mps, cfg.wait_min_s)
+            if j is None or j < k0:
+                continue
+            s_j, _ = reference.project(float(case.ego.x[j]), float(case.ego.y[j]))
+            out[oid] = _Hold(frame=j, ego_s=float(s_j))
+        return out
+
+    def _object_frames(self, n: int) -> dict[str, int]:
+        """The log frame of every held reason object still replayed at world frame ``n``."""
+        replay, ego = self._replay, self._ego
+        assert replay is not None
+        assert ego is not None
+        out: dict[str, int] = {}
+        for oid, h in self._holds.items():
+            if h.trigger is None and ego.state.s >= h.ego_s:
+                h.trigger = n
+            if oid in replay.released:
+                continue
+            out[oid] = min(n, h.frame) if h.trigger is None else h.frame + n - h.trigger
+        return out
+
     def _switch_frames(
         self, tc: TrainingCase, k0: int, kd: int, rng: np.random.Generator, forced: str | None
     ) -> tuple[str, dict[str, int]]:
@@ -340,25 +399,37 @@ class ImaginationEnv(DrivingEnv):
     def _world_step(self) -> None:
         replay = self._replay
         assert replay is not None
+        self._n += 1
+        frames = self._object_frames(self._n)
+        for oid, f in list(frames.items()):
+            if f >= self._k_end:  # a held object at the end of its log: released there
+                del frames[oid]
+                if replay.can_release(oid, self._k_end):
+                    self._release(oid, self._k_end)
         if self._log_over:
-            replay.hold_parked()
+            if frames:
+                replay.apply(self._k_end, frames)  # everything else is released or parked
+            else:
+                replay.hold_parked()
             return
-        self._k += 1
-        k = self._k
-        self._releases_due(k)
+        self._k = k = min(self._n, self._k_end)
+        self._releases_due(k, frames)
         self._release_followers(k)
         if k >= self._k_end:
-            self._end_of_log(k)
+            self._end_of_log(k, frames)
             return
-        replay.apply(k)
+        replay.apply(k, frames)
 
-    def _releases_due(self, k: int) -> None:
+    def _releases_due(self, k: int, frames: dict[str, int]) -> None:
         """Release the reason objects whose switch frame has come (and that are present)."""
         replay = self._replay
         assert replay is not None
         for oid, frame in self._switch_at.items():
-            if frame <= k and oid not in replay.released and replay.can_release(oid, k):
-                self._release(oid, k)
+            if oid in replay.released:
+                continue
+            ko = frames.get(oid, k)
+            if frame <= ko and replay.can_release(oid, ko):
+                self._release(oid, ko)
 
     def _release(self, oid: str, k: int) -> None:
         replay = self._replay
@@ -383,6 +454,8 @@ class ImaginationEnv(DrivingEnv):
         assert ego is not None
         obj = case.objects
         rows = self._movers[obj.valid[self._movers, k]]
+        if self._holds:  # objects on the ego's clock are not where frame k has them
+            rows = rows[[obj.ids[i] not in self._holds for i in rows.tolist()]]
         if len(rows) == 0:
             return
         x, y, yaw = ego.pose()
@@ -402,23 +475,25 @@ class ImaginationEnv(DrivingEnv):
                 self._release(oid, k)
                 self._follower_releases += 1
 
-    def _end_of_log(self, k: int) -> None:
-        """The log's last frame: release every object still replayed, park the static ones."""
+    def _end_of_log(self, k: int, frames: dict[str, int]) -> None:
+        """The log's last frame: release every object still replayed (but those on the ego's
+        clock with log left to play), park the static ones."""
         replay = self._replay
         assert replay is not None
         for i, oid in enumerate(self._case.objects.ids):
-            if oid in replay.released or not replay.can_release(oid, k):
+            if oid in replay.released or oid in frames or not replay.can_release(oid, k):
                 continue
             if self._case.objects.kinds[i] == "static":
                 replay.park(oid, k)
             else:
                 self._release(oid, k)
-        replay.apply(k)  # whatever could not be released (absent now) stays out
+        replay.apply(k, frames)  # whatever could not be released (absent now) stays out
         self._log_over = True
 
     # ------------------------------------------------------------------ outcome details
     def _step_info(self, outcome: str) -> dict[str, Any]:
         info = {
+            "held_triggers": {oid: h.trigger for oid, h in self._holds.items()},
             "follower_releases": self._follower_releases,
             "release_failures": self._release_failures,
             "log_over": self._log_over,
@@ -446,6 +521,34 @@ class ImaginationEnv(DrivingEnv):
         if ahead:
             return "ego_hit_released" if released else "ego_hit_replayed"
         return "released_hit_ego" if released else "replayed_hit_ego"
+
+
+@dataclass
+class _Hold:
+    """A reason object on the ego's clock: it waits at log ``frame`` until the ego's route
+    position reaches ``ego_s`` (the logged ego's there), at world frame ``trigger``."""
+
+    frame: int
+    ego_s: float
+    trigger: int | None = None
+
+
+def waiting_until(
+    speed: np.ndarray, valid: np.ndarray, k_end: int, dt: float, wait_speed_mps: float, wait_min_s: float
+) -> int | None:
+    """The last frame at or before ``k_end`` that ends a wait of ``wait_min_s`` at no more than
+    ``wait_speed_mps`` (the moment an object that waited sets off; None: it never waited).
+
+    >>> waiting_until(np.array([0, 0, 0, 0, 2.0, 3.0]), np.ones(6, bool), 5, 0.5, 0.3, 1.0)
+    3
+    """
+    v = np.nan_to_num(np.asarray(speed, dtype=np.float64), nan=np.inf)
+    still = np.asarray(valid, dtype=bool) & (v <= wait_speed_mps)
+    n = max(1, round(wait_min_s / dt))
+    for j in range(min(int(k_end), still.size - 1), n - 2, -1):
+        if still[j - n + 1 : j + 1].all():
+            return j
+    return None
 
 
 def _in_frame(

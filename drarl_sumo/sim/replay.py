@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import time
 import zlib
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -131,8 +132,13 @@ class LogReplay:
         self.vulnerable_ranges = vulnerable_ranges or VulnerableParamRanges()
 
     # ------------------------------------------------------------------ control
-    def apply(self, k: int) -> None:
-        """Place every replayed object at its frame-``k`` pose (effective after the next step)."""
+    def apply(self, k: int, frames: Mapping[str, int] | None = None) -> None:
+        """Place every replayed object at its frame-``k`` pose (effective after the next step).
+
+        ``frames`` gives some objects a frame of their own (an imagination env replays a reason
+        object on the ego's clock, not the log's); the logged ego always takes ``k``.
+        """
+        frames = frames or {}
         obj = self.objects
         # SUMO lets a vehicle arrive when it reaches the end of its (one-edge) route, possibly a
         # frame before the log loses it: forget it, and put it back below if the log still has it
@@ -142,13 +148,14 @@ class LogReplay:
         for i, oid in enumerate(obj.ids):
             if oid in self.released:
                 continue
-            if not obj.valid[i, k]:
+            ki = frames.get(oid, k)
+            if not obj.valid[i, ki]:
                 if oid in self._present:
                     self._remove(oid, obj.kinds[i])
                 continue
             if oid not in self._present:
-                self._add(i, k)
-            self._move(i, k)
+                self._add(i, ki)
+            self._move(i, ki)
         if self.replay_ego:
             self._move_ego(k)
 
