@@ -74,13 +74,13 @@ class RetrainConfig:
         frames_per_batch, utd, batch_size, buffer_size, actor_lr, lr: SAC settings of the
             fine-tuning (the buffer holds every frame of a default run).
         residual_l2: weight of the penalty on the actor's correction of its IDM prior (None:
-            the starting policy's pretraining value).
+            the starting policy's pretraining value, 10). 1 by default: at 10 the fine-tuned
+            actions stayed within 0.07 of the original's (tuning runs, README).
         explore_scale: the actor's standard deviation is multiplied by this while frames are
-            collected (``SACConfig.explore_scale``). A replayed reason runs on the log's clock,
-            so a few tenths of a second of ego timing decide whether it meets the ego at all:
-            with the pretrained policy's own noise (a median standard deviation of 0.63 pre-tanh
-            on the rush cases' longitudinal action) the ego drifts off the log and the replayed
-            rush misses it, whatever the policy does about the pedestrian.
+            collected (``SACConfig.explore_scale``). 1 (the policy's own noise) since the reason
+            objects that wait run on the ego's clock (``ImaginationEnvConfig.reason_clock``): on
+            the log's clock a few tenths of a second of ego timing decided whether a replayed
+            rush met the ego at all, and 0.1 was needed to keep the ego on the log's timing.
         metrics_every, checkpoint_every: frames between metrics rows / checkpoints.
         num_envs: imagination env worker processes.
         inline_env: one env in the learner's process instead (see ``SACConfig.inline_env``).
@@ -98,10 +98,10 @@ class RetrainConfig:
     utd: float = 0.5
     batch_size: int = 256
     buffer_size: int = 100_000
-    actor_lr: float = 5e-5
+    actor_lr: float = 1e-4
     lr: float = 3e-4
-    residual_l2: float | None = None
-    explore_scale: float = 0.1
+    residual_l2: float | None = 1.0
+    explore_scale: float = 1.0
     metrics_every: int = 1_000
     checkpoint_every: int = 2_500
     num_envs: int = 1
