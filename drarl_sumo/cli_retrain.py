@@ -95,6 +95,8 @@ def cmd_reproduce_policy_improvement(args: argparse.Namespace) -> int:
         frames=args.frames,
         datasets=args.datasets,
         traffic_episodes=args.traffic_episodes,
+        only=tuple(r for item in args.only for r in item.split(",") if r),
+        train=not args.no_train,
     )
     run_all(cfg, progress=not args.quiet)
     print(f"policy improvement: {Path(args.out) / 'table3.md'} (results {Path(args.out) / 'results.json'})")
@@ -182,6 +184,16 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         "--traffic-episodes", type=positive_int, default=200, help="normal-traffic episodes per policy"
     )
     p.add_argument("--out", required=True, help="output folder (a finished part is never redone)")
+    p.add_argument(
+        "--only",
+        action="append",
+        default=[],
+        metavar="METHOD:SEED[,...]",
+        help="train only these runs (e.g. drarl:101,sac-replay:101): a second process can take others",
+    )
+    p.add_argument(
+        "--no-train", action="store_true", help="train nothing: evaluate and report the finished runs"
+    )
     p.add_argument(
         "--ship",
         default=None,

@@ -106,6 +106,43 @@ def test_the_runs_are_table_methods_per_seed_then_the_fixed_moments(tmp_path: Pa
         pi.ExperimentConfig(out=str(tmp_path), first_seed=-1)
 
 
+def test_only_trains_the_named_runs_and_the_report_still_sees_all(tmp_path: Path) -> None:
+    cfg = pi.ExperimentConfig(
+        out=str(tmp_path), families=("cut_in",), seeds=2, first_seed=101, only=("drarl:102", "frarl:1:101")
+    )
+    assert cfg.runs() == [("cut_in", "drarl", 102), ("cut_in", "frarl:1", 101)]
+    assert len(cfg.all_runs()) == 10
+    with pytest.raises(ConfigError, match="drarl:7: not a run"):
+        pi.ExperimentConfig(out=str(tmp_path), families=("cut_in",), only=("drarl:7",))
+
+
+def test_no_train_reports_what_is_finished_and_starts_nothing(tmp_path: Path, monkeypatch) -> None:
+    import drarl_sumo.rl.retrain as rt
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("--no-train must not train")
+
+    monkeypatch.setattr(rt, "retrain", refuse)
+    monkeypatch.setattr(rt, "load_cases", refuse)
+    monkeypatch.setattr(pi, "check_datasets", lambda cfg, only=(): None)
+    monkeypatch.setattr(pi, "training_cases", lambda cfg, fam: ["a.mcap"])
+    monkeypatch.setattr(pi, "reasons_file", lambda cfg, fam, files, progress: tmp_path / "r.jsonl")
+    evaluated: list[str] = []
+
+    def evaluate(cfg, fam, policy, folder, progress):
+        evaluated.append(policy)
+        return {}
+
+    monkeypatch.setattr(pi, "evaluate", evaluate)
+    cfg = pi.ExperimentConfig(out=str(tmp_path), families=("cut_in",), seeds=1, train=False)
+    done = pi._run_dir(cfg, "cut_in", "drarl", 0)
+    done.mkdir(parents=True)
+    (done / "DONE").write_text("{}")
+    pi.run_all(cfg, progress=False, log=lambda _: None)
+    assert evaluated == ["original", str(done)]  # the finished run is evaluated, no other
+    assert (tmp_path / "table3.md").is_file()
+
+
 def test_the_report_tables_finished_runs_with_mean_and_sd(tmp_path: Path) -> None:
     cfg = pi.ExperimentConfig(out=str(tmp_path), families=("pedestrian_rush",), seeds=2)
     full = {"suite": _rates(0.8), "unseen": _rates(0.7), "mild": _rates(1.0), "traffic": _rates(0.99)}

@@ -62,6 +62,9 @@ class ExperimentConfig:
         traffic_episodes: normal-traffic episodes per policy.
         traffic_seed: their seed (never a training seed).
         frarl: fixed switch moments (seconds before d) of the FRARL runs.
+        only: ``"method:seed"`` runs to train (empty: all); the others are left as they are, so
+            that two processes can share the runs (``--only``) on a machine with spare cores.
+        train: False: train nothing, evaluate and report what is finished (``--no-train``).
     """
 
     out: str
@@ -76,6 +79,8 @@ class ExperimentConfig:
     traffic_seed: int = 777
     frarl: tuple[float, ...] = FRARL_MOMENTS
     retrain: dict[str, Any] = field(default_factory=dict)
+    only: tuple[str, ...] = ()
+    train: bool = True
 
     def __post_init__(self) -> None:
         unknown = set(self.families) - set(FAMILIES)
@@ -85,6 +90,12 @@ class ExperimentConfig:
             raise ConfigError("seeds, frames and train cases must be >= 1")
         if self.first_seed < 0:
             raise ConfigError(f"first_seed must be >= 0, got {self.first_seed!r}")
+        known = {f"{m}:{seed}" for _, m, seed in self.all_runs()}
+        unknown = [r for r in self.only if r not in known]
+        if unknown:
+            raise ConfigError(
+                f"--only {', '.join(unknown)}: not a run of this experiment (e.g. {sorted(known)[0]})"
+            )
 
     def suites(self, family: str) -> dict[str, Path]:
         """The four evaluations' suites (traffic is not a folder)."""
@@ -96,7 +107,14 @@ class ExperimentConfig:
         }
 
     def runs(self) -> list[tuple[str, str, int]]:
-        """``(family, method, seed)`` of every run, Table III methods first."""
+        """``(family, method, seed)`` of every run to train, Table III methods first."""
+        runs = self.all_runs()
+        if self.only:
+            runs = [r for r in runs if f"{r[1]}:{r[2]}" in self.only]
+        return runs
+
+    def all_runs(self) -> list[tuple[str, str, int]]:
+        """Every run of the experiment (what the report tables), ``--only`` or not."""
         out = []
         for fam in self.families:
             for seed in range(self.first_seed, self.first_seed + self.seeds):
@@ -211,6 +229,8 @@ def run_all(
         files = training_cases(cfg, fam)
         reasons = reasons_file(cfg, fam, files, progress)
         if not (folder / "DONE").is_file():
+            if not cfg.train:
+                continue  # --no-train: reported when it is finished
             cases = load_cases(files, method, str(reasons))
             rcfg = RetrainConfig(method=method, frames=cfg.frames, seed=seed, out=str(folder), **cfg.retrain)
             t0 = time.perf_counter()
@@ -271,7 +291,7 @@ def collect(cfg: ExperimentConfig) -> dict[str, Any]:
         orig = root / fam / "original" / "evaluation.json"
         if orig.is_file():
             fam_out["original"] = _metrics(json.loads(orig.read_text()))
-        for _, method, seed in [r for r in cfg.runs() if r[0] == fam]:
+        for _, method, seed in [r for r in cfg.all_runs() if r[0] == fam]:
             ev = _run_dir(cfg, fam, method, seed) / "evaluation.json"
             if ev.is_file():
                 data = json.loads(ev.read_text())
@@ -454,7 +474,7 @@ def _plot_curves(cfg: ExperimentConfig, png: Path) -> None:
     any_curve = False
     for j, fam in enumerate(cfg.families):
         ax = axes[0, j]
-        for _, method, seed in [r for r in cfg.runs() if r[0] == fam]:
+        for _, method, seed in [r for r in cfg.all_runs() if r[0] == fam]:
             mfile = _run_dir(cfg, fam, method, seed) / "metrics.jsonl"
             if not mfile.is_file():
                 continue
