@@ -185,6 +185,7 @@ def _rush_trigger(gap_m: float, v_mps: float, judged_mps: float | None) -> RushA
     actor = object.__new__(RushActor)
     actor.p = {"arrival_offset_s": 0.0}
     actor.t_reach, actor.s_conflict = 1.0, 100.0
+    actor.lead_s = actor.t_reach  # + arrival_offset_s
     actor.onset_gap_m = None if judged_mps is None else judged_mps * actor.t_reach
     state = SimpleNamespace(s=100.0 - gap_m - 2.0, v_s=v_mps)
     actor.ego = SimpleNamespace(state=state, length_m=4.0)  # type: ignore[assignment]

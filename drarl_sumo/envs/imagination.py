@@ -291,6 +291,9 @@ class ImaginationEnv(DrivingEnv):
         )
         ego.spawn()
         self._holds = self._waiting_holds(tc, k0, kd, mode, reference)
+        if self._holds:  # objects on the ego's clock are not where frame k has them
+            held = [case.objects.ids[i] not in self._holds for i in self._movers.tolist()]
+            self._movers = self._movers[np.asarray(held, dtype=bool)]
         s_d, _ = reference.project(float(case.ego.x[kd]), float(case.ego.y[kd]))
         pass_s = min(s_d + cfg.pass_beyond_m, reference.length_m - ego.length_m)
         self.episode = {
@@ -454,8 +457,6 @@ class ImaginationEnv(DrivingEnv):
         assert ego is not None
         obj = case.objects
         rows = self._movers[obj.valid[self._movers, k]]
-        if self._holds:  # objects on the ego's clock are not where frame k has them
-            rows = rows[[obj.ids[i] not in self._holds for i in rows.tolist()]]
         if len(rows) == 0:
             return
         x, y, yaw = ego.pose()

@@ -8,12 +8,13 @@ kept for specs without ``judged_speed_mps``) or the ego's position on its route 
 ``onset_time`` is the simulation time of that trigger: the ground truth a label carries.
 
 - :class:`RushActor`: a pedestrian or cyclist waiting at the kerb of a crossing on the ego's path.
-  ``rush``: at the onset it accelerates across against priority. It judges the gap by distance,
-  as pedestrians do: it starts when the ego is as far from the conflict point as a car at
-  ``judged_speed_mps`` would be ``t_reach + arrival_offset_s`` before it (``t_reach``: its own
-  time to reach the ego's path), so an ego near that speed arrives with it, and a slower one
-  has the time to brake or to let it pass. ``mild``: a slight start (a step or two
-  towards the kerb), then it waits until the ego is past the crossing and crosses normally.
+  ``rush``: at the onset it accelerates across against priority. It judges the gap by distance
+  (as one who misjudges a fast car's speed does): it starts when the ego is as far from the
+  conflict point as a car at ``judged_speed_mps`` would be ``t_reach + arrival_offset_s``
+  before it (``t_reach``: its own time to reach the ego's path), so an ego near that speed
+  arrives with it, and a slower one has the time to brake or to let it pass. ``mild``: a
+  slight start (a step or two towards the kerb), then it waits until the ego is past the
+  crossing and crosses normally.
 - :class:`OvertakeActor`: a vehicle following the ego on the two-lane road. ``cut_in``: at the
   onset it swings out into the opposite lane, passes the ego and, with an oncoming car on its
   way, cuts back in sharply ``cut_gap_m`` in front of it. ``mild``: it closes up and drifts a
@@ -134,9 +135,10 @@ class RushActor:
             self.reach_m, float(params["rush_accel_mps2"]), float(params["rush_speed_mps"])
         )
         judged = params.get("judged_speed_mps")
-        lead_s = self.t_reach + float(params["arrival_offset_s"])
+        #: how long before the ego it means to reach the ego's path [s]
+        self.lead_s = self.t_reach + float(params["arrival_offset_s"])
         #: the ego front's distance to the conflict point at the onset [m] (None: time-to-arrival)
-        self.onset_gap_m = None if judged is None else max(float(judged) * lead_s, 0.0)
+        self.onset_gap_m = None if judged is None else max(float(judged) * self.lead_s, 0.0)
         self.u = 0.0  # arc length along the path
         self.v = 0.0
         self.phase = "waiting"
@@ -180,7 +182,7 @@ class RushActor:
         """Whether the ego is close enough for the onset (by distance, or by time-to-arrival)."""
         if self.onset_gap_m is not None:
             return 0.0 <= self.ego_gap() <= self.onset_gap_m
-        return self.ego_time_to_arrival() <= self.t_reach + float(self.p["arrival_offset_s"])
+        return self.ego_time_to_arrival() <= self.lead_s
 
     def _ego_cleared(self) -> bool:
         """Whether the ego's rear bumper is past the crossing (half its 4 m width plus 1 m)."""
