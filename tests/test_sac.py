@@ -483,3 +483,32 @@ def test_the_collection_actor_narrows_the_noise_and_shares_the_parameters() -> N
     assert 0.05 < small / wide < 0.2
     with pytest.raises(ConfigError, match="explore_scale"):
         sac.SACConfig(net="intersection", explore_scale=0.0)
+
+
+def test_the_collection_drift_is_a_slow_offset_of_the_mean_on_the_chosen_dimension() -> None:
+    """explore_drift: the offset has the stationary std asked for, lasts several decisions
+    (correlation rho from one to the next), leaves the other dimension and the actor alone."""
+    from tensordict import TensorDict
+    from torchrl.data import Bounded
+
+    obs_dim = observation_size(ObservationConfig())
+    actor, _ = sac.make_sac_agent(obs_dim, Bounded(-1.0, 1.0, (2,)), (32, 32), IDMPrior(noise_std=0.0))
+    x = torch.zeros(3, obs_dim)  # three envs
+    with torch.no_grad():
+        actor(TensorDict({"observation": x[:1]}, [1]))
+        drifting = sac.collection_actor(actor, 1.0, (0.3, 0.0), 0.9, seed=1)
+        assert drifting is not actor
+        net = drifting.module[0].module
+        base = net.net(x)[0]
+        offsets = torch.stack([net(x)[0] - base for _ in range(2000)])  # (T, envs, 2)
+    lon = offsets[..., 0]
+    assert 0.25 < float(lon.std()) < 0.35
+    lag1 = float(torch.corrcoef(torch.stack([lon[:-1].flatten(), lon[1:].flatten()]))[0, 1])
+    assert 0.85 < lag1 < 0.95
+    assert float(offsets[..., 1].abs().max()) == 0.0
+    # the envs drift independently
+    assert abs(float(torch.corrcoef(lon.T)[0, 1])) < 0.2
+    with pytest.raises(ConfigError, match="explore_drift"):
+        sac.SACConfig(net="intersection", explore_drift=(-0.1, 0.0))
+    with pytest.raises(ConfigError, match="explore_drift_rho"):
+        sac.SACConfig(net="intersection", explore_drift_rho=1.0)

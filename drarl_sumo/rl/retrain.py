@@ -81,6 +81,9 @@ class RetrainConfig:
             objects that wait run on the ego's clock (``ImaginationEnvConfig.reason_clock``): on
             the log's clock a few tenths of a second of ego timing decided whether a replayed
             rush met the ego at all, and 0.1 was needed to keep the ego on the log's timing.
+        explore_drift, explore_drift_rho: a slowly varying offset of the actor's mean while frames
+            are collected (``SACConfig.explore_drift``: stationary std per action dimension,
+            pre-tanh, and its correlation per decision).
         metrics_every, checkpoint_every: frames between metrics rows / checkpoints.
         num_envs: imagination env worker processes.
         inline_env: one env in the learner's process instead (see ``SACConfig.inline_env``).
@@ -102,6 +105,8 @@ class RetrainConfig:
     lr: float = 3e-4
     residual_l2: float | None = 1.0
     explore_scale: float = 1.0
+    explore_drift: tuple[float, float] = (0.0, 0.0)
+    explore_drift_rho: float = 0.9
     metrics_every: int = 1_000
     checkpoint_every: int = 2_500
     num_envs: int = 1
@@ -348,6 +353,8 @@ def retrain(cfg: RetrainConfig, cases: CaseSet, *, resume: bool = False, progres
         history=False,
         env_overrides=policy.env_overrides,
         explore_scale=cfg.explore_scale,
+        explore_drift=tuple(cfg.explore_drift),
+        explore_drift_rho=cfg.explore_drift_rho,
     )
     factory = ImaginationEnvFactory(
         net=cases.net,

@@ -100,6 +100,13 @@ class SACConfig:
             collected (the loss, the critics' targets and the saved policy use the actor as it
             is). 1 in pretraining; fine-tuning in a replayed case needs less: see
             :mod:`drarl_sumo.rl.retrain`.
+        explore_drift: stationary standard deviation (pre-tanh, per action dimension) of a slowly
+            varying offset added to the actor's mean while frames are collected, an AR(1)
+            (discrete Ornstein-Uhlenbeck) process; (0, 0) = none, as in pretraining. Independent
+            per-decision noise averages out within a second, so it never tries braking over
+            several seconds; the drift does (fine-tuning, :mod:`drarl_sumo.rl.retrain`).
+        explore_drift_rho: the drift's correlation from one decision to the next (0.9: about 3 s
+            at 0.3 s per decision).
         env_overrides: TrafficEnvConfig fields to override (JSON-able).
     """
 
@@ -127,11 +134,18 @@ class SACConfig:
     torch_threads: int = 1
     inline_env: bool = False
     explore_scale: float = 1.0
+    explore_drift: tuple[float, float] = (0.0, 0.0)
+    explore_drift_rho: float = 0.9
     env_overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not self.explore_scale > 0:
             raise ConfigError(f"SACConfig.explore_scale must be > 0, got {self.explore_scale!r}")
+        object.__setattr__(self, "explore_drift", tuple(float(x) for x in self.explore_drift))
+        if len(self.explore_drift) != 2 or min(self.explore_drift) < 0:
+            raise ConfigError(f"SACConfig.explore_drift must be two numbers >= 0, got {self.explore_drift!r}")
+        if not 0.0 <= self.explore_drift_rho < 1.0:
+            raise ConfigError(f"SACConfig.explore_drift_rho must be in [0, 1), got {self.explore_drift_rho!r}")
         for name in ("frames", "num_envs", "frames_per_batch", "batch_size", "buffer_size"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"SACConfig.{name} must be > 0, got {getattr(self, name)!r}")
@@ -145,6 +159,7 @@ class SACConfig:
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
         d["hidden"] = list(self.hidden)
+        d["explore_drift"] = list(self.explore_drift)
         return d
 
     @classmethod
@@ -271,29 +286,55 @@ def make_sac_agent(
 
 
 class _ScaledExploration(nn.Module):
-    """An actor network whose ``scale`` output is multiplied by ``factor`` (same parameters)."""
+    """An actor network whose ``scale`` output is multiplied by ``factor`` and whose ``loc`` gets
+    an AR(1) drift of stationary std ``drift`` (same parameters; the drift's state lives here, one
+    row per env of the batch, and carries across episodes: harmless for off-policy SAC)."""
 
-    def __init__(self, net: nn.Module, factor: float) -> None:
+    def __init__(
+        self, net: nn.Module, factor: float, drift: tuple[float, float] = (0.0, 0.0), rho: float = 0.9,
+        seed: int = 0,
+    ) -> None:
         super().__init__()
         self.net, self.factor = net, float(factor)
+        self.drift_std = torch.tensor(drift, dtype=torch.float32)
+        self.rho = float(rho)
+        self._gen = torch.Generator().manual_seed(int(seed))
+        self._drift: torch.Tensor | None = None
 
     def forward(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         loc, scale = self.net(observation)
+        if bool((self.drift_std > 0).any()):
+            loc = loc + self._next_drift(loc.shape).to(loc.dtype)
         return loc, scale * self.factor
 
+    def _next_drift(self, shape: torch.Size) -> torch.Tensor:
+        noise = torch.randn(shape, generator=self._gen) * self.drift_std
+        if self._drift is None or self._drift.shape != shape:
+            self._drift = noise  # start in the stationary distribution
+        else:
+            self._drift = self.rho * self._drift + (1.0 - self.rho**2) ** 0.5 * noise
+        return self._drift
 
-def collection_actor(actor: nn.Module, factor: float) -> nn.Module:
-    """The policy that collects frames: ``actor`` itself, or (``factor != 1``) the same network
-    with its standard deviation times ``factor`` (sharing the parameters, so it follows every
-    update of ``actor``)."""
-    if factor == 1.0:
+
+def collection_actor(
+    actor: nn.Module,
+    factor: float,
+    drift: tuple[float, float] = (0.0, 0.0),
+    rho: float = 0.9,
+    seed: int = 0,
+) -> nn.Module:
+    """The policy that collects frames: ``actor`` itself, or (``factor != 1`` or a drift) the
+    same network with its standard deviation times ``factor`` and its mean offset by the
+    drift (sharing the parameters, so it follows every update of ``actor``)."""
+    if factor == 1.0 and not any(d > 0 for d in drift):
         return actor
     from torchrl.modules import ProbabilisticActor, TanhNormal
 
     net = actor.module[0].module  # ProbabilisticActor > TensorDictModule > PriorResidualNet
     spec = actor.spec.get("action", actor.spec)
+    explorer = _ScaledExploration(net, factor, drift, rho, seed)
     return ProbabilisticActor(
-        TensorDictModule(_ScaledExploration(net, factor), in_keys=["observation"], out_keys=["loc", "scale"]),
+        TensorDictModule(explorer, in_keys=["observation"], out_keys=["loc", "scale"]),
         in_keys=["loc", "scale"],
         spec=spec,
         distribution_class=TanhNormal,
@@ -848,7 +889,9 @@ def main(
         pretrain_from_buffer(cfg, loss, target, optims, rb)
     collector = make_collector(
         make_environment(cfg, factory, seed_offset=state.episodes),
-        collection_actor(actor, cfg.explore_scale),
+        collection_actor(
+            actor, cfg.explore_scale, cfg.explore_drift, cfg.explore_drift_rho, seed=cfg.seed * 7919 + state.frames
+        ),
         cfg.frames_per_batch,
         cfg.frames - state.frames,
     )
