@@ -145,7 +145,9 @@ class SACConfig:
         if len(self.explore_drift) != 2 or min(self.explore_drift) < 0:
             raise ConfigError(f"SACConfig.explore_drift must be two numbers >= 0, got {self.explore_drift!r}")
         if not 0.0 <= self.explore_drift_rho < 1.0:
-            raise ConfigError(f"SACConfig.explore_drift_rho must be in [0, 1), got {self.explore_drift_rho!r}")
+            raise ConfigError(
+                f"SACConfig.explore_drift_rho must be in [0, 1), got {self.explore_drift_rho!r}"
+            )
         for name in ("frames", "num_envs", "frames_per_batch", "batch_size", "buffer_size"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"SACConfig.{name} must be > 0, got {getattr(self, name)!r}")
@@ -890,7 +892,11 @@ def main(
     collector = make_collector(
         make_environment(cfg, factory, seed_offset=state.episodes),
         collection_actor(
-            actor, cfg.explore_scale, cfg.explore_drift, cfg.explore_drift_rho, seed=cfg.seed * 7919 + state.frames
+            actor,
+            cfg.explore_scale,
+            cfg.explore_drift,
+            cfg.explore_drift_rho,
+            seed=cfg.seed * 7919 + state.frames,  # a resumed run does not repeat the drift it had
         ),
         cfg.frames_per_batch,
         cfg.frames - state.frames,
