@@ -335,8 +335,19 @@ def test_evaluate_policy_summarises_the_episodes(run: dict[str, Any]) -> None:
 def test_cli_evaluate_policy_prints_one_json_object(run: dict[str, Any]) -> None:
     proc = subprocess.run(
         [
-            sys.executable, "-m", "drarl_sumo.cli", "evaluate-policy", "--policy", str(run["out"]),
-            "--net", NET, "--episodes", "2", "--seed", str(EVAL_SEED), "--json",
+            sys.executable,
+            "-m",
+            "drarl_sumo.cli",
+            "evaluate-policy",
+            "--policy",
+            str(run["out"]),
+            "--net",
+            NET,
+            "--episodes",
+            "2",
+            "--seed",
+            str(EVAL_SEED),
+            "--json",
         ],
         capture_output=True,
         text=True,
@@ -377,8 +388,19 @@ def _observation(
 ) -> np.ndarray:
     """An observation of an ego heading east at ``speed_mps``, objects ``(kind, x, y, vx)`` around it."""
     ego = EgoView(
-        x=0.0, y=0.0, yaw=0.0, vx=speed_mps, vy=0.0, v_s=speed_mps, v_d=0.0, d=d, s=20.0,
-        route_length_m=200.0, next_junction_m=None, route_turn=0.0, prev_action=(0.0, 0.0),
+        x=0.0,
+        y=0.0,
+        yaw=0.0,
+        vx=speed_mps,
+        vy=0.0,
+        v_s=speed_mps,
+        v_d=0.0,
+        d=d,
+        s=20.0,
+        route_length_m=200.0,
+        next_junction_m=None,
+        route_turn=0.0,
+        prev_action=(0.0, 0.0),
     )
     n = len(objects)
     kinds = tuple(o[0] for o in objects)

@@ -293,7 +293,11 @@ class _ScaledExploration(nn.Module):
     row per env of the batch, and carries across episodes: harmless for off-policy SAC)."""
 
     def __init__(
-        self, net: nn.Module, factor: float, drift: tuple[float, float] = (0.0, 0.0), rho: float = 0.9,
+        self,
+        net: nn.Module,
+        factor: float,
+        drift: tuple[float, float] = (0.0, 0.0),
+        rho: float = 0.9,
         seed: int = 0,
     ) -> None:
         super().__init__()
