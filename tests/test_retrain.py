@@ -85,6 +85,8 @@ def _cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]
         (["--method", "drarl", "--set", "warp=9"], "--set warp: not a retrain setting"),
         (["--method", "drarl", "--set", "seed=3"], "--set seed: not a retrain setting"),
         (["--method", "drarl", "--set", "residual_l2=-"], "residual_l2"),
+        (["--method", "drarl", "--set", "explore_drift=[-0.3, 0]"], "explore_drift must be two numbers"),
+        (["--method", "drarl", "--set", "explore_drift_rho=1"], "explore_drift_rho must be in [0, 1)"),
     ],
 )
 def test_cli_bad_method_or_cases_exit_2_with_one_line(

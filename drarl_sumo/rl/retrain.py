@@ -123,6 +123,16 @@ class RetrainConfig:
             isinstance(self.residual_l2, int | float) and self.residual_l2 >= 0
         ):
             raise ConfigError(f"residual_l2 must be a number >= 0, got {self.residual_l2!r}")
+        drift = self.explore_drift
+        if not (
+            isinstance(drift, list | tuple)
+            and len(drift) == 2
+            and all(isinstance(x, int | float) and x >= 0 for x in drift)
+        ):
+            raise ConfigError(f"explore_drift must be two numbers >= 0, got {drift!r}")
+        object.__setattr__(self, "explore_drift", tuple(float(x) for x in drift))
+        if not 0.0 <= self.explore_drift_rho < 1.0:
+            raise ConfigError(f"explore_drift_rho must be in [0, 1), got {self.explore_drift_rho!r}")
 
     def to_json(self) -> dict[str, Any]:
         from dataclasses import asdict
