@@ -74,8 +74,10 @@ class RetrainConfig:
         frames_per_batch, utd, batch_size, buffer_size, actor_lr, lr: SAC settings of the
             fine-tuning (the buffer holds every frame of a default run).
         residual_l2: weight of the penalty on the actor's correction of its IDM prior (None:
-            the starting policy's pretraining value, 10). 1 by default: at 10 the fine-tuned
-            actions stayed within 0.07 of the original's (tuning runs, README).
+            the starting policy's pretraining value, 10). 0.1 by default: at 10 the fine-tuned
+            actions stayed within 0.07 of the original's, and at 1 the actor still accelerated
+            where its fine-tuned critic asked for braking before a rush, the correction costing
+            more than the critic's advantage (tuning runs, README "The third round").
         explore_scale: the actor's standard deviation is multiplied by this while frames are
             collected (``SACConfig.explore_scale``). 1 (the policy's own noise) since the reason
             objects that wait run on the ego's clock (``ImaginationEnvConfig.reason_clock``): on
@@ -103,7 +105,7 @@ class RetrainConfig:
     buffer_size: int = 100_000
     actor_lr: float = 1e-4
     lr: float = 3e-4
-    residual_l2: float | None = 1.0
+    residual_l2: float | None = 0.1
     explore_scale: float = 1.0
     explore_drift: tuple[float, float] = (0.0, 0.0)
     explore_drift_rho: float = 0.9
