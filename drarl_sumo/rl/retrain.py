@@ -365,7 +365,7 @@ def retrain(cfg: RetrainConfig, cases: CaseSet, *, resume: bool = False, progres
         history=False,
         env_overrides=policy.env_overrides,
         explore_scale=cfg.explore_scale,
-        explore_drift=tuple(cfg.explore_drift),
+        explore_drift=cfg.explore_drift,
         explore_drift_rho=cfg.explore_drift_rho,
     )
     factory = ImaginationEnvFactory(

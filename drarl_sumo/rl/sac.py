@@ -287,7 +287,7 @@ def make_sac_agent(
     return actor, qvalue
 
 
-class _ScaledExploration(nn.Module):
+class _CollectionNoise(nn.Module):
     """An actor network whose ``scale`` output is multiplied by ``factor`` and whose ``loc`` gets
     an AR(1) drift of stationary std ``drift`` (same parameters; the drift's state lives here, one
     row per env of the batch, and carries across episodes: harmless for off-policy SAC)."""
@@ -303,13 +303,14 @@ class _ScaledExploration(nn.Module):
         super().__init__()
         self.net, self.factor = net, float(factor)
         self.drift_std = torch.tensor(drift, dtype=torch.float32)
+        self.drifts = bool((self.drift_std > 0).any())
         self.rho = float(rho)
         self._gen = torch.Generator().manual_seed(int(seed))
         self._drift: torch.Tensor | None = None
 
     def forward(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         loc, scale = self.net(observation)
-        if bool((self.drift_std > 0).any()):
+        if self.drifts:
             loc = loc + self._next_drift(loc.shape).to(loc.dtype)
         return loc, scale * self.factor
 
@@ -338,7 +339,7 @@ def collection_actor(
 
     net = actor.module[0].module  # ProbabilisticActor > TensorDictModule > PriorResidualNet
     spec = actor.spec.get("action", actor.spec)
-    explorer = _ScaledExploration(net, factor, drift, rho, seed)
+    explorer = _CollectionNoise(net, factor, drift, rho, seed)
     return ProbabilisticActor(
         TensorDictModule(explorer, in_keys=["observation"], out_keys=["loc", "scale"]),
         in_keys=["loc", "scale"],
