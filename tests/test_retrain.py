@@ -87,6 +87,8 @@ def _cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]
         (["--method", "drarl", "--set", "residual_l2=-"], "residual_l2"),
         (["--method", "drarl", "--set", "explore_drift=[-0.3, 0]"], "explore_drift must be two numbers"),
         (["--method", "drarl", "--set", "explore_drift_rho=1"], "explore_drift_rho must be in [0, 1)"),
+        (["--method", "drarl", "--set", "n_step=0"], "n_step must be an integer >= 1"),
+        (["--method", "drarl", "--set", "n_step=2.5"], "n_step must be an integer >= 1"),
     ],
 )
 def test_cli_bad_method_or_cases_exit_2_with_one_line(
@@ -198,6 +200,7 @@ def _smoke(out: str, reasons: str) -> dict[str, Any]:
         batch_size=32,
         inline_env=True,  # no worker start-up: SUMO runs in this child
         utd=0.1,  # 30 updates in all: an update costs ~0.1 s on a busy machine
+        n_step=3,  # the n-step targets, mixed with the offline transitions, through a resume
         metrics_every=100,
         checkpoint_every=100,
     )
@@ -248,6 +251,7 @@ def test_a_retrain_writes_a_loadable_policy_config_metrics_and_curve(smoke: dict
     assert [c["case_id"] for c in cfg["cases"]] == ["case-982ac81863b31ccb"]
     assert cfg["cases"][0]["reason"]["objects"][0]["id"] == "bg_veh24"
     assert cfg["offline_fraction"] > 0  # the forgetting guard is on and its share recorded
+    assert cfg["n_step"] == cfg["sac"]["n_step"] == 3
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["frames"] for r in rows] == [100, 200, 300]
     assert (out / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"

@@ -534,3 +534,65 @@ def test_the_collection_drift_is_a_slow_offset_of_the_mean_on_the_chosen_dimensi
         sac.SACConfig(net="intersection", explore_drift=(-0.1, 0.0))
     with pytest.raises(ConfigError, match="explore_drift_rho"):
         sac.SACConfig(net="intersection", explore_drift_rho=1.0)
+
+
+def _trajectory(rewards: list[float], done_at: set[int], envs: int = 1) -> Any:
+    """A collector-shaped batch ``[envs, T]``: observation t, next observation t + 0.5."""
+    from tensordict import TensorDict
+
+    horizon = len(rewards)
+    obs = torch.arange(horizon, dtype=torch.float32).view(horizon, 1)
+    done = torch.zeros(horizon, 1, dtype=torch.bool)
+    for t in done_at:
+        done[t] = True
+    reward = torch.tensor(rewards, dtype=torch.float32).view(horizon, 1)
+    nxt = {"observation": obs + 0.5, "reward": reward, "done": done}
+    one = TensorDict(
+        {"observation": obs, "action": torch.zeros(horizon, 2), "next": {**nxt, "terminated": done.clone()}},
+        [horizon],
+    )
+    return torch.stack([one] * envs, 0) if envs > 1 else one
+
+
+def test_n_step_transitions_sum_the_discounted_rewards_and_stop_at_an_episode_or_batch_end() -> None:
+    """n_step: reward = sum of gamma^j r_{t+j} over k <= n decisions, next = the k-th decision's,
+    k stored; a done is never crossed (the entry after it is the next episode's reset)."""
+    batch = _trajectory([1, 2, 3, 4, 5, 6], done_at={2})
+    out = sac.n_step_transitions(batch, 3, 0.5)
+    torch.testing.assert_close(out["next", "reward"].view(-1), torch.tensor([2.75, 3.5, 3.0, 8.0, 8.0, 6.0]))
+    next_obs = out["next", "observation"].view(-1)
+    torch.testing.assert_close(next_obs, torch.tensor([2.5, 2.5, 2.5, 5.5, 5.5, 5.5]))
+    torch.testing.assert_close(out[sac.STEPS_KEY].view(-1), torch.tensor([3.0, 2, 1, 3, 2, 1]))
+    assert out["next", "done"].view(-1).tolist() == [True, True, True, False, False, False]
+    torch.testing.assert_close(out["observation"], batch["observation"])  # (s, a) stay
+    # every env row on its own; n = 1 is the batch itself
+    two = sac.n_step_transitions(_trajectory([1, 2, 3, 4, 5, 6], done_at={2}, envs=2), 3, 0.5)
+    assert two.shape == (2, 6)
+    torch.testing.assert_close(two["next", "reward"][1].view(-1), out["next", "reward"].view(-1))
+    assert sac.n_step_transitions(batch, 1, 0.5) is batch
+    with pytest.raises(ConfigError, match="n_step"):
+        sac.SACConfig(net="intersection", n_step=0)
+
+
+def test_the_sac_target_of_an_n_step_transition_discounts_by_gamma_to_the_k() -> None:
+    """TorchRL's TD(0) estimator reads the step count: target = R + gamma^k (1 - terminated) V(s_k)."""
+    from torchrl.data import Bounded
+
+    obs_dim = observation_size(ObservationConfig())
+    actor, qvalue = sac.make_sac_agent(obs_dim, Bounded(-1.0, 1.0, (2,)), (16, 16), IDMPrior(noise_std=0.0))
+    batch = _trajectory([1.0, 1.0, 1.0, 1.0], done_at=set())
+    batch.set("observation", torch.zeros(4, obs_dim))
+    batch.set(("next", "observation"), torch.zeros(4, obs_dim))
+    with torch.no_grad():
+        actor(batch.select("observation").clone())
+        qvalue(batch.select("observation", "action").clone())
+    cfg = sac.SACConfig(net="intersection", gamma=0.5)
+    loss, _ = sac.make_loss_module(cfg, actor, qvalue)
+    torch.manual_seed(0)
+    one_step = loss._compute_target_v2(batch.clone())
+    multi = sac.n_step_transitions(batch, 3, 0.5)
+    torch.manual_seed(0)
+    target = loss._compute_target_v2(multi.clone())
+    v_next = (one_step - 1.0) / 0.5  # the same next state everywhere, the same sampled actions
+    k = multi[sac.STEPS_KEY].view(-1)
+    torch.testing.assert_close(target, multi["next", "reward"].view(-1) + 0.5**k * v_next)

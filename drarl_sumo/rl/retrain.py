@@ -86,6 +86,7 @@ class RetrainConfig:
         explore_drift, explore_drift_rho: a slowly varying offset of the actor's mean while frames
             are collected (``SACConfig.explore_drift``: stationary std per action dimension,
             pre-tanh, and its correlation per decision).
+        n_step: decisions each critic target sums before it bootstraps (``SACConfig.n_step``).
         metrics_every, checkpoint_every: frames between metrics rows / checkpoints.
         num_envs: imagination env worker processes.
         inline_env: one env in the learner's process instead (see ``SACConfig.inline_env``).
@@ -109,6 +110,7 @@ class RetrainConfig:
     explore_scale: float = 1.0
     explore_drift: tuple[float, float] = (0.0, 0.0)
     explore_drift_rho: float = 0.9
+    n_step: int = 1
     metrics_every: int = 1_000
     checkpoint_every: int = 2_500
     num_envs: int = 1
@@ -135,6 +137,8 @@ class RetrainConfig:
         object.__setattr__(self, "explore_drift", tuple(float(x) for x in drift))
         if not 0.0 <= self.explore_drift_rho < 1.0:
             raise ConfigError(f"explore_drift_rho must be in [0, 1), got {self.explore_drift_rho!r}")
+        if not (isinstance(self.n_step, int) and not isinstance(self.n_step, bool) and self.n_step >= 1):
+            raise ConfigError(f"n_step must be an integer >= 1, got {self.n_step!r}")
 
     def to_json(self) -> dict[str, Any]:
         from dataclasses import asdict
@@ -367,6 +371,7 @@ def retrain(cfg: RetrainConfig, cases: CaseSet, *, resume: bool = False, progres
         explore_scale=cfg.explore_scale,
         explore_drift=cfg.explore_drift,
         explore_drift_rho=cfg.explore_drift_rho,
+        n_step=cfg.n_step,
     )
     factory = ImaginationEnvFactory(
         net=cases.net,
@@ -412,11 +417,12 @@ def normal_driving(
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
     from drarl_sumo.rl.sac import (
-        SAC_KEYS,
         TrafficEnvFactory,
         build_learner,
         make_collector,
         make_environment,
+        n_step_transitions,
+        transition_keys,
     )
 
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(frames))  # sampled with explicit sizes
@@ -434,7 +440,8 @@ def normal_driving(
     bar = tqdm(total=frames, unit="frame", desc="normal driving", disable=not progress)
     try:
         for batch in collector:
-            rb.extend(batch.reshape(-1).select(*SAC_KEYS))
+            stored = n_step_transitions(batch, sac_cfg.n_step, sac_cfg.gamma).reshape(-1)
+            rb.extend(stored.select(*transition_keys(sac_cfg.n_step)))
             bar.update(batch.numel())
     finally:
         bar.close()

@@ -80,6 +80,8 @@ class SACConfig:
         hidden: MLP widths of actor and critics.
         lr: Adam learning rate of the critics and the temperature.
         gamma: discount per decision.
+        n_step: decisions each critic target sums before it bootstraps (1: TD(0), as in
+            pretraining; see :func:`n_step_transitions`).
         tau: target-critic soft update rate.
         alpha_init: initial entropy temperature.
         metrics_every: frames between metrics lines.
@@ -123,6 +125,7 @@ class SACConfig:
     hidden: tuple[int, ...] = (128, 128)
     lr: float = 3e-4
     gamma: float = 0.98
+    n_step: int = 1
     tau: float = 0.005
     alpha_init: float = 0.02
     metrics_every: int = 3_000
@@ -155,6 +158,8 @@ class SACConfig:
             raise ConfigError(f"frames_per_batch ({self.frames_per_batch}) must be a multiple of num_envs")
         if self.utd <= 0:
             raise ConfigError(f"SACConfig.utd must be > 0, got {self.utd!r}")
+        if not (isinstance(self.n_step, int) and self.n_step >= 1):
+            raise ConfigError(f"SACConfig.n_step must be an integer >= 1, got {self.n_step!r}")
         if self.init_random_frames < 0 or self.critic_prefit_updates < 0:
             raise ConfigError("SACConfig.init_random_frames and critic_prefit_updates must be >= 0")
 
@@ -690,6 +695,59 @@ SAC_KEYS = (
     ("next", "done"),
     ("next", "terminated"),
 )
+#: How many decisions an n-step transition spans (TorchRL's TD(0) estimator raises ``gamma`` to it).
+STEPS_KEY = "steps_to_next_obs"
+
+
+def transition_keys(n_step: int) -> tuple[Any, ...]:
+    """The keys a stored transition keeps: :data:`SAC_KEYS`, and the step count when ``n_step > 1``."""
+    return SAC_KEYS if n_step == 1 else (*SAC_KEYS, STEPS_KEY)
+
+
+def n_step_transitions(batch: TensorDict, n: int, gamma: float) -> TensorDict:
+    """The collected ``batch`` as ``n``-step transitions (``n = 1``: the batch itself).
+
+    The last dimension of ``batch`` is time (a collector's ``[T]`` or ``[envs, T]``). Each transition
+    keeps its observation and action; its reward becomes the discounted sum of the next ``k``
+    rewards, its ``next`` entries (observation, done, terminated) those of the ``k``-th decision,
+    and :data:`STEPS_KEY` holds ``k``: ``n``, or fewer where the episode ends (a done is never
+    crossed: the entry after it is the next episode's reset) or the batch does (the rest of that
+    episode is in the next batch, so its transitions there bootstrap earlier). Rewards and
+    outcomes for the metrics must be read off the batch as collected, not off this.
+    """
+    if n < 1:
+        raise ConfigError(f"n_step must be >= 1, got {n!r}")
+    if n == 1:
+        return batch
+    flat = batch.unsqueeze(0) if batch.ndim == 1 else batch.reshape(-1, batch.shape[-1])
+    envs, horizon = flat.shape
+    nxt = flat["next"]
+    reward = nxt["reward"]
+    done = nxt["done"].reshape(envs, horizon)
+    t = torch.arange(horizon)
+    last = t.expand(envs, horizon).clone()
+    total = torch.zeros_like(reward)
+    steps = torch.zeros(envs, horizon, dtype=torch.long)
+    alive = torch.ones(envs, horizon, dtype=torch.bool)
+    for j in range(n):
+        src = (t + j).clamp(max=horizon - 1).expand(envs, horizon)
+        take = alive & (t + j < horizon)
+        step_reward = (gamma**j) * reward.gather(1, _bcast(src, reward))
+        total = total + torch.where(_bcast(take, reward), step_reward, 0.0)
+        last = torch.where(take, src, last)
+        steps = steps + take.long()
+        alive = take & ~done.gather(1, src)
+    rows = torch.arange(envs).unsqueeze(1).expand(envs, horizon)
+    out = flat.clone(False)
+    out.set("next", nxt[rows, last].clone(False))
+    out.set(("next", "reward"), total)
+    out.set(STEPS_KEY, steps.view(envs, horizon, 1).to(reward.dtype))
+    return out.reshape(batch.shape)
+
+
+def _bcast(index: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """A ``[envs, T]`` time index expanded to ``like``'s trailing dims, for ``gather`` along time."""
+    return index.view(*index.shape, *([1] * (like.ndim - 2))).expand(*index.shape, *like.shape[2:])
 
 
 @dataclass
@@ -820,6 +878,13 @@ def _warm_up(
         warm.shutdown()
 
 
+def _stored(batch: TensorDict, cfg: SACConfig, mixing: bool) -> TensorDict:
+    """What the replay buffer keeps of a collected batch: its (n-step) transitions, flat; only the
+    keys SAC learns from when it is mixed with another source (both must have the same keys)."""
+    stored = n_step_transitions(batch, cfg.n_step, cfg.gamma).reshape(-1)
+    return stored.select(*transition_keys(cfg.n_step)) if mixing else stored
+
+
 def _report(row: dict[str, Any], bar: Any, on_metrics: Callable[[dict[str, Any]], None] | None) -> None:
     """A metrics row to the caller and the progress bar."""
     if on_metrics is not None:
@@ -882,7 +947,6 @@ def main(
     metrics = MetricsLog(out, cfg.net, state, title=title)
     next_metrics = (state.frames // cfg.metrics_every + 1) * cfg.metrics_every
     t0 = time.perf_counter() - state.wall_s
-    keep = (lambda b: b.select(*SAC_KEYS)) if setup.mixing else (lambda b: b)
 
     def count_warmup(batch: TensorDict) -> None:
         nonlocal next_metrics
@@ -911,7 +975,7 @@ def main(
     try:
         for batch in collector:
             n = batch.numel()
-            rb.extend(keep(batch.reshape(-1)))
+            rb.extend(_stored(batch, cfg, setup.mixing))
             state.frames += n
             state.episodes += metrics.add_batch(batch)
             bar.update(n)
