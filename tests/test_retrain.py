@@ -88,6 +88,7 @@ def _cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]
         (["--method", "drarl", "--set", "explore_drift=[-0.3, 0]"], "explore_drift must be two numbers"),
         (["--method", "drarl", "--set", "explore_drift_rho=1"], "explore_drift_rho must be in [0, 1)"),
         (["--method", "drarl", "--set", "n_step=0"], "n_step must be an integer >= 1"),
+        (["--method", "drarl", "--set", "explore_scale=0"], "explore_scale must be > 0"),
         (["--method", "drarl", "--set", "n_step=2.5"], "n_step must be an integer >= 1"),
     ],
 )

@@ -34,6 +34,7 @@ from typing import Any
 
 from drarl_sumo.durable import fsync_tree
 from drarl_sumo.errors import ConfigError
+from drarl_sumo.rl import checks
 
 METHODS = ("drarl", "sac-replay", "random-reason", "frarl:<seconds>")
 
@@ -127,18 +128,9 @@ class RetrainConfig:
             isinstance(self.residual_l2, int | float) and self.residual_l2 >= 0
         ):
             raise ConfigError(f"residual_l2 must be a number >= 0, got {self.residual_l2!r}")
-        drift = self.explore_drift
-        if not (
-            isinstance(drift, list | tuple)
-            and len(drift) == 2
-            and all(isinstance(x, int | float) and x >= 0 for x in drift)
-        ):
-            raise ConfigError(f"explore_drift must be two numbers >= 0, got {drift!r}")
-        object.__setattr__(self, "explore_drift", tuple(float(x) for x in drift))
-        if not 0.0 <= self.explore_drift_rho < 1.0:
-            raise ConfigError(f"explore_drift_rho must be in [0, 1), got {self.explore_drift_rho!r}")
-        if not (isinstance(self.n_step, int) and not isinstance(self.n_step, bool) and self.n_step >= 1):
-            raise ConfigError(f"n_step must be an integer >= 1, got {self.n_step!r}")
+        drift = checks.exploration(self.explore_scale, self.explore_drift, self.explore_drift_rho)
+        object.__setattr__(self, "explore_drift", drift)
+        checks.n_step(self.n_step)
 
     def to_json(self) -> dict[str, Any]:
         from dataclasses import asdict

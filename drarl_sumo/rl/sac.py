@@ -42,6 +42,7 @@ from torch import nn
 from drarl_sumo.durable import fsync_tree, write_bytes_atomic, write_text_atomic
 from drarl_sumo.envs.common import OUTCOMES, outcome_rates
 from drarl_sumo.errors import ConfigError
+from drarl_sumo.rl import checks
 from drarl_sumo.rl.prior import PRIOR_VERSION
 
 log = logging.getLogger(__name__)
@@ -142,15 +143,11 @@ class SACConfig:
     env_overrides: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if not self.explore_scale > 0:
-            raise ConfigError(f"SACConfig.explore_scale must be > 0, got {self.explore_scale!r}")
-        object.__setattr__(self, "explore_drift", tuple(float(x) for x in self.explore_drift))
-        if len(self.explore_drift) != 2 or min(self.explore_drift) < 0:
-            raise ConfigError(f"SACConfig.explore_drift must be two numbers >= 0, got {self.explore_drift!r}")
-        if not 0.0 <= self.explore_drift_rho < 1.0:
-            raise ConfigError(
-                f"SACConfig.explore_drift_rho must be in [0, 1), got {self.explore_drift_rho!r}"
-            )
+        drift = checks.exploration(
+            self.explore_scale, self.explore_drift, self.explore_drift_rho, "SACConfig."
+        )
+        object.__setattr__(self, "explore_drift", drift)
+        checks.n_step(self.n_step, "SACConfig.")
         for name in ("frames", "num_envs", "frames_per_batch", "batch_size", "buffer_size"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"SACConfig.{name} must be > 0, got {getattr(self, name)!r}")
@@ -158,8 +155,6 @@ class SACConfig:
             raise ConfigError(f"frames_per_batch ({self.frames_per_batch}) must be a multiple of num_envs")
         if self.utd <= 0:
             raise ConfigError(f"SACConfig.utd must be > 0, got {self.utd!r}")
-        if not (isinstance(self.n_step, int) and self.n_step >= 1):
-            raise ConfigError(f"SACConfig.n_step must be an integer >= 1, got {self.n_step!r}")
         if self.init_random_frames < 0 or self.critic_prefit_updates < 0:
             raise ConfigError("SACConfig.init_random_frames and critic_prefit_updates must be >= 0")
 
@@ -715,9 +710,7 @@ def n_step_transitions(batch: TensorDict, n: int, gamma: float) -> TensorDict:
     episode is in the next batch, so its transitions there bootstrap earlier). Rewards and
     outcomes for the metrics must be read off the batch as collected, not off this.
     """
-    if n < 1:
-        raise ConfigError(f"n_step must be >= 1, got {n!r}")
-    if n == 1:
+    if checks.n_step(n) == 1:
         return batch
     flat = batch.unsqueeze(0) if batch.ndim == 1 else batch.reshape(-1, batch.shape[-1])
     envs, horizon = flat.shape
