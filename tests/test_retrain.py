@@ -89,6 +89,7 @@ def _cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]
         (["--method", "drarl", "--set", "explore_drift_rho=1"], "explore_drift_rho must be in [0, 1)"),
         (["--method", "drarl", "--set", "n_step=0"], "n_step must be an integer >= 1"),
         (["--method", "drarl", "--set", "explore_scale=0"], "explore_scale must be > 0"),
+        (["--method", "drarl", "--set", "anchor_l2=-1"], "anchor_l2 must be a number >= 0"),
         (["--method", "drarl", "--set", "n_step=2.5"], "n_step must be an integer >= 1"),
     ],
 )
@@ -202,6 +203,7 @@ def _smoke(out: str, reasons: str) -> dict[str, Any]:
         inline_env=True,  # no worker start-up: SUMO runs in this child
         utd=0.1,  # 30 updates in all: an update costs ~0.1 s on a busy machine
         n_step=3,  # the n-step targets, mixed with the offline transitions, through a resume
+        anchor_l2=1.0,  # and the actor's anchor on those offline rows
         metrics_every=100,
         checkpoint_every=100,
     )

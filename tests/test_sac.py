@@ -474,6 +474,7 @@ def test_a_mixed_batch_draws_its_share_from_each_buffer_without_warnings() -> No
         plain = sac.sample_batch(cfg, online, sac.TrainingSetup())
     assert batch.shape == (8,)
     assert float(batch["source"].sum()) == 2.0
+    assert batch["source"][-2:].tolist() == [1.0, 1.0]  # the offline rows last (AnchorPenalty reads them)
     assert plain.shape == (8,)
     assert float(plain["source"].sum()) == 0.0
 
@@ -596,3 +597,34 @@ def test_the_sac_target_of_an_n_step_transition_discounts_by_gamma_to_the_k() ->
     v_next = (one_step - 1.0) / 0.5  # the same next state everywhere, the same sampled actions
     k = multi[sac.STEPS_KEY].view(-1)
     torch.testing.assert_close(target, multi["next", "reward"].view(-1) + 0.5**k * v_next)
+
+
+def test_the_anchor_pulls_the_actor_towards_its_start_on_the_offline_rows_only() -> None:
+    """anchor_l2: 0 at the start; once the actor's correction moves, the penalty is the weighted
+    squared distance to the starting correction on the last (offline) rows, and its gradient
+    comes from those rows alone."""
+    from tensordict import TensorDict
+    from torchrl.data import Bounded
+
+    obs_dim = observation_size(ObservationConfig())
+    actor, _ = sac.make_sac_agent(obs_dim, Bounded(-1.0, 1.0, (2,)), (16, 16), IDMPrior(noise_std=0.0))
+    obs = torch.randn(8, obs_dim)
+    with torch.no_grad():
+        actor(TensorDict({"observation": obs[:1]}, [1]))
+    setup = sac.TrainingSetup(offline=object(), offline_fraction=0.25, anchor_l2=2.0)
+    anchor = sac.AnchorPenalty.of(setup, 8, actor)
+    assert anchor is not None
+    assert anchor.rows == 2
+    batch = TensorDict({"observation": obs.clone().requires_grad_(True)}, [8])
+    assert float(anchor(actor, batch)) == 0.0
+    net = sac.residual_net(actor)
+    with torch.no_grad():
+        [m for m in net.body.modules() if isinstance(m, torch.nn.Linear)][-1].weight.add_(0.1)
+    penalty = anchor(actor, batch)
+    moved = net.delta(obs[-2:]) - anchor.start.delta(obs[-2:])
+    torch.testing.assert_close(penalty, 2.0 * moved.pow(2).mean())
+    penalty.backward()
+    grad = batch["observation"].grad
+    assert float(grad[:6].abs().sum()) == 0.0
+    assert float(grad[6:].abs().sum()) > 0.0
+    assert sac.AnchorPenalty.of(sac.TrainingSetup(offline=object(), offline_fraction=0.25), 8, actor) is None

@@ -72,6 +72,8 @@ class RetrainConfig:
         policy: ``original`` or a policy file / folder to start from.
         offline_fraction: share of every batch from the starting policy's normal driving.
         offline_frames: how many such transitions are collected.
+        anchor_l2: weight of the pull of the actor's correction towards the starting policy's on
+            those normal-driving states (``TrainingSetup.anchor_l2``; 0: none).
         frames_per_batch, utd, batch_size, buffer_size, actor_lr, lr: SAC settings of the
             fine-tuning (the buffer holds every frame of a default run).
         residual_l2: weight of the penalty on the actor's correction of its IDM prior (None:
@@ -101,6 +103,7 @@ class RetrainConfig:
     policy: str = "original"
     offline_fraction: float = 0.25
     offline_frames: int = 4_000
+    anchor_l2: float = 0.0
     frames_per_batch: int = 100
     utd: float = 0.5
     batch_size: int = 256
@@ -128,6 +131,8 @@ class RetrainConfig:
             isinstance(self.residual_l2, int | float) and self.residual_l2 >= 0
         ):
             raise ConfigError(f"residual_l2 must be a number >= 0, got {self.residual_l2!r}")
+        if not (isinstance(self.anchor_l2, int | float) and self.anchor_l2 >= 0):
+            raise ConfigError(f"anchor_l2 must be a number >= 0, got {self.anchor_l2!r}")
         drift = checks.exploration(self.explore_scale, self.explore_drift, self.explore_drift_rho)
         object.__setattr__(self, "explore_drift", drift)
         checks.n_step(self.n_step)
@@ -395,6 +400,7 @@ def retrain(cfg: RetrainConfig, cases: CaseSet, *, resume: bool = False, progres
         warm_start=policy.sac_state,
         offline=offline,
         offline_fraction=cfg.offline_fraction,
+        anchor_l2=cfg.anchor_l2,
         run_config=run_config,
         title=f"retrain {cfg.method} ({cases.net}, {len(cases.training)} cases)",
     )

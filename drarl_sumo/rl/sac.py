@@ -635,12 +635,47 @@ class MetricsLog:
 
 def residual_penalty(actor: Any, batch: TensorDict) -> torch.Tensor:
     """Mean squared correction ``delta(s)`` of a residual actor (0 for a plain MLP actor)."""
+    net = residual_net(actor)
+    return torch.zeros(()) if net is None else net.delta(batch["observation"]).pow(2).mean()
+
+
+def residual_net(actor: Any) -> Any:
+    """The :class:`~drarl_sumo.rl.prior.PriorResidualNet` inside an actor (None for a plain MLP)."""
     from drarl_sumo.rl.prior import PriorResidualNet
 
-    for module in actor.modules():
-        if isinstance(module, PriorResidualNet):
-            return module.delta(batch["observation"]).pow(2).mean()
-    return torch.zeros(())
+    return next((m for m in actor.modules() if isinstance(m, PriorResidualNet)), None)
+
+
+class AnchorPenalty:
+    """The pull of the actor's correction towards a fixed (starting) actor's on the states of the
+    offline rows of a mixed batch: ``weight * mean((delta(s) - delta_0(s))^2)`` over the last
+    ``rows`` of the batch (:func:`sample_batch` puts the offline part last).
+
+    A forgetting guard on the actor itself: the offline transitions keep the critic fitted to
+    normal driving, this keeps the actor's normal driving where it was while it changes freely in
+    the imagination states. (The residual penalty pulls towards the IDM prior, not towards the
+    starting policy.)
+    """
+
+    def __init__(self, start: Any, weight: float, rows: int) -> None:
+        import copy
+
+        self.start = copy.deepcopy(residual_net(start)).requires_grad_(False)
+        self.weight, self.rows = float(weight), int(rows)
+
+    @classmethod
+    def of(cls, setup: TrainingSetup, batch_size: int, actor: Any) -> AnchorPenalty | None:
+        """The anchor a run's setup asks for (None: no offline rows or no weight)."""
+        rows = round(batch_size * setup.offline_fraction)
+        if not (setup.mixing and setup.anchor_l2 > 0 and rows > 0):
+            return None
+        return cls(actor, setup.anchor_l2, rows)
+
+    def __call__(self, actor: Any, batch: TensorDict) -> torch.Tensor:
+        obs = batch["observation"][-self.rows :]
+        with torch.no_grad():
+            anchor = self.start.delta(obs)
+        return self.weight * (residual_net(actor).delta(obs) - anchor).pow(2).mean()
 
 
 def sac_update(
@@ -649,16 +684,20 @@ def sac_update(
     optims: dict[str, torch.optim.Optimizer],
     batch: TensorDict,
     residual_l2: float = 0.0,
+    anchor: AnchorPenalty | None = None,
 ) -> TensorDict:
     """One SAC gradient step on actor, critics and temperature, then the target-critic update.
 
     ``residual_l2 > 0`` adds ``residual_l2 * mean(delta^2)`` (keeps the residual actor near its
-    prior unless the critic finds a clearly better action).
+    prior unless the critic finds a clearly better action); ``anchor`` adds its penalty
+    (:class:`AnchorPenalty`).
     """
     ld = loss(batch)
     total = ld["loss_actor"] + ld["loss_qvalue"] + ld["loss_alpha"]
     if residual_l2 > 0:
         total = total + residual_l2 * residual_penalty(loss.actor_network, batch)
+    if anchor is not None:
+        total = total + anchor(loss.actor_network, batch)
     for opt in optims.values():
         opt.zero_grad()
     total.backward()
@@ -754,6 +793,8 @@ class TrainingSetup:
         offline: a replay buffer of fixed transitions mixed into every batch (e.g. the original
             policy driving in normal traffic); None mixes nothing.
         offline_fraction: share of every batch drawn from ``offline``.
+        anchor_l2: weight of :class:`AnchorPenalty` on those offline rows (the actor's correction
+            pulled towards the starting actor's; 0: none).
         run_config: what ``config.json`` holds (None: the SAC config); a resume must match it,
             ``frames`` aside.
         title: the progress bar's and the learning curve's title.
@@ -763,6 +804,7 @@ class TrainingSetup:
     warm_start: dict[str, torch.Tensor] | None = None
     offline: Any | None = None
     offline_fraction: float = 0.0
+    anchor_l2: float = 0.0
     run_config: dict[str, Any] | None = None
     title: str | None = None
 
@@ -845,10 +887,12 @@ def _update_phase(
     state: TrainState,
     metrics: MetricsLog,
     new_frames: int,
+    anchor: AnchorPenalty | None = None,
 ) -> None:
     """``utd * new_frames`` SAC updates on replay samples."""
     for _ in range(max(1, round(new_frames * cfg.utd))):
-        metrics.add_losses(sac_update(loss, target, optims, sample_batch(cfg, rb, setup), cfg.residual_l2))
+        batch = sample_batch(cfg, rb, setup)
+        metrics.add_losses(sac_update(loss, target, optims, batch, cfg.residual_l2, anchor))
         state.updates += 1
 
 
@@ -933,6 +977,7 @@ def main(
     actor, loss, target, rb, optims, obs_dim = build_learner(cfg, factory)
     if setup.warm_start is not None:
         loss.load_state_dict(setup.warm_start)
+    anchor = AnchorPenalty.of(setup, cfg.batch_size, actor)  # of the actor as it starts
     state = load_checkpoint(out, loss, optims, rb) if resume else TrainState()
     if state.frames >= cfg.frames:
         return out
@@ -973,7 +1018,7 @@ def main(
             state.episodes += metrics.add_batch(batch)
             bar.update(n)
             if state.frames >= cfg.init_random_frames and len(rb) >= cfg.batch_size:
-                _update_phase(cfg, setup, loss, target, optims, rb, state, metrics, n)
+                _update_phase(cfg, setup, loss, target, optims, rb, state, metrics, n, anchor)
                 collector.update_policy_weights_()
             last = state.frames >= cfg.frames
             if state.frames >= next_metrics or last:
