@@ -73,7 +73,10 @@ class RetrainConfig:
         offline_fraction: share of every batch from the starting policy's normal driving.
         offline_frames: how many such transitions are collected.
         anchor_l2: weight of the pull of the actor's correction towards the starting policy's on
-            those normal-driving states (``TrainingSetup.anchor_l2``; 0: none).
+            those normal-driving states (``TrainingSetup.anchor_l2``; 0: none). 1 by default: with
+            5-step targets and no anchor, the fine-tuned actor went full throttle where the
+            original did not and collided with the vehicle or cyclist ahead in 2-6.5 % of normal
+            traffic episodes; with it, 0.5 % (tuning runs, README "The fourth round").
         frames_per_batch, utd, batch_size, buffer_size, actor_lr, lr: SAC settings of the
             fine-tuning (the buffer holds every frame of a default run).
         residual_l2: weight of the penalty on the actor's correction of its IDM prior (None:
@@ -90,6 +93,9 @@ class RetrainConfig:
             are collected (``SACConfig.explore_drift``: stationary std per action dimension,
             pre-tanh, and its correlation per decision).
         n_step: decisions each critic target sums before it bootstraps (``SACConfig.n_step``).
+            5 (1.5 s) by default: a rush's collision comes 8-12 decisions after the approach that
+            decides it, and one-step targets carried that back too weakly; 10 made the targets of
+            older transitions too off-policy (normal traffic 13.5 % collisions), 3 helped less.
         metrics_every, checkpoint_every: frames between metrics rows / checkpoints.
         num_envs: imagination env worker processes.
         inline_env: one env in the learner's process instead (see ``SACConfig.inline_env``).
@@ -103,7 +109,7 @@ class RetrainConfig:
     policy: str = "original"
     offline_fraction: float = 0.25
     offline_frames: int = 4_000
-    anchor_l2: float = 0.0
+    anchor_l2: float = 1.0
     frames_per_batch: int = 100
     utd: float = 0.5
     batch_size: int = 256
@@ -114,7 +120,7 @@ class RetrainConfig:
     explore_scale: float = 1.0
     explore_drift: tuple[float, float] = (0.0, 0.0)
     explore_drift_rho: float = 0.9
-    n_step: int = 1
+    n_step: int = 5
     metrics_every: int = 1_000
     checkpoint_every: int = 2_500
     num_envs: int = 1
