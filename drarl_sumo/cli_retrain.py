@@ -95,6 +95,8 @@ def cmd_reproduce_policy_improvement(args: argparse.Namespace) -> int:
         frames=args.frames,
         datasets=args.datasets,
         traffic_episodes=args.traffic_episodes,
+        train_cases=args.train_cases,
+        retrain=settings(args.set),
         only=tuple(r for item in args.only for r in item.split(",") if r),
         train=not args.no_train,
     )
@@ -180,6 +182,15 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--frames", type=positive_int, default=15_000, help="env frames per run")
     p.add_argument("--datasets", default="data/datasets", help="folder of the suites (see README)")
+    p.add_argument("--train-cases", type=positive_int, default=5, help="training cases drawn from each suite")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a retrain setting for every run, as for `drarl retrain --set` (e.g. n_step=1 for a "
+        "tuning run); recorded in each run's config.json",
+    )
     p.add_argument(
         "--traffic-episodes", type=positive_int, default=200, help="normal-traffic episodes per policy"
     )

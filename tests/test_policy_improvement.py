@@ -200,3 +200,25 @@ def test_the_frarl_points_are_those_of_the_first_seed(tmp_path: Path) -> None:
     assert xs == [0.0, 2.0]
     assert passed == [0.5, 0.7]
     assert reward == [2.5, 3.5]
+
+
+def test_the_command_passes_its_retrain_settings_and_case_count_to_every_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`reproduce policy-improvement --set KEY=VALUE --train-cases N` (a tuning run is the same
+    command with other settings); a bad --set exits 2 with one line, before anything runs."""
+    from drarl_sumo.cli import main as drarl
+
+    seen: list[pi.ExperimentConfig] = []
+    monkeypatch.setattr(pi, "run_all", lambda cfg, progress=True: seen.append(cfg))
+    base = ["reproduce", "policy-improvement", "--families", "pedestrian_rush", "--out", str(tmp_path)]
+    assert drarl([*base, "--set", "n_step=1", "--set", "anchor_l2=0", "--train-cases", "3", "--quiet"]) == 0
+    assert seen[0].retrain == {"n_step": 1, "anchor_l2": 0}
+    assert seen[0].train_cases == 3
+    assert drarl([*base, "--set", "warp=9"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "--set warp: not a retrain setting" in err
+    assert drarl([*base, "--set", "n_step=0"]) == 2
+    assert "n_step must be an integer >= 1" in capsys.readouterr().err
+    assert len(seen) == 1

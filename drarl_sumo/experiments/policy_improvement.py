@@ -90,6 +90,9 @@ class ExperimentConfig:
             raise ConfigError("seeds, frames and train cases must be >= 1")
         if self.first_seed < 0:
             raise ConfigError(f"first_seed must be >= 0, got {self.first_seed!r}")
+        from drarl_sumo.rl.retrain import RetrainConfig
+
+        RetrainConfig(method="drarl", **self.retrain)  # refused now, not after the first evaluation
         known = {f"{m}:{seed}" for _, m, seed in self.all_runs()}
         unknown = [r for r in self.only if r not in known]
         if unknown:
