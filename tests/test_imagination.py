@@ -319,13 +319,15 @@ def _released_rusher(tc: TrainingCase) -> dict[str, Any]:
         env.close()
 
 
-def _rusher_on_clock(tc: TrainingCase, clock: str, action: float) -> dict[str, Any]:
+def _rusher_on_clock(
+    tc: TrainingCase, clock: str, action: float, onset_scale: tuple[float, float] = (1.0, 1.0)
+) -> dict[str, Any]:
     """pedestrian_rush, switch d, the ego braking (-1) or keeping its speed (0): how far the
     reason object ends up from where the log has it wait, and whether the ego set it off."""
     from drarl_sumo.envs.common import StuckRule
 
     cfg = ImaginationEnvConfig.from_policy(
-        tc.case.net, switch="d", reason_clock=clock, stuck=StuckRule(duration_s=60.0)
+        tc.case.net, switch="d", reason_clock=clock, stuck=StuckRule(duration_s=60.0), onset_scale=onset_scale
     )
     env = ImaginationEnv(cfg, [tc])
     oid = tc.reason_ids[0]
@@ -349,6 +351,7 @@ def _rusher_on_clock(tc: TrainingCase, clock: str, action: float) -> dict[str, A
             "from_wait_m": float(np.linalg.norm(last - waited)),
             "trigger": info.get("held_triggers", {}).get(oid),
             "held": env.episode["held"],
+            "onset_s": env.episode["onset_s"].get(oid),
             "ego_speed": env._ego.state.v_s,
         }
     finally:
@@ -361,6 +364,7 @@ def _all_sumo_checks() -> dict[str, Any]:
         "clock_ego_stopped": _rusher_on_clock(rush, "ego", -1.0),
         "clock_log_stopped": _rusher_on_clock(rush, "log", -1.0),
         "clock_ego_driving": _rusher_on_clock(rush, "ego", 0.0),
+        "clock_ego_driving_half": _rusher_on_clock(rush, "ego", 0.0, onset_scale=(0.5, 0.5)),
         "contracts": _contracts(cut_in, rush),
         "fidelity": _fidelity(cut_in),
         "fidelity_rush": _fidelity(rush),
@@ -421,6 +425,23 @@ def test_a_waiting_rusher_waits_for_the_ego_on_the_egos_clock(sumo: dict[str, An
     # an ego that drives on sets it off, and it rushes
     assert driving["trigger"] is not None, driving
     assert driving["from_wait_m"] > 2.0, driving
+
+
+@pytest.mark.sumo
+def test_onset_scale_sets_the_rusher_off_nearer_the_conflict(sumo: dict[str, Any]) -> None:
+    """onset_scale (0.5, 0.5): the same rusher waits until the ego has covered half the logged
+    distance from its set-off point to d, later along the route and later in time."""
+    full, half = sumo["clock_ego_driving"], sumo["clock_ego_driving_half"]
+    assert half["onset_s"] > full["onset_s"] + 1.0, (full, half)
+    assert half["trigger"] is not None, half
+    assert half["trigger"] > full["trigger"], (full, half)
+
+
+def test_onset_scale_is_checked() -> None:
+    for bad in ((0.0, 1.0), (1.2, 0.8), (1.0,), "wide"):
+        with pytest.raises(ConfigError, match="onset_scale"):
+            ImaginationEnvConfig(net="intersection", onset_scale=bad)
+    assert ImaginationEnvConfig(net="intersection", onset_scale=[0.6, 1]).onset_scale == (0.6, 1.0)
 
 
 def test_waiting_until_finds_the_end_of_the_last_wait() -> None:

@@ -29,6 +29,10 @@ unchanged. Per episode (seeded):
   "avoids" a rusher without having learnt anything about it (the tuning runs, README), and a
   faster ego even beats it to the crossing. Moving reason objects (a cut-in's overtaker) and
   every other object stay on the log's clock; with switch ``never`` every object does;
+- the onset's distance (``onset_scale``, off by default): such a reason object sets off when the
+  ego's distance to where the logged ego was at ``d`` is the logged distance times a factor
+  drawn per episode, so the same rusher starts nearer (harder) or farther (easier), as the
+  family's rushers misjudge the gap by different amounts;
 - when the log ends (it stops at ``d``) every object still replayed is released, static ones
   are parked where the log last had them, and the episode goes on in a consistent world (a
   reason object on the ego's clock plays the rest of its log first, then it is released).
@@ -122,6 +126,8 @@ class ImaginationEnvConfig:
             logged ego was as they started) or ``"log"`` (see the module docstring).
         wait_speed_mps: a reason object at most this fast is waiting [m/s].
         wait_min_s: ... for at least this long before it moves [s].
+        onset_scale: ``(lo, hi)``: a waiting reason object sets off at the logged distance to
+            ``d`` times a factor drawn uniformly in ``[lo, hi]`` per episode ((1, 1): as logged).
         driver_ranges, vulnerable_ranges: the interactive models' parameter draws.
     """
 
@@ -142,6 +148,7 @@ class ImaginationEnvConfig:
     reason_clock: str = "ego"
     wait_speed_mps: float = 0.3
     wait_min_s: float = 1.0
+    onset_scale: tuple[float, float] = (1.0, 1.0)
     driver_ranges: DriverParamRanges = field(default_factory=DriverParamRanges)
     vulnerable_ranges: VulnerableParamRanges = field(default_factory=VulnerableParamRanges)
 
@@ -157,6 +164,15 @@ class ImaginationEnvConfig:
             raise ConfigError(f"reason_clock must be one of {REASON_CLOCKS}, got {self.reason_clock!r}")
         if self.wait_speed_mps < 0 or self.wait_min_s <= 0:
             raise ConfigError("wait_speed_mps must be >= 0 and wait_min_s > 0")
+        scale = self.onset_scale
+        if not (
+            isinstance(scale, list | tuple)
+            and len(scale) == 2
+            and all(isinstance(x, int | float) for x in scale)
+            and 0 < scale[0] <= scale[1]
+        ):
+            raise ConfigError(f"onset_scale must be (lo, hi) with 0 < lo <= hi, got {scale!r}")
+        object.__setattr__(self, "onset_scale", (float(scale[0]), float(scale[1])))
 
     @classmethod
     def from_policy(
@@ -290,11 +306,11 @@ class ImaginationEnv(DrivingEnv):
             width_m=float(case.ego.width_m),
         )
         ego.spawn()
-        self._holds = self._waiting_holds(tc, k0, kd, mode, reference)
+        s_d, _ = reference.project(float(case.ego.x[kd]), float(case.ego.y[kd]))
+        self._holds = self._waiting_holds(tc, k0, kd, mode, reference, self._onset_factor(rng), s_d)
         if self._holds:  # objects on the ego's clock are not where frame k has them
             held = [case.objects.ids[i] not in self._holds for i in self._movers.tolist()]
             self._movers = self._movers[np.asarray(held, dtype=bool)]
-        s_d, _ = reference.project(float(case.ego.x[kd]), float(case.ego.y[kd]))
         pass_s = min(s_d + cfg.pass_beyond_m, reference.length_m - ego.length_m)
         self.episode = {
             "case": case.case_id,
@@ -304,6 +320,7 @@ class ImaginationEnv(DrivingEnv):
             "switch_frames": dict(switch_at),
             "pass_s": pass_s,
             "held": {oid: h.frame for oid, h in self._holds.items()},
+            "onset_s": {oid: h.ego_s for oid, h in self._holds.items()},
         }
         return EpisodeStart(
             ego=ego,
@@ -340,10 +357,24 @@ class ImaginationEnv(DrivingEnv):
             return int(np.argmax(near.any(axis=0)))
         return int(obj.first_frames()[rows].min())
 
+    def _onset_factor(self, rng: np.random.Generator) -> float:
+        """This episode's ``onset_scale`` factor (no draw when it is fixed: the episode's other
+        draws stay those of a config without it)."""
+        lo, hi = self.config.onset_scale
+        return lo if lo == hi else float(rng.uniform(lo, hi))
+
     def _waiting_holds(
-        self, tc: TrainingCase, k0: int, kd: int, mode: str, reference: Any
+        self,
+        tc: TrainingCase,
+        k0: int,
+        kd: int,
+        mode: str,
+        reference: Any,
+        onset_factor: float = 1.0,
+        s_d: float = 0.0,
     ) -> dict[str, _Hold]:
-        """The reason objects on the ego's clock: where each waits and where the ego sets it off."""
+        """The reason objects on the ego's clock: where each waits and where the ego sets it off
+        (``onset_factor`` times the logged distance to ``s_d``, the logged ego's position at d)."""
         if self.config.reason_clock != "ego" or mode == "never":
             return {}
         case, cfg = tc.case, self.config
@@ -355,7 +386,8 @@ class ImaginationEnv(DrivingEnv):
             if j is None or j < k0:
                 continue
             s_j, _ = reference.project(float(case.ego.x[j]), float(case.ego.y[j]))
-            out[oid] = _Hold(frame=j, ego_s=float(s_j))
+            onset_s = s_j if onset_factor == 1.0 else s_d - onset_factor * (s_d - s_j)
+            out[oid] = _Hold(frame=j, ego_s=float(onset_s))
         return out
 
     def _object_frames(self, n: int) -> dict[str, int]:
