@@ -2,21 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
+from benchmark_scripts import load_benchmark
 
 from drarl_sumo.envs.common import EGO_FEATURES, OBJECT_FEATURES, ObservationConfig, observation_size
 
-_PATH = Path(__file__).resolve().parent.parent / "benchmarks" / "policy_diagnostics.py"
-
 
 def _module():
-    spec = importlib.util.spec_from_file_location("policy_diagnostics", _PATH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("policy_diagnostics")
 
 
 def _obs(speed_mps: float, objects: list[tuple[str, float, float]]) -> np.ndarray:

@@ -2,19 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
+from benchmark_scripts import load_benchmark
 
 from drarl_sumo.envs.common import OUTCOMES
 
-_PATH = Path(__file__).resolve().parent.parent / "benchmarks" / "speed_cap_reference.py"
-
 
 def _module():
-    spec = importlib.util.spec_from_file_location("speed_cap_reference", _PATH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("speed_cap_reference")
 
 
 def test_the_rates_count_the_env_outcomes_and_sum_to_one() -> None:
