@@ -370,8 +370,8 @@ class ImaginationEnv(DrivingEnv):
         kd: int,
         mode: str,
         reference: Any,
-        onset_factor: float = 1.0,
-        s_d: float = 0.0,
+        onset_factor: float,
+        s_d: float,
     ) -> dict[str, _Hold]:
         """The reason objects on the ego's clock: where each waits and where the ego sets it off
         (``onset_factor`` times the logged distance to ``s_d``, the logged ego's position at d)."""
