@@ -27,6 +27,7 @@ from drarl_sumo.envs.common import (
     road_is_free,
     scale_action,
     to_ego_frame,
+    to_pose_frame,
 )
 from drarl_sumo.errors import ConfigError
 
@@ -219,6 +220,17 @@ def test_ego_frame_has_y_to_the_left_and_relative_velocities() -> None:
     # an object crossing from west to east (vx > 0) moves to the ego's right (negative y)
     _, _, rvx, rvy = to_ego_frame(ego, _arr(0.0), _arr(10.0), _arr(6.0), _arr(5.0))
     assert (rvx[0], rvy[0]) == pytest.approx((0.0, -6.0), abs=1e-9)
+
+
+def test_a_pose_frame_matches_the_ego_frame_of_an_ego_at_that_pose() -> None:
+    # the imagination env measures gaps in the logged ego's frame with the same rotation
+    ego = _ego(x=3.0, y=-7.0, yaw=0.7, vx=0.0, vy=0.0)
+    px, py = np.array([10.0, -2.0]), np.array([1.0, 4.0])
+    rx, ry, _, _ = to_ego_frame(ego, px, py, np.zeros(2), np.zeros(2))
+    qx, qy = to_pose_frame(px, py, 3.0, -7.0, 0.7)
+    assert np.allclose(qx, rx)
+    assert np.allclose(qy, ry)
+    assert to_pose_frame(np.array([0.0]), np.array([2.0]), 0.0, 0.0, NORTH)[0][0] == pytest.approx(2.0)
 
 
 def test_ego_frame_preserves_distances_for_any_heading() -> None:

@@ -103,14 +103,26 @@ def ego_features(ego: EgoView, cfg: ObservationConfig) -> np.ndarray:
     )
 
 
+def rotate_into(dx: np.ndarray, dy: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+    """World-frame offsets ``(dx, dy)`` -> the frame of heading ``yaw``: (ahead, left)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return c * dx + s * dy, -s * dx + c * dy
+
+
+def to_pose_frame(
+    px: np.ndarray, py: np.ndarray, x: float, y: float, yaw: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """World-frame points ``(px, py)`` in the frame of a pose ``(x, y, yaw)``: (ahead, left) [m]."""
+    return rotate_into(np.asarray(px) - x, np.asarray(py) - y, yaw)
+
+
 def to_ego_frame(
     ego: EgoView, x: np.ndarray, y: np.ndarray, vx: np.ndarray, vy: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """World-frame positions and velocities ``(N,)`` -> ego frame (x forward, y left), relative."""
-    c, s = np.cos(ego.yaw), np.sin(ego.yaw)
-    dx, dy = np.asarray(x) - ego.x, np.asarray(y) - ego.y
-    dvx, dvy = np.asarray(vx) - ego.vx, np.asarray(vy) - ego.vy
-    return c * dx + s * dy, -s * dx + c * dy, c * dvx + s * dvy, -s * dvx + c * dvy
+    rx, ry = to_pose_frame(x, y, ego.x, ego.y, ego.yaw)
+    rvx, rvy = rotate_into(np.asarray(vx) - ego.vx, np.asarray(vy) - ego.vy, ego.yaw)
+    return rx, ry, rvx, rvy
 
 
 @dataclass(slots=True)

@@ -67,7 +67,7 @@ import numpy as np
 
 from drarl_sumo.cases import Case
 from drarl_sumo.envs.base import DrivingEnv, EpisodeRecord, EpisodeStart, driving_ego_limits, route_turn
-from drarl_sumo.envs.common import ActionConfig, ObservationConfig, RewardConfig, StuckRule
+from drarl_sumo.envs.common import ActionConfig, ObservationConfig, RewardConfig, StuckRule, to_pose_frame
 from drarl_sumo.envs.traffic import TrafficEnvConfig
 from drarl_sumo.errors import ConfigError, SimError
 from drarl_sumo.reasons import ReasonRecord
@@ -492,10 +492,10 @@ class ImaginationEnv(DrivingEnv):
         if len(rows) == 0:
             return
         x, y, yaw = ego.pose()
-        rx, ry = _in_frame(obj.x[rows, k], obj.y[rows, k], x, y, yaw)
+        rx, ry = to_pose_frame(obj.x[rows, k], obj.y[rows, k], x, y, yaw)
         gap = -rx - 0.5 * (ego.length_m + obj.length_m[rows])
         # the same follower's gap to the ego where the log has it
-        lrx, _ = _in_frame(obj.x[rows, k], obj.y[rows, k], case.ego.x[k], case.ego.y[k], case.ego.yaw[k])
+        lrx, _ = to_pose_frame(obj.x[rows, k], obj.y[rows, k], case.ego.x[k], case.ego.y[k], case.ego.yaw[k])
         logged_gap = -lrx - 0.5 * (ego.length_m + obj.length_m[rows])
         v = self._speeds[rows, k]
         cfg = self.config
@@ -550,7 +550,7 @@ class ImaginationEnv(DrivingEnv):
         ahead = True
         if j is not None:
             x, y, yaw = ego.pose()
-            ahead = math.cos(yaw) * (snap.x[j] - x) + math.sin(yaw) * (snap.y[j] - y) > 0.0
+            ahead = bool(to_pose_frame(snap.x[j], snap.y[j], x, y, yaw)[0] > 0.0)
         if ahead:
             return "ego_hit_released" if released else "ego_hit_replayed"
         return "released_hit_ego" if released else "replayed_hit_ego"
@@ -582,15 +582,6 @@ def waiting_until(
         if still[j - n + 1 : j + 1].all():
             return j
     return None
-
-
-def _in_frame(
-    px: np.ndarray, py: np.ndarray, x: float, y: float, yaw: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Points ``(px, py)`` in the frame of a pose ``(x, y, yaw)``: (ahead, left) [m]."""
-    c, s = math.cos(float(yaw)), math.sin(float(yaw))
-    dx, dy = px - float(x), py - float(y)
-    return c * dx + s * dy, -s * dx + c * dy
 
 
 def _frame_at(case: Case, time_s: float) -> int:
