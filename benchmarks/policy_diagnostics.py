@@ -1,8 +1,8 @@
 """How a fine-tuned policy drives differently from the original: two closed-loop diagnostics.
 
 ``approach``: on the first N cases of a rush suite, for each policy, the ego's speed near a
-pedestrian or cyclist (observed 0-25 m ahead, within 6 m across, the region of
-``speed_cap_reference.py``): when one first comes into that region, the lowest and the highest
+pedestrian or cyclist (observed 0-25 m ahead, within 6 m across: ``envs.common.vulnerable_ahead``,
+the region of ``speed_cap_reference.py``): when one first comes into that region, the lowest and the highest
 speed while one is there, and the outcome. It tells a policy that approaches slower (what the
 speed-cap rule does) from one that approaches as fast and brakes harder once the rush starts.
 Prints one JSON line per case and policy, then one summary line per policy (passes, medians, and
@@ -33,20 +33,16 @@ from typing import Any
 
 import numpy as np
 
-#: The region "near a pedestrian or cyclist", in the ego frame [m] (as speed_cap_reference.py).
-AHEAD_M = (0.0, 25.0)
-ACROSS_M = 6.0
 #: Decisions looked back from a traffic collision (3 s at 0.3 s per decision).
 LOOKBACK = 10
 #: A longitudinal action above this counts as full throttle.
 FULL_THROTTLE = 0.9
 
 
-def _objects(obs: np.ndarray) -> tuple[np.ndarray, Any]:
-    from drarl_sumo.envs.common import EGO_FEATURES, OBJECT_FEATURES, ObservationConfig
+def _observed(obs: np.ndarray) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
+    from drarl_sumo.envs.common import ObservationConfig, observed_objects
 
-    cfg = ObservationConfig()
-    return obs[EGO_FEATURES:].reshape(cfg.k_nearest, OBJECT_FEATURES), cfg
+    return observed_objects(obs, ObservationConfig())
 
 
 def ego_speed(obs: np.ndarray) -> float:
@@ -57,26 +53,18 @@ def ego_speed(obs: np.ndarray) -> float:
 
 
 def vulnerable_near(obs: np.ndarray) -> bool:
-    """Whether a pedestrian or cyclist is observed in the region ahead (:data:`AHEAD_M`, :data:`ACROSS_M`)."""
-    objs, cfg = _objects(obs)
-    rx, ry = objs[:, 0] * cfg.position_scale_m, objs[:, 1] * cfg.position_scale_m
-    vulnerable = (objs[:, 8] > 0.5) & ((objs[:, 5] > 0.5) | (objs[:, 6] > 0.5))
-    return bool((vulnerable & (rx > AHEAD_M[0]) & (rx < AHEAD_M[1]) & (np.abs(ry) < ACROSS_M)).any())
+    """Whether a pedestrian or cyclist is observed in the region ahead (``envs.common.vulnerable_ahead``)."""
+    from drarl_sumo.envs.common import ObservationConfig, vulnerable_ahead
+
+    return vulnerable_ahead(obs, ObservationConfig())
 
 
 def nearest_object(obs: np.ndarray) -> dict[str, Any] | None:
     """Kind and ego-frame position [m] of the nearest observed object (the first slot), or None."""
-    from drarl_sumo.cases import OBJECT_KINDS
-
-    objs, cfg = _objects(obs)
-    first = objs[0]
-    if first[8] < 0.5:
+    kinds, rx, ry = _observed(obs)
+    if not kinds:
         return None
-    return {
-        "kind": OBJECT_KINDS[int(np.argmax(first[4:8]))],
-        "x_m": round(float(first[0]) * cfg.position_scale_m, 1),
-        "y_m": round(float(first[1]) * cfg.position_scale_m, 1),
-    }
+    return {"kind": kinds[0], "x_m": round(float(rx[0]), 1), "y_m": round(float(ry[0]), 1)}
 
 
 def _median(values: list[float]) -> float | None:

@@ -28,9 +28,6 @@ from collections import Counter
 
 import numpy as np
 
-#: Observed-region of the rule, in the ego frame [m].
-AHEAD_M = (0.0, 25.0)
-ACROSS_M = 6.0
 #: (column, outcome) of the rates printed.
 RATES = (("pass", "passed"), ("collision", "collision"), ("stuck", "stuck"), ("timeout", "timeout"))
 #: The ego counts as stopped at contact below this speed [m/s].
@@ -50,18 +47,13 @@ class SpeedCapDriver:
         self.obs_cfg, self.act_cfg = ObservationConfig(), ActionConfig()
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        from drarl_sumo.envs.common import EGO_FEATURES, OBJECT_FEATURES
+        from drarl_sumo.envs.common import vulnerable_ahead
 
         action = np.array(self.base(obs), dtype=np.float32)
         if not math.isfinite(self.cap):
             return action
-        oc = self.obs_cfg
-        v = float(obs[0]) * oc.speed_ref_mps
-        objs = obs[EGO_FEATURES:].reshape(oc.k_nearest, OBJECT_FEATURES)
-        rx, ry = objs[:, 0] * oc.position_scale_m, objs[:, 1] * oc.position_scale_m
-        vulnerable = (objs[:, 8] > 0.5) & ((objs[:, 5] > 0.5) | (objs[:, 6] > 0.5))
-        near = vulnerable & (rx > AHEAD_M[0]) & (rx < AHEAD_M[1]) & (np.abs(ry) < ACROSS_M)
-        if near.any() and v > self.cap:
+        v = float(obs[0]) * self.obs_cfg.speed_ref_mps
+        if v > self.cap and vulnerable_ahead(obs, self.obs_cfg):
             decel = min(v - self.cap, self.act_cfg.max_decel_mps2)  # reach the cap in about 1 s
             action[0] = min(action[0], -decel / self.act_cfg.max_decel_mps2)
         return action

@@ -22,12 +22,14 @@ from drarl_sumo.envs.common import (
     ego_features,
     object_features,
     observation_size,
+    observed_objects,
     outcome_rates,
     reward_terms,
     road_is_free,
     scale_action,
     to_ego_frame,
     to_pose_frame,
+    vulnerable_ahead,
 )
 from drarl_sumo.errors import ConfigError
 
@@ -231,6 +233,24 @@ def test_a_pose_frame_matches_the_ego_frame_of_an_ego_at_that_pose() -> None:
     assert np.allclose(qx, rx)
     assert np.allclose(qy, ry)
     assert to_pose_frame(np.array([0.0]), np.array([2.0]), 0.0, 0.0, NORTH)[0][0] == pytest.approx(2.0)
+
+
+def test_an_observation_reads_back_the_objects_it_was_built_from() -> None:
+    cfg = ObservationConfig(k_nearest=3)
+    ego = _ego(yaw=NORTH, vx=0.0, vy=5.0)
+    # a pedestrian 20 m ahead and 4 m to the right, a vehicle 5 m behind; one slot left empty
+    kinds_in = ("pedestrian", "vehicle")
+    xs, ys, zeros = _arr(4.0, 0.0), _arr(20.0, -5.0), _arr(0.0, 0.0)
+    obs = build_observation(ego, kinds_in, xs, ys, zeros, _arr(0.0, 5.0), cfg)
+    kinds, rx, ry = observed_objects(obs, cfg)
+    assert kinds == ("vehicle", "pedestrian")  # nearest first
+    assert rx.tolist() == pytest.approx([-5.0, 20.0], abs=1e-5)
+    assert ry.tolist() == pytest.approx([0.0, -4.0], abs=1e-5)
+    assert vulnerable_ahead(obs, cfg)
+    assert not vulnerable_ahead(obs, cfg, ahead_m=(0.0, 15.0))
+    assert not vulnerable_ahead(obs, cfg, across_m=3.0)
+    behind = build_observation(ego, ("cyclist",), _arr(0.0), _arr(-10.0), _arr(0.0), _arr(0.0), cfg)
+    assert not vulnerable_ahead(behind, cfg)
 
 
 def test_ego_frame_preserves_distances_for_any_heading() -> None:

@@ -171,6 +171,36 @@ def object_features_rel(rel: RelativeObjects, cfg: ObservationConfig) -> np.ndar
     return out
 
 
+def observed_objects(
+    obs: np.ndarray, cfg: ObservationConfig
+) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
+    """The objects an observation holds, read back from its layout (:func:`object_features_rel`):
+    ``(kinds, rx, ry)`` of the filled slots, nearest first, positions in the ego frame [m]."""
+    objs = np.asarray(obs)[EGO_FEATURES:].reshape(cfg.k_nearest, OBJECT_FEATURES)
+    filled = objs[objs[:, 8] > 0.5]
+    kinds = tuple(OBJECT_KINDS[int(i)] for i in np.argmax(filled[:, 4:8], axis=1))
+    return kinds, filled[:, 0] * cfg.position_scale_m, filled[:, 1] * cfg.position_scale_m
+
+
+#: The region "near a pedestrian or cyclist" ahead of the ego [m] (along, across): what the
+#: approach diagnostics and the speed-cap reference (``benchmarks/``) look at.
+VULNERABLE_AHEAD_M = (0.0, 25.0)
+VULNERABLE_ACROSS_M = 6.0
+
+
+def vulnerable_ahead(
+    obs: np.ndarray,
+    cfg: ObservationConfig,
+    ahead_m: tuple[float, float] = VULNERABLE_AHEAD_M,
+    across_m: float = VULNERABLE_ACROSS_M,
+) -> bool:
+    """Whether an observation holds a pedestrian or cyclist ``ahead_m`` along and within ``across_m``
+    across the ego (ego frame) [m]."""
+    kinds, rx, ry = observed_objects(obs, cfg)
+    vulnerable = np.array([k in ("pedestrian", "cyclist") for k in kinds], dtype=bool)
+    return bool((vulnerable & (rx > ahead_m[0]) & (rx < ahead_m[1]) & (np.abs(ry) < across_m)).any())
+
+
 def object_features(
     ego: EgoView,
     kinds: tuple[str, ...],
