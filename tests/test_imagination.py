@@ -358,6 +358,28 @@ def _rusher_on_clock(
         env.close()
 
 
+def _start_speeds(tc: TrainingCase) -> dict[str, Any]:
+    """The ego's start speed (its state and its observation) with ``ego_speed_scale`` at 0.5 and
+    as logged, in view of the rusher (``appearance_radius_m`` None), and the logged speed there."""
+    out: dict[str, Any] = {}
+    for name, scale in (("logged", (1.0, 1.0)), ("half", (0.5, 0.5)), ("drawn", (0.3, 0.9))):
+        cfg = ImaginationEnvConfig.from_policy(tc.case.net, appearance_radius_m=None, ego_speed_scale=scale)
+        env = ImaginationEnv(cfg, [tc])
+        try:
+            obs, _ = env.reset(seed=5)
+            k0 = env.episode["k0"]
+            out[name] = {
+                "state": env._ego.state.v_s,
+                "observed": float(obs[0]) * cfg.observation.speed_ref_mps,
+                "episode": env.episode["start_speed_mps"],
+                "log": float(tc.case.ego.speed[k0]),
+                "k0": k0,
+            }
+        finally:
+            env.close()
+    return out
+
+
 def _all_sumo_checks() -> dict[str, Any]:
     cut_in, rush = _training("cut_in"), _training("pedestrian_rush")
     return {
@@ -370,6 +392,7 @@ def _all_sumo_checks() -> dict[str, Any]:
         "fidelity_rush": _fidelity(rush),
         "follower": _released_follower(cut_in),
         "rusher": _released_rusher(rush),
+        "start_speeds": _start_speeds(rush),
     }
 
 
@@ -437,11 +460,25 @@ def test_onset_scale_sets_the_rusher_off_nearer_the_conflict(sumo: dict[str, Any
     assert half["trigger"] > full["trigger"], (full, half)
 
 
-def test_onset_scale_is_checked() -> None:
+@pytest.mark.parametrize("name", ["onset_scale", "ego_speed_scale"])
+def test_the_episode_factors_are_checked(name: str) -> None:
     for bad in ((0.0, 1.0), (1.2, 0.8), (1.0,), "wide"):
-        with pytest.raises(ConfigError, match="onset_scale"):
-            ImaginationEnvConfig(net="intersection", onset_scale=bad)
-    assert ImaginationEnvConfig(net="intersection", onset_scale=[0.6, 1]).onset_scale == (0.6, 1.0)
+        with pytest.raises(ConfigError, match=name):
+            ImaginationEnvConfig(net="intersection", **{name: bad})
+    assert getattr(ImaginationEnvConfig(net="intersection", **{name: [0.6, 1]}), name) == (0.6, 1.0)
+
+
+@pytest.mark.sumo
+def test_ego_speed_scale_starts_the_ego_slower_than_its_log(sumo: dict[str, Any]) -> None:
+    """The same start frame, the ego at half its logged speed (state, observation, episode record)."""
+    logged, half, drawn = (sumo["start_speeds"][k] for k in ("logged", "half", "drawn"))
+    assert logged["log"] > 5.0, logged  # the rush sample's ego is driving when the rusher comes into view
+    assert logged["k0"] == half["k0"] == drawn["k0"]
+    for row, factor in ((logged, 1.0), (half, 0.5)):
+        assert row["state"] == pytest.approx(factor * row["log"], abs=1e-6), row
+        assert row["episode"] == pytest.approx(row["state"])
+        assert row["observed"] == pytest.approx(row["state"], abs=0.05), row
+    assert 0.3 * drawn["log"] - 1e-6 <= drawn["state"] <= 0.9 * drawn["log"] + 1e-6, drawn
 
 
 def test_waiting_until_finds_the_end_of_the_last_wait() -> None:

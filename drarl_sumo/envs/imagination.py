@@ -33,6 +33,11 @@ unchanged. Per episode (seeded):
   ego's distance to where the logged ego was at ``d`` is the logged distance times a factor
   drawn per episode, so the same rusher starts nearer (harder) or farther (easier), as the
   family's rushers misjudge the gap by different amounts;
+- the ego's start speed (``ego_speed_scale``, off by default): the logged speed times a factor
+  drawn per episode, so that the critic sees the approach to the reason at other speeds than the
+  one the original policy drove it at (exploration alone moves the speed by about 0.6 m/s over
+  3 s, README "The third round"); best with a later start (``appearance_radius_m``), as a slow
+  start 15 s before ``d`` is driven back up to speed long before the reason;
 - when the log ends (it stops at ``d``) every object still replayed is released, static ones
   are parked where the log last had them, and the episode goes on in a consistent world (a
   reason object on the ego's clock plays the rest of its log first, then it is released).
@@ -128,6 +133,8 @@ class ImaginationEnvConfig:
         wait_min_s: ... for at least this long before it moves [s].
         onset_scale: ``(lo, hi)``: a waiting reason object sets off at the logged distance to
             ``d`` times a factor drawn uniformly in ``[lo, hi]`` per episode ((1, 1): as logged).
+        ego_speed_scale: ``(lo, hi)``: the ego starts at its logged speed times a factor drawn
+            uniformly in ``[lo, hi]`` per episode ((1, 1): as logged).
         driver_ranges, vulnerable_ranges: the interactive models' parameter draws.
     """
 
@@ -149,6 +156,7 @@ class ImaginationEnvConfig:
     wait_speed_mps: float = 0.3
     wait_min_s: float = 1.0
     onset_scale: tuple[float, float] = (1.0, 1.0)
+    ego_speed_scale: tuple[float, float] = (1.0, 1.0)
     driver_ranges: DriverParamRanges = field(default_factory=DriverParamRanges)
     vulnerable_ranges: VulnerableParamRanges = field(default_factory=VulnerableParamRanges)
 
@@ -164,15 +172,8 @@ class ImaginationEnvConfig:
             raise ConfigError(f"reason_clock must be one of {REASON_CLOCKS}, got {self.reason_clock!r}")
         if self.wait_speed_mps < 0 or self.wait_min_s <= 0:
             raise ConfigError("wait_speed_mps must be >= 0 and wait_min_s > 0")
-        scale = self.onset_scale
-        if not (
-            isinstance(scale, list | tuple)
-            and len(scale) == 2
-            and all(isinstance(x, int | float) for x in scale)
-            and 0 < scale[0] <= scale[1]
-        ):
-            raise ConfigError(f"onset_scale must be (lo, hi) with 0 < lo <= hi, got {scale!r}")
-        object.__setattr__(self, "onset_scale", (float(scale[0]), float(scale[1])))
+        for name in ("onset_scale", "ego_speed_scale"):
+            object.__setattr__(self, name, _factor_range(name, getattr(self, name)))
 
     @classmethod
     def from_policy(
@@ -294,7 +295,8 @@ class ImaginationEnv(DrivingEnv):
         ex, ey = float(case.ego.x[k0]), float(case.ego.y[k0])
         s0, d0 = reference.project(ex, ey)
         lim = cfg.ego_limits
-        v0 = float(min(case.ego.speed[k0], lim.max_speed_mps))
+        speed_factor = _draw(cfg.ego_speed_scale, rng)
+        v0 = float(min(case.ego.speed[k0] * speed_factor, lim.max_speed_mps))
         start = EgoState(s=s0, d=float(min(max(d0, lim.d_min_m), lim.d_max_m)), v_s=v0, v_d=0.0)
         ego = Ego(
             sim,
@@ -307,7 +309,7 @@ class ImaginationEnv(DrivingEnv):
         )
         ego.spawn()
         s_d, _ = reference.project(float(case.ego.x[kd]), float(case.ego.y[kd]))
-        self._holds = self._waiting_holds(tc, k0, kd, mode, reference, self._onset_factor(rng), s_d)
+        self._holds = self._waiting_holds(tc, k0, kd, mode, reference, _draw(cfg.onset_scale, rng), s_d)
         if self._holds:  # objects on the ego's clock are not where frame k has them
             held = [case.objects.ids[i] not in self._holds for i in self._movers.tolist()]
             self._movers = self._movers[np.asarray(held, dtype=bool)]
@@ -321,6 +323,7 @@ class ImaginationEnv(DrivingEnv):
             "pass_s": pass_s,
             "held": {oid: h.frame for oid, h in self._holds.items()},
             "onset_s": {oid: h.ego_s for oid, h in self._holds.items()},
+            "start_speed_mps": v0,
         }
         return EpisodeStart(
             ego=ego,
@@ -356,12 +359,6 @@ class ImaginationEnv(DrivingEnv):
         if near.any():
             return int(np.argmax(near.any(axis=0)))
         return int(obj.first_frames()[rows].min())
-
-    def _onset_factor(self, rng: np.random.Generator) -> float:
-        """This episode's ``onset_scale`` factor (no draw when it is fixed: the episode's other
-        draws stay those of a config without it)."""
-        lo, hi = self.config.onset_scale
-        return lo if lo == hi else float(rng.uniform(lo, hi))
 
     def _waiting_holds(
         self,
@@ -582,6 +579,29 @@ def waiting_until(
         if still[j - n + 1 : j + 1].all():
             return j
     return None
+
+
+def _factor_range(name: str, scale: Any) -> tuple[float, float]:
+    """A per-episode factor's ``(lo, hi)``, checked (``0 < lo <= hi``).
+
+    Raises:
+        ConfigError: anything else.
+    """
+    if not (
+        isinstance(scale, list | tuple)
+        and len(scale) == 2
+        and all(isinstance(x, int | float) for x in scale)
+        and 0 < scale[0] <= scale[1]
+    ):
+        raise ConfigError(f"{name} must be (lo, hi) with 0 < lo <= hi, got {scale!r}")
+    return float(scale[0]), float(scale[1])
+
+
+def _draw(scale: tuple[float, float], rng: np.random.Generator) -> float:
+    """An episode's factor in ``[lo, hi]``; no draw when it is fixed, so that a config without it
+    keeps the episode's other draws."""
+    lo, hi = scale
+    return lo if lo == hi else float(rng.uniform(lo, hi))
 
 
 def _frame_at(case: Case, time_s: float) -> int:
