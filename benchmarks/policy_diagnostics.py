@@ -39,7 +39,7 @@ LOOKBACK = 10
 FULL_THROTTLE = 0.9
 
 
-def _observed(obs: np.ndarray) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
+def _observed(obs: np.ndarray) -> Any:
     from drarl_sumo.envs.common import ObservationConfig, observed_objects
 
     return observed_objects(obs, ObservationConfig())
@@ -61,10 +61,10 @@ def vulnerable_near(obs: np.ndarray) -> bool:
 
 def nearest_object(obs: np.ndarray) -> dict[str, Any] | None:
     """Kind and ego-frame position [m] of the nearest observed object (the first slot), or None."""
-    kinds, rx, ry = _observed(obs)
-    if not kinds:
+    seen = _observed(obs)
+    if not seen.kinds:
         return None
-    return {"kind": kinds[0], "x_m": round(float(rx[0]), 1), "y_m": round(float(ry[0]), 1)}
+    return {"kind": seen.kinds[0], "x_m": round(float(seen.rx[0]), 1), "y_m": round(float(seen.ry[0]), 1)}
 
 
 def _median(values: list[float]) -> float | None:

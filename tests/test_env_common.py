@@ -242,10 +242,14 @@ def test_an_observation_reads_back_the_objects_it_was_built_from() -> None:
     kinds_in = ("pedestrian", "vehicle")
     xs, ys, zeros = _arr(4.0, 0.0), _arr(20.0, -5.0), _arr(0.0, 0.0)
     obs = build_observation(ego, kinds_in, xs, ys, zeros, _arr(0.0, 5.0), cfg)
-    kinds, rx, ry = observed_objects(obs, cfg)
-    assert kinds == ("vehicle", "pedestrian")  # nearest first
-    assert rx.tolist() == pytest.approx([-5.0, 20.0], abs=1e-5)
-    assert ry.tolist() == pytest.approx([0.0, -4.0], abs=1e-5)
+    seen = observed_objects(obs, cfg)
+    assert seen.kinds == ("vehicle", "pedestrian")  # nearest first
+    assert seen.rx.tolist() == pytest.approx([-5.0, 20.0], abs=1e-5)
+    assert seen.ry.tolist() == pytest.approx([0.0, -4.0], abs=1e-5)
+    # the vehicle drives as the ego does (at rest relatively), the pedestrian stands (-5 m/s ahead)
+    assert seen.rvx.tolist() == pytest.approx([0.0, -5.0], abs=1e-5)
+    assert seen.rvy.tolist() == pytest.approx([0.0, 0.0], abs=1e-5)
+    assert seen.dist.tolist() == pytest.approx([5.0, float(np.hypot(20.0, 4.0))], abs=1e-5)
     assert vulnerable_ahead(obs, cfg)
     assert not vulnerable_ahead(obs, cfg, ahead_m=(0.0, 15.0))
     assert not vulnerable_ahead(obs, cfg, across_m=3.0)

@@ -171,15 +171,20 @@ def object_features_rel(rel: RelativeObjects, cfg: ObservationConfig) -> np.ndar
     return out
 
 
-def observed_objects(
-    obs: np.ndarray, cfg: ObservationConfig
-) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
+def observed_objects(obs: np.ndarray, cfg: ObservationConfig) -> RelativeObjects:
     """The objects an observation holds, read back from its layout (:func:`object_features_rel`):
-    ``(kinds, rx, ry)`` of the filled slots, nearest first, positions in the ego frame [m]."""
+    the filled slots, nearest first, in the ego frame (positions [m], velocities [m/s])."""
     objs = np.asarray(obs)[EGO_FEATURES:].reshape(cfg.k_nearest, OBJECT_FEATURES)
-    filled = objs[objs[:, 8] > 0.5]
-    kinds = tuple(OBJECT_KINDS[int(i)] for i in np.argmax(filled[:, 4:8], axis=1))
-    return kinds, filled[:, 0] * cfg.position_scale_m, filled[:, 1] * cfg.position_scale_m
+    filled = objs[objs[:, 8] > 0.5].astype(np.float64)
+    rx, ry = filled[:, 0] * cfg.position_scale_m, filled[:, 1] * cfg.position_scale_m
+    return RelativeObjects(
+        kinds=tuple(OBJECT_KINDS[int(i)] for i in np.argmax(filled[:, 4:8], axis=1)),
+        rx=rx,
+        ry=ry,
+        rvx=filled[:, 2] * cfg.speed_scale_mps,
+        rvy=filled[:, 3] * cfg.speed_scale_mps,
+        dist=np.hypot(rx, ry),
+    )
 
 
 #: The region "near a pedestrian or cyclist" ahead of the ego [m] (along, across): what the
@@ -196,8 +201,9 @@ def vulnerable_ahead(
 ) -> bool:
     """Whether an observation holds a pedestrian or cyclist ``ahead_m`` along and within ``across_m``
     across the ego (ego frame) [m]."""
-    kinds, rx, ry = observed_objects(obs, cfg)
-    vulnerable = np.array([k in ("pedestrian", "cyclist") for k in kinds], dtype=bool)
+    seen = observed_objects(obs, cfg)
+    rx, ry = seen.rx, seen.ry
+    vulnerable = np.array([k in ("pedestrian", "cyclist") for k in seen.kinds], dtype=bool)
     return bool((vulnerable & (rx > ahead_m[0]) & (rx < ahead_m[1]) & (np.abs(ry) < across_m)).any())
 
 
