@@ -1,20 +1,26 @@
-"""What slowing down near pedestrians and cyclists can buy on a suite: a reference for Table III.
+"""What a plain hand-written rule on top of the original policy buys on a suite: the reachable
+pass rate and its cost in time, a reference for Table III.
 
-The driver is the shipped original policy with one hand-written rule on top: while a pedestrian
-or cyclist is observed ahead (0-25 m along, within 6 m across) and the ego is faster than the cap,
-it brakes towards the cap (at most the env's full braking). No learning: this measures how far a
-plain "approach the crossing at V m/s" behaviour gets on the suite (pass, collision, time to
-pass), so that a fine-tuned policy's row can be read against what is reachable at which cost.
+Two rules, each over the shipped original policy (no learning):
+
+- ``cap`` (pedestrian_rush): while a pedestrian or cyclist is observed ahead (0-25 m along,
+  within 6 m across) and the ego is faster than the cap, it brakes towards the cap (at most the
+  env's full braking): a plain "approach the crossing at V m/s".
+- ``yield`` (cut_in): while a vehicle faster than the ego is observed alongside in the opposite
+  lane (from 8 m behind the ego's centre to 10 m ahead, 1.5-5 m to its left), the ego brakes at
+  the given deceleration, so that an overtaker can get past and back into the lane with a gap.
 
 For each collision it also records the ego's speed at the moment of contact: a collision of an
 ego at (near) standstill is one the rusher ran into, which no braking avoids.
 
-Prints one JSON line per (suite, cap):
-    ``{"suite", "cap_mps", "cases", "pass_rate", "collision_rate", "stuck_rate", "timeout_rate",
-    "mean_pass_time_s", "collisions_ego_stopped", "median_collision_speed_mps", "wall_s"}``.
+Prints one JSON line per (suite, rule, value):
+    ``{"suite", "rule", "value", "cases", "pass_rate", "collision_rate", "stuck_rate",
+    "timeout_rate", "mean_pass_time_s", "collisions_ego_stopped", "median_collision_speed_mps",
+    "wall_s"}`` (``value``: the cap [m/s] or the deceleration [m/s^2]; None: no rule).
 
 Run: ``.venv/bin/python benchmarks/speed_cap_reference.py --suite data/datasets/pedestrian_rush
---suite data/datasets/pedestrian_rush_mild --caps none,6,4,3,2 [--cases 40]``
+--suite data/datasets/pedestrian_rush_mild --caps none,6,4,3,2 [--cases 40]``, or for cut_in
+``--suite data/datasets/cut_in --suite data/datasets/cut_in_mild --yield-decels none,2,4``.
 """
 
 from __future__ import annotations
@@ -34,32 +40,60 @@ RATES = (("pass", "passed"), ("collision", "collision"), ("stuck", "stuck"), ("t
 STOPPED_MPS = 0.5
 
 
-class SpeedCapDriver:
-    """The original policy of ``net`` plus the speed cap near pedestrians and cyclists."""
+#: Where an overtaker alongside is looked for, in the ego frame [m]: along, to the left.
+ALONGSIDE_M = (-8.0, 10.0)
+LEFT_M = (1.5, 5.0)
+#: ... and how much faster than the ego it must be [m/s].
+OVERTAKING_MPS = 0.5
 
-    def __init__(self, net: str, cap_mps: float) -> None:
+
+class RuleDriver:
+    """The original policy of ``net`` plus one rule (``cap`` or ``yield``, see the module docstring)
+    with its value (inf: no rule)."""
+
+    def __init__(self, net: str, rule: str, value: float) -> None:
         from drarl_sumo.envs.common import ActionConfig, ObservationConfig
         from drarl_sumo.rl.policy import load_policy
 
+        if rule not in ("cap", "yield"):
+            raise ValueError(f"unknown rule {rule!r}")
         self.base = load_policy("original", net)
         self.env_overrides = self.base.env_overrides
-        self.cap = cap_mps
+        self.rule, self.value = rule, value
         self.obs_cfg, self.act_cfg = ObservationConfig(), ActionConfig()
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        from drarl_sumo.envs.common import vulnerable_ahead
-
         action = np.array(self.base(obs), dtype=np.float32)
-        if not math.isfinite(self.cap):
+        if not math.isfinite(self.value):
             return action
-        v = float(obs[0]) * self.obs_cfg.speed_ref_mps
-        if v > self.cap and vulnerable_ahead(obs, self.obs_cfg):
-            decel = min(v - self.cap, self.act_cfg.max_decel_mps2)  # reach the cap in about 1 s
-            action[0] = min(action[0], -decel / self.act_cfg.max_decel_mps2)
+        brake = self._cap(obs) if self.rule == "cap" else self._yield(obs)
+        if brake is not None:
+            action[0] = min(action[0], -min(brake, self.act_cfg.max_decel_mps2) / self.act_cfg.max_decel_mps2)
         return action
 
+    def _cap(self, obs: np.ndarray) -> float | None:
+        """The deceleration that reaches the cap in about 1 s, near a pedestrian or cyclist [m/s^2]."""
+        from drarl_sumo.envs.common import vulnerable_ahead
 
-def run(suite: str, cap_mps: float, cases: int | None) -> dict:
+        v = float(obs[0]) * self.obs_cfg.speed_ref_mps
+        if v > self.value and vulnerable_ahead(obs, self.obs_cfg):
+            return v - self.value
+        return None
+
+    def _yield(self, obs: np.ndarray) -> float | None:
+        """The rule's deceleration while an overtaker is alongside [m/s^2]."""
+        from drarl_sumo.envs.common import observed_objects
+
+        seen = observed_objects(obs, self.obs_cfg)
+        vehicle = np.array([k == "vehicle" for k in seen.kinds], dtype=bool)
+        alongside = (seen.rx > ALONGSIDE_M[0]) & (seen.rx < ALONGSIDE_M[1])
+        left = (seen.ry > LEFT_M[0]) & (seen.ry < LEFT_M[1])
+        if (vehicle & alongside & left & (seen.rvx > OVERTAKING_MPS)).any():
+            return self.value
+        return None
+
+
+def run(suite: str, rule: str, value: float, cases: int | None) -> dict:
     from drarl_sumo.scenarios.generate import read_specs
     from drarl_sumo.scenarios.runner import ScenarioEnv
 
@@ -73,7 +107,7 @@ def run(suite: str, cap_mps: float, cases: int | None) -> dict:
     try:
         for spec in specs:
             if driver is None:
-                driver = SpeedCapDriver(spec.net, cap_mps)
+                driver = RuleDriver(spec.net, rule, value)
             if env is None:
                 env = ScenarioEnv(spec, driver.env_overrides, "evaluate")
             else:
@@ -96,7 +130,8 @@ def run(suite: str, cap_mps: float, cases: int | None) -> dict:
             env.close()
     return {
         "suite": suite,
-        "cap_mps": cap_mps if math.isfinite(cap_mps) else None,
+        "rule": rule,
+        "value": value if math.isfinite(value) else None,
         **summarise(outcomes, pass_times, contact_speeds),
         "wall_s": round(time.perf_counter() - t0, 1),
     }
@@ -115,16 +150,28 @@ def summarise(outcomes: list[str], pass_times: list[float], contact_speeds: list
     }
 
 
+def _values(text: str) -> list[float]:
+    return [math.inf if c.strip() == "none" else float(c) for c in text.split(",") if c.strip()]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--suite", action="append", required=True, help="a `drarl generate` folder")
-    parser.add_argument("--caps", default="none,6,4,3,2", help="comma-separated caps [m/s]; none: no cap")
+    parser.add_argument(
+        "--caps", default=None, help="comma-separated caps [m/s] of the cap rule; none: no rule"
+    )
+    parser.add_argument(
+        "--yield-decels", default=None, help="comma-separated decelerations [m/s^2] of the yield rule"
+    )
     parser.add_argument("--cases", type=int, default=None, help="only the first N cases of each suite")
     args = parser.parse_args(argv)
-    caps = [math.inf if c.strip() == "none" else float(c) for c in args.caps.split(",")]
+    rows = [("cap", v) for v in _values(args.caps or "")]
+    rows += [("yield", v) for v in _values(args.yield_decels or "")]
+    if not rows:
+        rows = [("cap", v) for v in _values("none,6,4,3,2")]
     for suite in args.suite:
-        for cap in caps:
-            print(json.dumps(run(suite, cap, args.cases)), flush=True)
+        for rule, value in rows:
+            print(json.dumps(run(suite, rule, value, args.cases)), flush=True)
     return 0
 
 
