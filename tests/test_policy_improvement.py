@@ -189,6 +189,26 @@ def test_the_median_drarl_seed_is_shipped_with_its_command(tmp_path: Path) -> No
     assert "--first-seed 101" in command
     assert "seed 103" in command
     assert sorted(p.name for p in folder.iterdir()) == sorted([*pi.SHIPPED_FILES, "COMMAND.md"])
+    # its normal traffic: 99 % pass and 1 % collision: within the targets; mild 100 %
+    assert "suite pass 80.0 % / collision 20.0 %" in command
+    assert "meets the over-conservativeness and safety targets" in command
+
+
+def test_a_shipped_policy_that_loses_normal_driving_says_it_is_not_for_the_road(tmp_path: Path) -> None:
+    cfg = pi.ExperimentConfig(out=str(tmp_path / "exp"), families=("cut_in",), seeds=1, first_seed=101)
+    folder = _finished_run(tmp_path / "exp", "cut_in", "drarl", 101, 0.6)
+    evaluation = json.loads((folder / "evaluation.json").read_text())
+    evaluation["traffic"] = _rates(0.96)  # 4 % collisions in normal traffic
+    (folder / "evaluation.json").write_text(json.dumps(evaluation))
+    pi.ship_policies(cfg, tmp_path / "assets")
+    command = (tmp_path / "assets" / "cut_in" / "COMMAND.md").read_text()
+    assert "**Not for the road**" in command
+    assert "normal-traffic pass at least 98 % (measured 96.0 %)" in command
+    assert "normal-traffic collision at most 1 % (measured 4.0 %)" in command
+    assert "mild" not in command.split("**Not for the road**")[1]  # mild 100 %: not named
+    assert pi.road_misses({"mild_pass": 0.97, "traffic_pass": 0.99}) == [
+        "normal-traffic collision at most 1 % (measured -)"
+    ]
 
 
 def test_the_frarl_points_are_those_of_the_first_seed(tmp_path: Path) -> None:

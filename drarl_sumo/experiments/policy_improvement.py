@@ -371,6 +371,40 @@ def median_seed(results: dict[str, Any], family: str, method: str = "drarl") -> 
 #: What a shipped policy folder holds (copied from the run), besides COMMAND.md.
 SHIPPED_FILES = ("policy.pt", "config.json", "evaluation.json", "metrics.jsonl", "learning_curve.png")
 
+#: The issue's over-conservativeness and safety targets a shipped policy is checked against:
+#: (results key, at least / at most, bound, what it means).
+ROAD_CHECKS = (
+    ("mild_pass", ">=", 0.95, "mild-variant pass at least 95 %"),
+    ("traffic_pass", ">=", 0.98, "normal-traffic pass at least 98 %"),
+    ("traffic_collision", "<=", 0.01, "normal-traffic collision at most 1 %"),
+)
+
+
+def _row_line(row: dict[str, Any]) -> str:
+    """A results row in one line (what COMMAND.md shows)."""
+
+    def pct(key: str) -> str:
+        value = row.get(key)
+        return "-" if value is None else f"{100 * value:.1f} %"
+
+    return (
+        f"suite pass {pct('pass')} / collision {pct('collision')}; unseen-seed suite pass "
+        f"{pct('unseen_pass')}; mild pass {pct('mild_pass')} / stuck {pct('mild_stuck')}; normal "
+        f"traffic pass {pct('traffic_pass')} / collision {pct('traffic_collision')}"
+    )
+
+
+def road_misses(row: dict[str, Any]) -> list[str]:
+    """The :data:`ROAD_CHECKS` a results row misses (a missing figure counts as missed)."""
+    misses = []
+    for key, op, bound, text in ROAD_CHECKS:
+        value = row.get(key)
+        # rates are ratios of counts: a tolerance keeps 1 - 0.99 within "at most 1 %"
+        ok = value is not None and (value >= bound - 1e-9 if op == ">=" else value <= bound + 1e-9)
+        if not ok:
+            misses.append(f"{text} (measured {'-' if value is None else f'{100 * value:.1f} %'})")
+    return misses
+
 
 def ship_policies(cfg: ExperimentConfig, dest: str | Path) -> dict[str, str]:
     """Copy each family's median DRARL run to ``dest/<family>/`` (what :data:`SHIPPED_FILES` lists,
@@ -394,12 +428,22 @@ def ship_policies(cfg: ExperimentConfig, dest: str | Path) -> dict[str, str]:
             f"drarl reproduce policy-improvement --families {fam} --seeds {cfg.seeds} "
             f"--first-seed {cfg.first_seed} --frames {cfg.frames} --out {cfg.out}"
         )
+        original = results[fam].get("original")
+        misses = road_misses(row)
+        verdict = (
+            "It meets the over-conservativeness and safety targets of issue 13."
+            if not misses
+            else "**Not for the road**: it misses " + "; ".join(misses) + "."
+        )
         write_text_atomic(
             folder / "COMMAND.md",
             f"# DRARL policy, {SCENARIO[fam]} (`{fam}`)\n\n"
             f"The median of the DRARL training seeds {', '.join(seeds)} by suite pass rate: seed {seed} "
             f"(suite pass {row.get('pass', math.nan):.2f}, collision {row.get('collision', math.nan):.2f}).\n"
             f"Made by (copied from `{src}`):\n\n    {command}\n\n"
+            f"- this policy: {_row_line(row)}\n"
+            + (f"- the original: {_row_line(original)}\n" if original else "")
+            + f"\n{verdict}\n\n"
             f"Reproduce its row on a suite: `drarl evaluate-policy --policy drarl_sumo/assets/drarl/{fam} "
             f"--suite {cfg.suites(fam)['suite']}`\n",
         )
