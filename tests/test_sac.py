@@ -616,7 +616,7 @@ def test_the_anchor_pulls_the_actor_towards_its_start_on_the_offline_rows_only()
     assert anchor is not None
     assert anchor.rows == 2
     batch = TensorDict({"observation": obs.clone().requires_grad_(True)}, [8])
-    assert float(anchor(actor, batch)) == 0.0
+    assert float(anchor(actor, batch).detach()) == 0.0
     net = sac.residual_net(actor)
     with torch.no_grad():
         [m for m in net.body.modules() if isinstance(m, torch.nn.Linear)][-1].weight.add_(0.1)
