@@ -2,8 +2,8 @@
 
 ``approach``: on the first N cases of a rush suite, for each policy, the ego's speed near a
 pedestrian or cyclist (observed 0-25 m ahead, within 6 m across: ``envs.common.vulnerable_ahead``,
-the region of ``speed_cap_reference.py``): when one first comes into that region, the lowest and the highest
-speed while one is there, and the outcome. It tells a policy that approaches slower (what the
+the region of ``speed_cap_reference.py``): when one first comes into that region, the lowest
+and the highest speed while one is there, and the outcome. It tells a policy that approaches slower (what the
 speed-cap rule does) from one that approaches as fast and brakes harder once the rush starts.
 Prints one JSON line per case and policy, then one summary line per policy (passes, medians, and
 the cases whose outcome differs from the first policy's).

@@ -380,12 +380,16 @@ ROAD_CHECKS = (
 )
 
 
+def _pct(value: float | None) -> str:
+    """A rate as COMMAND.md writes it ("-": not measured)."""
+    return "-" if value is None else f"{100 * value:.1f} %"
+
+
 def _row_line(row: dict[str, Any]) -> str:
     """A results row in one line (what COMMAND.md shows)."""
 
     def pct(key: str) -> str:
-        value = row.get(key)
-        return "-" if value is None else f"{100 * value:.1f} %"
+        return _pct(row.get(key))
 
     return (
         f"suite pass {pct('pass')} / collision {pct('collision')}; unseen-seed suite pass "
@@ -402,7 +406,7 @@ def road_misses(row: dict[str, Any]) -> list[str]:
         # rates are ratios of counts: a tolerance keeps 1 - 0.99 within "at most 1 %"
         ok = value is not None and (value >= bound - 1e-9 if op == ">=" else value <= bound + 1e-9)
         if not ok:
-            misses.append(f"{text} (measured {'-' if value is None else f'{100 * value:.1f} %'})")
+            misses.append(f"{text} (measured {_pct(value)})")
     return misses
 
 
