@@ -514,9 +514,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_sim_replay)
 
     _add_policy_parsers(sub, nets)
-    from drarl_sumo import cli_reasoning, cli_retrain, cli_service
+    from drarl_sumo import cli_jobs, cli_reasoning, cli_retrain, cli_service
 
-    for module in (cli_reasoning, cli_service, cli_retrain):
+    for module in (cli_reasoning, cli_service, cli_retrain, cli_jobs):
         module.add_parsers(sub)
     cli_service.add_case_retry(case)  # `drarl case retry` asks the service
 

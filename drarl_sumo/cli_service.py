@@ -19,12 +19,20 @@ from drarl_sumo.errors import ConfigError
 
 #: Default zenoh mode of each ``serve`` role: ``all`` and ``router`` are the router; the others
 #: join one as clients.
-ROLE_MODES = {"all": "router", "router": "router", "ingest": "client", "reasoner": "client"}
+ROLE_MODES = {
+    "all": "router",
+    "router": "router",
+    "ingest": "client",
+    "reasoner": "client",
+    "trainer": "client",
+}
 _SERVE_KEYS = {"role", "data", "max_upload_mb", "lease_s", "allow_no_crc"}
 #: [reasoner] keys of the reasoning subprocess's limits -> WorkerLimits fields
 _WORKER_KEYS = {"worker_memory_mb": "memory_mb", "worker_timeout_s": "timeout_s"}
 _REASONER_KEYS = {"predictor", "reason", *_WORKER_KEYS}
 _ZENOH_KEYS = {"config", "mode", "listen", "connect", "multicast_scouting", "fleet"}
+_JOBS_KEYS = {"lease_s", "retrain_every", "auto", "gate"}
+_TRAINER_KEYS = {"workdir"}
 
 
 def _table(data: dict[str, Any], name: str, allowed: set[str], where: str) -> dict[str, Any]:
@@ -56,6 +64,10 @@ def serve_config(args: argparse.Namespace):
         [zenoh.ROLE]  the same keys, for one role (router, ingest, reasoner, all)
         [reasoner]  predictor, worker_memory_mb, worker_timeout_s, and a [reasoner.reason]
                     table of ReasonConfig fields
+        [jobs]      lease_s (trainer lease), retrain_every (automatic jobs; 0: off), a
+                    [jobs.auto] table (the automatic job's JobSpec fields) and a [jobs.gate]
+                    table (GateConfig fields)
+        [trainer]   workdir (where jobs run; default: the data folder's ``trainer/``)
 
     Without a zenoh config file the router (role ``all`` or ``router``) caps the size of one
     message at the upload limit plus 16 MiB, as the committed configs do: zenoh's own default
@@ -75,9 +87,9 @@ def serve_config(args: argparse.Namespace):
             data = tomllib.loads(Path(args.config).read_text())
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"--config {args.config}: not TOML ({exc})") from None
-        unknown = sorted(set(data) - {"serve", "zenoh", "reasoner"})
+        unknown = sorted(set(data) - {"serve", "zenoh", "reasoner", "jobs", "trainer"})
         if unknown:
-            raise ConfigError(f"{where}: unknown tables {unknown} (serve, zenoh, reasoner)")
+            raise ConfigError(f"{where}: unknown tables {unknown} (serve, zenoh, reasoner, jobs, trainer)")
     serve = _table(data, "serve", _SERVE_KEYS, where)
     role = args.role or serve.get("role", "all")
     if role not in ROLE_MODES:
@@ -112,6 +124,7 @@ def serve_config(args: argparse.Namespace):
         fleet=Path(zenoh["fleet"]) if zenoh.get("fleet") and ROLE_MODES[role] == "router" else None,
     )
     reasoner = _table(data, "reasoner", _REASONER_KEYS, where)
+    trainer = _table(data, "trainer", _TRAINER_KEYS, where)
     return ServeConfig(
         role=role,
         data=Path(args.data or serve.get("data", "data/service")),
@@ -122,7 +135,35 @@ def serve_config(args: argparse.Namespace):
         lease_s=float(serve.get("lease_s", DEFAULT_LEASE_S)),
         allow_no_crc=_flag(serve, "allow_no_crc", args.allow_no_crc, where),
         worker=WorkerLimits(**{k: reasoner[key] for key, k in _WORKER_KEYS.items() if key in reasoner}),
+        jobs=_jobs_config(_table(data, "jobs", _JOBS_KEYS, where), where),
+        trainer_dir=Path(
+            trainer.get("workdir") or Path(args.data or serve.get("data", "data/service")) / "trainer"
+        ),
     )
+
+
+def _jobs_config(table: dict[str, Any], where: str) -> dict[str, Any]:
+    """The ingest's JobService settings of a [jobs] table (checked now, not at the first job)."""
+    from drarl_sumo.service.jobs import GateConfig, JobSpec
+
+    out: dict[str, Any] = {"gate": GateConfig.from_json(table.get("gate"))}
+    if "lease_s" in table:
+        lease = table["lease_s"]
+        if isinstance(lease, bool) or not isinstance(lease, (int, float)) or lease <= 0:
+            raise ConfigError(f"{where}: [jobs] lease_s = {lease!r} (must be a number > 0)")
+        out["lease_s"] = float(lease)
+    every = table.get("retrain_every", 0)
+    if isinstance(every, bool) or not isinstance(every, int) or every < 0:
+        raise ConfigError(f"{where}: [jobs] retrain_every = {every!r} (an integer >= 0; 0: off)")
+    out["retrain_every"] = every
+    auto = table.get("auto", {})
+    if every:
+        try:
+            JobSpec.from_json(auto)
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: [jobs.auto]: {exc}") from None
+    out["auto_job"] = dict(auto)
+    return out
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
@@ -335,7 +376,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     from drarl_sumo.cli import _Parser
     from drarl_sumo.cli import _positive_int as positive_int
 
-    p = sub.add_parser("serve", help="run the service (router, ingest, reasoner) until SIGTERM")
+    p = sub.add_parser("serve", help="run the service (router, ingest, reasoner, trainer) until SIGTERM")
     p.add_argument("--config", default=None, help="service TOML (e.g. services/drarl.toml)")
     p.add_argument("--role", default=None, choices=sorted(ROLE_MODES), help="default: all (embedded)")
     p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT", help="repeatable")

@@ -28,6 +28,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -330,8 +331,19 @@ def _base_sac_config(policy_path: Path) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------ the run
-def retrain(cfg: RetrainConfig, cases: CaseSet, *, resume: bool = False, progress: bool = True) -> Path:
+def retrain(
+    cfg: RetrainConfig,
+    cases: CaseSet,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    on_metrics: Callable[[dict[str, Any]], None] | None = None,
+    on_checkpoint: Callable[[int], None] | None = None,
+) -> Path:
     """Fine-tune ``cfg.policy`` in the imagination env of ``cases``; returns the output folder.
+
+    ``on_metrics`` / ``on_checkpoint``: as :func:`drarl_sumo.rl.sac.main`'s (a trainer reports
+    progress and hands every checkpoint in with them).
 
     Raises:
         ConfigError: a policy of another net, a policy file without its SAC state, a resume
@@ -410,7 +422,14 @@ def retrain(cfg: RetrainConfig, cases: CaseSet, *, resume: bool = False, progres
         run_config=run_config,
         title=f"retrain {cfg.method} ({cases.net}, {len(cases.training)} cases)",
     )
-    return sac_main(sac_cfg, setup=setup, resume=resume, progress=progress)
+    return sac_main(
+        sac_cfg,
+        setup=setup,
+        resume=resume,
+        progress=progress,
+        on_metrics=on_metrics,
+        on_checkpoint=on_checkpoint,
+    )
 
 
 def normal_driving(

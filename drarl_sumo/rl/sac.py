@@ -942,12 +942,16 @@ def _save_all(
     rb: Any,
     state: TrainState,
     obs_dim: int,
+    on_checkpoint: Callable[[int], None] | None = None,
 ) -> None:
-    """The checkpoint, the current policy (with its SAC state) and a numbered copy of the actor."""
+    """The checkpoint, the current policy (with its SAC state) and a numbered copy of the actor;
+    then ``on_checkpoint(frames)``."""
     save_checkpoint(out, loss, optims, rb, state)
     save_policy(out / "policy.pt", cfg, actor, obs_dim, {"frames": state.frames}, loss)
     numbered = out / "policies" / f"policy-{state.frames:07d}.pt"
     save_policy(numbered, cfg, actor, obs_dim, {"frames": state.frames})
+    if on_checkpoint is not None:
+        on_checkpoint(state.frames)
 
 
 # --------------------------------------------------------------------------------- main
@@ -958,6 +962,7 @@ def main(
     resume: bool = False,
     progress: bool = True,
     on_metrics: Callable[[dict[str, Any]], None] | None = None,
+    on_checkpoint: Callable[[int], None] | None = None,
 ) -> Path:
     """Train SAC (pretraining on ``cfg.net`` unless ``setup`` says otherwise); returns the output folder.
 
@@ -967,6 +972,7 @@ def main(
         resume: continue from ``cfg.out/ckpt.pt`` (the saved config must match, frames aside).
         progress: show a tqdm bar.
         on_metrics: called with every metrics row.
+        on_checkpoint: called with the frame count once a checkpoint (and ``policy.pt``) is on disk.
     """
     from tqdm import tqdm
 
@@ -1027,7 +1033,7 @@ def main(
                 next_metrics += cfg.metrics_every
             if state.frames >= next_ckpt or last:
                 state.wall_s = time.perf_counter() - t0
-                _save_all(out, cfg, actor, loss, optims, rb, state, obs_dim)
+                _save_all(out, cfg, actor, loss, optims, rb, state, obs_dim, on_checkpoint)
                 next_ckpt += cfg.checkpoint_every
     finally:
         bar.close()

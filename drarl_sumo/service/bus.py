@@ -23,6 +23,29 @@ so every per-case key ends in ``{vehicle_id}/{case_id}``, like the upload's:
   stored as sent) or an error pinned on the case (parameter ``error``).
 * ``drarl/alive/{role}/{name}``: liveliness tokens of every running role.
 
+Retrain jobs and policy versions (:mod:`drarl_sumo.service.jobs`; the store role answers):
+
+* ``drarl/jobs/submit``: queryable; payload = a job's JSON (:class:`~drarl_sumo.service.jobs.JobSpec`);
+  reply ``{"job_id", ...}`` (the queued job) or an error reply naming the problem.
+* ``drarl/jobs/{job_id}``: queryable, the job (state, progress, cases and reasons, gate);
+  ``drarl/jobs/*`` lists them (selector parameters ``state``, ``limit``).
+* ``drarl/events/jobs/{job_id}``: a put on every state change of a job.
+* ``drarl/policies/current/{net}``: the net's published policy: payload = its archive (a tar of
+  the policy folder), attachment = its metadata JSON; ``drarl/policies/{version}`` any version,
+  ``drarl/policies/*`` the list (metadata only; parameters ``net``, ``state``).
+* ``drarl/admin/publish/{version}``: queryable; an operator publishes a version (parameter
+  ``force`` to override a rejecting gate, ``note``).
+* ``drarl/work/jobs/claim`` (parameter ``worker``): a trainer asks for a job; the reply is an
+  archive of the reasons and the base policy, the job JSON (with the names of its inputs) as
+  attachment, or no job.
+* ``drarl/work/jobs/progress/{job_id}`` (parameters ``worker``, ``frames``, ``state``; a
+  checkpoint archive travels in parts: parameters ``part``, ``parts``, ``sha256``, payload = the
+  part), ``drarl/work/jobs/input/{job_id}`` (parameters ``worker``, ``name``, ``part``: the
+  trainer holding the job fetches its cases one by one and a resumed job's last checkpoint
+  part by part) and ``drarl/work/jobs/done/{job_id}``
+  (parameter ``worker``; payload: the candidate's archive, attachment: the gate JSON; or
+  parameter ``error``).
+
 Every key expression of the project is built here. Ids are checked (:func:`check_id`) before
 they go into a key, so a key can never hold ``/``, ``*`` or ``..``.
 
@@ -53,7 +76,16 @@ RETRY_ALL = f"{PREFIX}/admin/retry/*/*"
 WORK_CLAIM = f"{PREFIX}/work/claim"
 WORK_DONE_ALL = f"{PREFIX}/work/done/*/*"
 ALIVE_ALL = f"{PREFIX}/alive/**"
-ROLES = ("router", "ingest", "reasoner", "client")
+JOBS_SUBMIT = f"{PREFIX}/jobs/submit"
+JOBS_ALL = f"{PREFIX}/jobs/*"
+JOB_EVENTS = f"{PREFIX}/events/jobs/*"
+POLICIES_ALL = f"{PREFIX}/policies/**"
+PUBLISH_ALL = f"{PREFIX}/admin/publish/*"
+JOB_CLAIM = f"{PREFIX}/work/jobs/claim"
+JOB_PROGRESS_ALL = f"{PREFIX}/work/jobs/progress/*"
+JOB_DONE_ALL = f"{PREFIX}/work/jobs/done/*"
+JOB_INPUT_ALL = f"{PREFIX}/work/jobs/input/*"
+ROLES = ("router", "ingest", "reasoner", "trainer", "client")
 MODES = ("peer", "client", "router")
 #: The embedded default: ``drarl serve`` with no config listens here (loopback only).
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -110,6 +142,61 @@ def alive_key(role: str, name: str) -> str:
     if role not in ROLES:
         raise ConfigError(f"role = {role!r} (one of {', '.join(ROLES)})")
     return f"{PREFIX}/alive/{role}/{check_id('name', name)}"
+
+
+def job_key(job_id: str) -> str:
+    """``drarl/jobs/{job_id}``."""
+    return f"{PREFIX}/jobs/{check_id('job_id', job_id)}"
+
+
+def job_event_key(job_id: str) -> str:
+    """``drarl/events/jobs/{job_id}``."""
+    return f"{PREFIX}/events/jobs/{check_id('job_id', job_id)}"
+
+
+def job_progress_key(job_id: str) -> str:
+    """``drarl/work/jobs/progress/{job_id}``."""
+    return f"{PREFIX}/work/jobs/progress/{check_id('job_id', job_id)}"
+
+
+def job_input_key(job_id: str) -> str:
+    """``drarl/work/jobs/input/{job_id}``."""
+    return f"{PREFIX}/work/jobs/input/{check_id('job_id', job_id)}"
+
+
+def job_done_key(job_id: str) -> str:
+    """``drarl/work/jobs/done/{job_id}``."""
+    return f"{PREFIX}/work/jobs/done/{check_id('job_id', job_id)}"
+
+
+def current_policy_key(net: str) -> str:
+    """``drarl/policies/current/{net}``."""
+    return f"{PREFIX}/policies/current/{check_id('net', net)}"
+
+
+def policy_key(version: str) -> str:
+    """``drarl/policies/{version}``."""
+    return f"{PREFIX}/policies/{check_id('version', version)}"
+
+
+def publish_key(version: str) -> str:
+    """``drarl/admin/publish/{version}``."""
+    return f"{PREFIX}/admin/publish/{check_id('version', version)}"
+
+
+def parse_one(key: str, prefix: str) -> str | None:
+    """The last chunk of ``drarl/{prefix}/{x}`` (checked as an id), None where it is a wildcard.
+
+    Raises:
+        ConfigError: the key is not of that form.
+        CaseFormatError: the chunk is not an id.
+    """
+    parts = _parts(key, prefix, 1)
+    if parts is None:
+        raise ConfigError(f"key {key!r} is not drarl/{prefix}/{{id}}")
+    if "*" in parts[0] or "$" in parts[0]:
+        return None
+    return check_id("id", parts[0])
 
 
 def _parts(key: str, prefix: str, n: int) -> list[str] | None:

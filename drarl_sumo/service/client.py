@@ -212,3 +212,93 @@ def wait_for_reasons(
         if pending:
             time.sleep(poll_s)
     return done
+
+
+# ------------------------------------------------------------------------- jobs and policies
+def _one(session, selector: str, what: str, *, payload: bytes | None = None, timeout: float = 10.0):
+    """The first good reply to ``selector`` (its JSON, or its payload and its JSON attachment)."""
+    for reply in _answers(session, selector, payload, timeout):
+        if reply.ok is not None:
+            return reply.ok
+        if reply.err is not None:
+            raise ServiceError(f"{what}: {_error_text(reply)}")
+    raise ServiceError(
+        f"{what}: no service answered (is `drarl serve` running, and may this credential ask?)"
+    )
+
+
+def submit_job(session, spec: dict[str, Any], *, timeout: float = 30.0) -> dict[str, Any]:
+    """Queue a retrain job (``drarl/jobs/submit``); returns the queued job's JSON."""
+    ok = _one(session, bus.JOBS_SUBMIT, "job", payload=json.dumps(spec).encode(), timeout=timeout)
+    return json.loads(ok.payload.to_bytes())
+
+
+def job(session, job_id: str, *, timeout: float = 10.0) -> dict[str, Any]:
+    """A job's JSON (state, progress, cases, gate)."""
+    return json.loads(_one(session, bus.job_key(job_id), f"job {job_id}", timeout=timeout).payload.to_bytes())
+
+
+def jobs(session, *, state: str | None = None, timeout: float = 10.0) -> list[dict[str, Any]]:
+    """Every job (oldest first), or those in ``state``."""
+    selector = bus.JOBS_ALL + (f"?state={state}" if state else "")
+    out = []
+    for reply in _answers(session, selector, timeout=timeout):
+        if reply.ok is not None:
+            out.append(json.loads(reply.ok.payload.to_bytes()))
+        elif reply.err is not None:
+            raise ServiceError(_error_text(reply))
+    return sorted(out, key=lambda j: j.get("created_at", 0))
+
+
+def wait_for_job(
+    session, job_id: str, *, timeout: float = 3600.0, poll_s: float = 1.0, on_change=None
+) -> dict[str, Any]:
+    """Poll a job until it is published, rejected or failed (or ``timeout``); its last JSON.
+    ``on_change`` is called with the job's JSON whenever its state or progress changed."""
+    from drarl_sumo.service.jobs import FINAL_STATES
+
+    deadline = time.monotonic() + timeout
+    seen = None
+    while True:
+        answer = job(session, job_id)
+        now = (answer["state"], answer["frames_done"])
+        if now != seen and on_change is not None:
+            on_change(answer)
+        seen = now
+        if answer["state"] in FINAL_STATES or time.monotonic() >= deadline:
+            return answer
+        time.sleep(poll_s)
+
+
+def policies(session, *, net: str | None = None, state: str | None = None, timeout: float = 10.0):
+    """Every policy version's metadata (by net, then version number)."""
+    params = ";".join(f"{k}={v}" for k, v in (("net", net), ("state", state)) if v)
+    selector = f"{bus.PREFIX}/policies/*" + (f"?{params}" if params else "")
+    out = []
+    for reply in _answers(session, selector, timeout=timeout):
+        if reply.ok is not None:
+            out.append(json.loads(reply.ok.payload.to_bytes()))
+        elif reply.err is not None:
+            raise ServiceError(_error_text(reply))
+    return sorted(out, key=lambda p: (p["net"], p["seq"]))
+
+
+def fetch_policy(
+    session, *, net: str | None = None, version: str | None = None, timeout: float = 60.0
+) -> tuple[dict[str, Any], bytes]:
+    """A policy version's metadata and archive: the net's current one, or ``version``."""
+    if version is not None:
+        ok = _one(session, bus.policy_key(version), f"policy {version}", timeout=timeout)
+    elif net is not None:
+        ok = _one(session, bus.current_policy_key(net), f"current policy of {net}", timeout=timeout)
+    else:
+        raise ServiceError("fetch a policy by net or by version")
+    meta = json.loads(ok.attachment.to_bytes()) if ok.attachment is not None else {}
+    return meta, ok.payload.to_bytes()
+
+
+def publish(session, version: str, *, force: bool = False, note: str | None = None, timeout: float = 10.0):
+    """An operator publishes a version (``force``: over its gate's rejection)."""
+    params = ";".join(p for p in ("force" if force else "", f"note={note}" if note else "") if p)
+    selector = bus.publish_key(version) + (f"?{params}" if params else "")
+    return json.loads(_one(session, selector, f"publish {version}", timeout=timeout).payload.to_bytes())

@@ -138,12 +138,16 @@ class IngestRole:
     lease_s: float = DEFAULT_LEASE_S
     name: str = field(default_factory=worker_name)
     max_backlog_bytes: int = MAX_BACKLOG_BYTES
+    jobs_config: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        from drarl_sumo.service.job_service import JobService
+
         self.started = time.time()
         self.versions = versions()  # read once: installed packages do not change under a process
         self.store = CaseStore(self.data_dir, exclusive=True)
-        alive = {name for role, name in self._alive() if role == "reasoner"}
+        roles = self._alive()
+        alive = {name for role, name in roles if role == "reasoner"}
         self.reconciled = self.store.reconcile(
             lambda data: meta_from_bytes(data, limits=self.limits), alive_workers=alive
         )
@@ -162,6 +166,14 @@ class IngestRole:
             s.liveliness().declare_subscriber(f"{bus.PREFIX}/alive/reasoner/*", self._on_liveliness),
             s.liveliness().declare_token(bus.alive_key("ingest", self.name)),
         ]
+        try:
+            self.jobs = JobService(s, self.store, **self.jobs_config)
+            self.jobs.sweep({name for role, name in roles if role == "trainer"})
+        except BaseException:
+            for handle in self._handles:
+                handle.undeclare()
+            self.store.close()
+            raise
         self._sweeper = threading.Thread(target=self._sweep, name="lease-sweeper", daemon=True)
         self._sweeper.start()
 
@@ -179,6 +191,7 @@ class IngestRole:
         while not self._stop.wait(5.0):
             try:
                 self.store.requeue_expired()
+                self.jobs.sweep()
             except Exception:  # never let the sweeper die: log, and try again in 5 s
                 if not self._stop.is_set():
                     log.exception("lease sweeper")
@@ -186,6 +199,7 @@ class IngestRole:
     def close(self) -> None:
         """Stop answering, finish the uploads in flight, close the store."""
         self._stop.set()
+        self.jobs.close()
         for handle in self._handles:
             handle.undeclare()
         self._pool.shutdown(wait=True)
@@ -348,6 +362,7 @@ class IngestRole:
                     {
                         "counts": self.store.counts(),
                         "queue_length": self.store.queue_length(),
+                        "jobs": self.jobs.registry.counts(),
                         "versions": self.versions,
                         "uptime_s": round(time.time() - self.started, 3),
                         "roles": sorted({f"{r}/{n}" for r, n in alive}),
@@ -419,6 +434,8 @@ class IngestRole:
                 predictor = params.get("predictor", "unknown")
                 ok = self.store.complete(vehicle_id, case_id, worker, reason.verdict, reason_json, predictor)
                 _reply_json(query, key, {"accepted": ok})
+                if ok:
+                    self.jobs.on_reasoned(reason.verdict)
             except (ValueError, KeyError, TypeError, ReasonFormatError) as exc:  # a malformed reason
                 _reply_error(query, f"bad reason: {type(exc).__name__}: {exc}", key=key)
                 return
@@ -625,6 +642,9 @@ class ServeConfig:
         lease_s: reasoner claim lease.
         allow_no_crc: accept uploads written without MCAP CRCs (ingest).
         worker: memory and time limits of the reasoner's subprocess.
+        jobs: the ingest's :class:`~drarl_sumo.service.job_service.JobService` settings
+            (``gate``: a GateConfig, ``lease_s``, ``retrain_every``, ``auto_job``).
+        trainer_dir: where the trainer unpacks and runs its jobs.
     """
 
     role: str = "all"
@@ -636,9 +656,11 @@ class ServeConfig:
     lease_s: float = DEFAULT_LEASE_S
     allow_no_crc: bool = False
     worker: WorkerLimits = field(default_factory=WorkerLimits)
+    jobs: dict[str, Any] = field(default_factory=dict)
+    trainer_dir: Path = Path("data/trainer")
 
 
-SERVE_ROLES = ("all", "router", "ingest", "reasoner")
+SERVE_ROLES = ("all", "router", "ingest", "reasoner", "trainer")
 
 
 def _log_to_stdout() -> None:
@@ -655,10 +677,16 @@ class _Running:
 
     ingest: IngestRole | None = None
     reasoner: ReasonerRole | None = None
+    trainer: Any = None
     token: Any = None
 
+    def stop(self) -> None:
+        for part in (self.reasoner, self.trainer):
+            if part is not None:
+                part.stop()
+
     def close(self) -> None:
-        for part in (self.reasoner, self.ingest):
+        for part in (self.trainer, self.reasoner, self.ingest):
             if part is not None:
                 part.close()
         if self.token is not None:
@@ -675,7 +703,12 @@ def _start(config: ServeConfig, session, running: _Running) -> None:
             DEFAULT_LIMITS, max_bytes=config.max_upload_bytes, require_crcs=not config.allow_no_crc
         )
         running.ingest = IngestRole(
-            session, Path(config.data), config.max_upload_bytes, limits=limits, lease_s=config.lease_s
+            session,
+            Path(config.data),
+            config.max_upload_bytes,
+            limits=limits,
+            lease_s=config.lease_s,
+            jobs_config=dict(config.jobs),
         )
         log.info(
             "store %s: %s at start; %s",
@@ -687,6 +720,10 @@ def _start(config: ServeConfig, session, running: _Running) -> None:
         running.reasoner = ReasonerRole(
             session, resolve_predictor(config.predictor), dict(config.reason), limits=config.worker
         )
+    if config.role in ("all", "trainer"):
+        from drarl_sumo.service.trainer import TrainerRole
+
+        running.trainer = TrainerRole(session, Path(config.trainer_dir))
 
 
 def serve(config: ServeConfig, *, ready: Callable[[str], None] | None = None) -> int:
@@ -706,8 +743,7 @@ def serve(config: ServeConfig, *, ready: Callable[[str], None] | None = None) ->
 
     def on_signal(signum, _frame) -> None:
         stop.set()
-        if running.reasoner is not None:
-            running.reasoner.stop()
+        running.stop()
 
     old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     _log_to_stdout()
@@ -717,10 +753,19 @@ def serve(config: ServeConfig, *, ready: Callable[[str], None] | None = None) ->
         where = ", ".join(config.bus.listen or config.bus.connect or ())
         if ready is not None:
             ready(f"drarl serve: role {config.role} on {where or 'zenoh defaults'}, data {config.data}")
-        if running.reasoner is not None:
-            running.reasoner.run(until=stop.is_set)
+        loops = [r for r in (running.trainer, running.reasoner) if r is not None]
+        threads = [
+            threading.Thread(target=r.run, kwargs={"until": stop.is_set}, daemon=True) for r in loops[:-1]
+        ]
+        for t in threads:  # the trainer beside a reasoner (`all`) runs in a thread of its own
+            t.start()
+        if loops:
+            loops[-1].run(until=stop.is_set)
         else:
             stop.wait()
+        running.stop()
+        for t in threads:
+            t.join(timeout=30.0)
     finally:
         running.close()
         session.close()
