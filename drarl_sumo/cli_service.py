@@ -32,7 +32,7 @@ _WORKER_KEYS = {"worker_memory_mb": "memory_mb", "worker_timeout_s": "timeout_s"
 _REASONER_KEYS = {"predictor", "reason", *_WORKER_KEYS}
 _ZENOH_KEYS = {"config", "mode", "listen", "connect", "multicast_scouting", "fleet"}
 _JOBS_KEYS = {"lease_s", "retrain_every", "auto", "gate"}
-_TRAINER_KEYS = {"workdir"}
+_TRAINER_KEYS = {"workdir", "in_all"}
 
 
 def _table(data: dict[str, Any], name: str, allowed: set[str], where: str) -> dict[str, Any]:
@@ -67,7 +67,8 @@ def serve_config(args: argparse.Namespace):
         [jobs]      lease_s (trainer lease), retrain_every (automatic jobs; 0: off), a
                     [jobs.auto] table (the automatic job's JobSpec fields) and a [jobs.gate]
                     table (GateConfig fields)
-        [trainer]   workdir (where jobs run; default: the data folder's ``trainer/``)
+        [trainer]   workdir (where jobs run; default: the data folder's ``trainer/``), in_all
+                    (whether role ``all`` runs a trainer; default true)
 
     Without a zenoh config file the router (role ``all`` or ``router``) caps the size of one
     message at the upload limit plus 16 MiB, as the committed configs do: zenoh's own default

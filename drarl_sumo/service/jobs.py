@@ -206,6 +206,10 @@ class JobSpec:
             return cls(**dict(data))
         except TypeError as exc:  # e.g. retrain fields RetrainConfig does not have
             raise ConfigError(f"bad job: {exc}") from None
+        except DrarlError as exc:  # a bad id (CaseFormatError): to the submitter, a bad job
+            if isinstance(exc, ConfigError):
+                raise
+            raise ConfigError(f"bad job: {exc}") from None
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -259,6 +263,9 @@ def unpack_archive(data: bytes, dest: Path) -> list[str]:
             for m in members:
                 if not m.isfile():
                     raise ConfigError(f"archive member {m.name!r} is not a regular file")
+                parts = Path(m.name).parts
+                if not parts or m.name.startswith("/") or ".." in parts:
+                    raise ConfigError(f"bad archive: member {m.name!r} is not a path inside the folder")
             tar.extractall(dest, filter="data")
     except (tarfile.TarError, OSError) as exc:
         raise ConfigError(f"bad archive: {type(exc).__name__}: {exc}") from None

@@ -645,6 +645,7 @@ class ServeConfig:
         jobs: the ingest's :class:`~drarl_sumo.service.job_service.JobService` settings
             (``gate``: a GateConfig, ``lease_s``, ``retrain_every``, ``auto_job``).
         trainer_dir: where the trainer unpacks and runs its jobs.
+        trainer_in_all: whether role ``all`` runs a trainer (role ``trainer`` always does).
     """
 
     role: str = "all"
@@ -658,6 +659,7 @@ class ServeConfig:
     worker: WorkerLimits = field(default_factory=WorkerLimits)
     jobs: dict[str, Any] = field(default_factory=dict)
     trainer_dir: Path = Path("data/trainer")
+    trainer_in_all: bool = True
 
 
 SERVE_ROLES = ("all", "router", "ingest", "reasoner", "trainer")
@@ -720,7 +722,7 @@ def _start(config: ServeConfig, session, running: _Running) -> None:
         running.reasoner = ReasonerRole(
             session, resolve_predictor(config.predictor), dict(config.reason), limits=config.worker
         )
-    if config.role in ("all", "trainer"):
+    if config.role == "trainer" or (config.role == "all" and config.trainer_in_all):
         from drarl_sumo.service.trainer import TrainerRole
 
         running.trainer = TrainerRole(session, Path(config.trainer_dir))

@@ -1,0 +1,293 @@
+"""Retrain jobs, policy versions and the publish gate (service/jobs.py), on a real SQLite store."""
+
+from __future__ import annotations
+
+import io
+import json
+import random
+import tarfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from drarl_sumo.errors import ConfigError
+from drarl_sumo.service.jobs import (
+    MAX_JOB_CLAIMS,
+    GateConfig,
+    JobError,
+    JobRegistry,
+    JobSpec,
+    failing_lines,
+    gate_lines,
+    gate_passed,
+    pack_folder,
+    paired_bootstrap,
+    unpack_archive,
+)
+from drarl_sumo.service.store import CaseMeta, CaseStore
+
+GATE = GateConfig(heldout_cases=3, bootstrap=500)
+
+
+def _meta(case_id: str, net: str = "intersection", vehicle: str = "av-1") -> CaseMeta:
+    return CaseMeta(case_id, vehicle, net, 0.0, 10.0, 9.0, "2025-03-01T12:00:00+00:00")
+
+
+def _reasoned(store: CaseStore, case_id: str, verdict: str = "policy_failure", **kw) -> None:
+    meta = _meta(case_id, **kw)
+    assert store.put(random.Random(case_id).randbytes(300), meta).status == "stored"
+    claim = store.claim("w")
+    assert claim is not None
+    assert claim.case_id == case_id
+    reason = {"case_id": case_id, "verdict": verdict, "objects": [], "d_time": 9.0}
+    assert store.complete(meta.vehicle_id, case_id, "w", verdict, json.dumps(reason), "p")
+
+
+@pytest.fixture
+def registry(tmp_path: Path) -> Iterator[JobRegistry]:
+    with CaseStore(tmp_path / "store") as store:
+        yield JobRegistry(store)
+
+
+# ------------------------------------------------------------------------------- the spec
+@pytest.mark.parametrize(
+    ("data", "named"),
+    [
+        ({"frames": 0}, "frames"),
+        ({"method": "ppo"}, "ppo"),
+        ({"verdict": "maybe"}, "verdict"),
+        ({"colour": 1}, "colour"),
+        ({"retrain": {"frames": 5}}, "frames"),
+        ({"retrain": {"no_such_field": 1}}, "no_such_field"),
+        ({"vehicle": "../x"}, "vehicle"),
+        ([1, 2], "JSON object"),
+    ],
+)
+def test_a_bad_job_is_refused_naming_the_problem(data, named: str) -> None:
+    with pytest.raises(ConfigError, match=named):
+        JobSpec.from_json(data)
+
+
+def test_gate_settings_are_checked() -> None:
+    with pytest.raises(ConfigError, match="colour"):
+        GateConfig.from_json({"colour": 1})
+    with pytest.raises(ConfigError, match="mild_pass_min"):
+        GateConfig(mild_pass_min=2.0)
+
+
+# --------------------------------------------------------------------------------- the gate
+def test_the_paired_bootstrap_bound_separates_a_real_gain_from_none() -> None:
+    better = paired_bootstrap(
+        [1] * 18 + [0] * 2, [0] * 10 + [1] * 10, resamples=2000, confidence=0.95, seed=0
+    )
+    assert better["mean"] == pytest.approx(0.4)
+    assert better["lower"] > 0.1
+    same = paired_bootstrap([1, 0] * 10, [1, 0] * 10, resamples=2000, confidence=0.95, seed=0)
+    assert same["mean"] == 0
+    assert same["lower"] == 0
+    noisy = paired_bootstrap([1, 0, 1], [0, 1, 0], resamples=2000, confidence=0.95, seed=0)
+    assert noisy["mean"] > 0
+    assert noisy["lower"] < 0
+
+
+def _results(cand_pass, par_pass, mild_pass=1.0, mild_stuck=0.0, traffic_pass=1.0):
+    n = len(cand_pass)
+    return {
+        "heldout": {
+            "candidate": {"passed": cand_pass, "collided": [1 - p for p in cand_pass]},
+            "parent": {"passed": par_pass, "collided": [1 - p for p in par_pass]},
+        },
+        "mild": {
+            "candidate": {"pass_rate": mild_pass, "stuck_rate": mild_stuck},
+            "parent": {"pass_rate": 1.0, "stuck_rate": 0.0},
+        },
+        "traffic": {"candidate": {"pass_rate": traffic_pass}, "parent": {"pass_rate": 1.0}},
+        "n": n,
+    }
+
+
+def test_a_better_and_not_more_timid_candidate_passes_every_line() -> None:
+    lines = gate_lines(_results([1] * 20, [1] * 5 + [0] * 15), GATE)
+    assert gate_passed(lines)
+    assert failing_lines(lines) == []
+    assert len(lines) == 5
+
+
+@pytest.mark.parametrize(
+    ("kw", "failing"),
+    [
+        ({"mild_pass": 0.9}, "mild-variant pass"),
+        ({"mild_stuck": 0.05}, "mild-variant stuck"),
+        ({"traffic_pass": 0.97}, "normal-traffic pass"),
+    ],
+)
+def test_a_timid_or_forgetful_candidate_is_rejected_naming_the_line(kw, failing: str) -> None:
+    lines = gate_lines(_results([1] * 20, [0] * 20, **kw), GATE)
+    assert not gate_passed(lines)
+    assert [f.split(":")[0] for f in failing_lines(lines)] == [
+        ln["line"] for ln in lines if failing in ln["line"]
+    ]
+
+
+def test_no_gain_or_no_held_out_case_rejects() -> None:
+    lines = gate_lines(_results([1, 0] * 10, [1, 0] * 10), GATE)
+    assert not gate_passed(lines)
+    assert "held-out pass" in failing_lines(lines)[0]
+    only_traffic = gate_lines({"traffic": _results([1], [1])["traffic"]}, GATE)
+    assert not gate_passed(only_traffic)
+    assert failing_lines(only_traffic) == ["no held-out case: the gate has nothing to compare on"]
+
+
+# ------------------------------------------------------------------------------- archives
+def test_a_packed_folder_has_the_same_bytes_every_time_and_unpacks_whole(tmp_path: Path) -> None:
+    src = tmp_path / "p"
+    (src / "sub").mkdir(parents=True)
+    (src / "policy.pt").write_bytes(b"weights")
+    (src / "sub" / "x.json").write_text("{}")
+    first = pack_folder(src)
+    (src / "policy.pt").touch()  # a new mtime does not change the archive
+    assert pack_folder(src) == first
+    assert sorted(unpack_archive(first, tmp_path / "out")) == ["policy.pt", "sub/x.json"]
+    assert (tmp_path / "out" / "policy.pt").read_bytes() == b"weights"
+
+
+@pytest.mark.parametrize("name", ["../escape.txt", "/abs.txt"])
+def test_an_archive_cannot_write_outside_its_folder(tmp_path: Path, name: str) -> None:
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w") as tar:
+        info = tarfile.TarInfo(name)
+        info.size = 1
+        tar.addfile(info, io.BytesIO(b"x"))
+    with pytest.raises(ConfigError, match="bad archive"):
+        unpack_archive(buf.getvalue(), tmp_path / "out")
+    assert not (tmp_path / "escape.txt").exists()
+
+
+def test_a_symlink_in_an_archive_is_refused(tmp_path: Path) -> None:
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w") as tar:
+        info = tarfile.TarInfo("link")
+        info.type, info.linkname = tarfile.SYMTYPE, "/etc/passwd"
+        tar.addfile(info)
+    with pytest.raises(ConfigError, match="not a regular file"):
+        unpack_archive(buf.getvalue(), tmp_path / "out")
+
+
+# ------------------------------------------------------------------------------ registry
+def test_the_shipped_policies_are_every_nets_first_published_version(registry: JobRegistry) -> None:
+    for net in ("intersection", "two_lane_road"):
+        cur = registry.current(net)
+        assert cur is not None
+        assert cur.version == f"{net}-v1"
+        assert cur.method == "shipped"
+        with tarfile.open(fileobj=io.BytesIO(registry.policy_bytes(cur.version))) as tar:
+            assert "policy.pt" in tar.getnames()
+    again = JobRegistry(registry.store)  # a restart registers nothing twice
+    assert len(again.policies()) == len(registry.policies())
+
+
+def test_a_job_draws_its_training_and_held_out_cases_from_the_matching_ones(registry: JobRegistry) -> None:
+    store = registry.store
+    for i in range(6):
+        _reasoned(store, f"pf-{i}")
+    _reasoned(store, "calm", verdict="casual")
+    _reasoned(store, "road", net="two_lane_road")
+    job = registry.submit(JobSpec(net="intersection", limit=2, seed=3, frames=100), GATE)
+    train = {c["case_id"] for c in job.cases}
+    held = {c["case_id"] for c in job.heldout}
+    assert len(train) == 2
+    assert len(held) == 3
+    assert not train & held
+    assert train | held <= {f"pf-{i}" for i in range(6)}
+    assert job.base_version == "intersection-v1"
+    assert job.state == "queued"
+    same = registry.submit(JobSpec(net="intersection", limit=2, seed=3, frames=100), GATE)
+    assert {c["case_id"] for c in same.cases} == train  # the seed decides the draw
+    with pytest.raises(ConfigError, match="2 nets"):
+        registry.submit(JobSpec(limit=1, frames=100), GATE)
+    with pytest.raises(ConfigError, match="no reasoned case"):
+        registry.submit(JobSpec(net="intersection", vehicle="av-9", frames=100), GATE)
+    with pytest.raises(ConfigError, match="policy of net 'two_lane_road'"):
+        registry.submit(JobSpec(net="intersection", base_version="two_lane_road-v1", frames=100), GATE)
+
+
+def _policy_archive(tmp_path: Path, text: str) -> bytes:
+    folder = tmp_path / text
+    folder.mkdir()
+    (folder / "policy.pt").write_text(text)
+    return pack_folder(folder)
+
+
+def test_a_job_whose_trainer_dies_resumes_from_its_checkpoint_and_ends_with_one_candidate(
+    registry: JobRegistry, tmp_path: Path
+) -> None:
+    _reasoned(registry.store, "pf-0")
+    _reasoned(registry.store, "pf-1")
+    job = registry.submit(JobSpec(net="intersection", limit=1, frames=100), GATE)
+    first = registry.claim("t1", lease_s=60)
+    assert first is not None
+    assert first.job_id == job.job_id
+    assert registry.claim("t2", 60) is None
+    ckpt = tmp_path / "upload.tar"
+    ckpt.write_bytes(b"checkpoint at 50")
+    assert registry.progress(job.job_id, "t1", 50, 60, checkpoint=ckpt)
+    assert registry.requeue_worker("t1") == [job.job_id]  # t1's token went away
+    second = registry.claim("t2", 60)
+    assert second is not None
+    assert second.attempts == 2
+    assert second.checkpoint_frames == 50
+    assert registry.checkpoint_file(second).read_bytes() == b"checkpoint at 50"
+    assert not registry.progress(job.job_id, "t1", 60, 60)  # a report of the dead trainer is dropped
+    assert registry.finish(job.job_id, "t1", policy=_policy_archive(tmp_path, "stale")) is None
+    lines = gate_lines(_results([1] * 20, [0] * 20), GATE)
+    done = registry.finish(job.job_id, "t2", policy=_policy_archive(tmp_path, "new"), gate={"lines": lines})
+    assert done is not None
+    assert done.state == "published"
+    assert done.candidate_version == "intersection-v2"
+    assert [p.version for p in registry.policies("intersection") if p.job_id == job.job_id] == [
+        "intersection-v2"
+    ]
+    assert registry.current("intersection").version == "intersection-v2"
+    assert registry.finish(job.job_id, "t2", policy=_policy_archive(tmp_path, "again")) is None
+
+
+def test_a_rejected_candidate_is_published_only_by_force_and_that_is_recorded(
+    registry: JobRegistry, tmp_path: Path
+) -> None:
+    _reasoned(registry.store, "pf-0")
+    job = registry.submit(JobSpec(net="intersection", limit=1, frames=100), GATE)
+    registry.claim("t", 60)
+    done = registry.finish(job.job_id, "t", policy=_policy_archive(tmp_path, "c"), gate={"lines": []})
+    assert done.state == "rejected"
+    assert registry.current("intersection").version == "intersection-v1"
+    with pytest.raises(JobError, match="--force"):
+        registry.publish(done.candidate_version)
+    rec = registry.publish(done.candidate_version, forced=True, note="field test")
+    assert rec.forced
+    assert rec.note == "field test"
+    assert rec.state == "published"
+    assert registry.current("intersection").version == done.candidate_version
+    assert registry.job(job.job_id).state == "published"
+
+
+def test_a_job_that_kills_every_trainer_fails_after_the_claim_limit(registry: JobRegistry) -> None:
+    _reasoned(registry.store, "pf-0")
+    job = registry.submit(JobSpec(net="intersection", limit=1, frames=100), GATE)
+    for i in range(MAX_JOB_CLAIMS):
+        assert registry.claim(f"t{i}", 60) is not None
+        registry.requeue_worker(f"t{i}")
+    final = registry.job(job.job_id)
+    assert final.state == "failed"
+    assert "never finished" in final.error
+    assert registry.claim("t-last", 60) is None
+
+
+def test_an_expired_lease_and_a_trainer_not_alive_give_the_job_back(registry: JobRegistry) -> None:
+    _reasoned(registry.store, "pf-0")
+    job = registry.submit(JobSpec(net="intersection", limit=1, frames=100), GATE)
+    registry.claim("t", lease_s=60)
+    assert registry.requeue_expired(alive={"t"}) == []
+    assert registry.requeue_expired(alive={"other"}) == [job.job_id]
+    registry.claim("t", lease_s=0.001)
+    assert registry.requeue_expired(now=10**12) == [job.job_id]
