@@ -291,3 +291,30 @@ def test_an_expired_lease_and_a_trainer_not_alive_give_the_job_back(registry: Jo
     assert registry.requeue_expired(alive={"other"}) == [job.job_id]
     registry.claim("t", lease_s=0.001)
     assert registry.requeue_expired(now=10**12) == [job.job_id]
+
+
+class _FakeSession:
+    """Just what TrainerRole declares at start (no zenoh)."""
+
+    def declare_subscriber(self, *_a):
+        return self
+
+    def liveliness(self):
+        return self
+
+    def declare_token(self, *_a):
+        return self
+
+    def undeclare(self):
+        pass
+
+
+def test_a_trainer_given_a_relative_workdir_runs_its_jobs_where_it_was_started(tmp_path, monkeypatch) -> None:
+    """make run gives `data/.../trainer`: the job's child, run in its job folder, must not
+    look for that path inside the job folder (the first make run with jobs failed so)."""
+    from drarl_sumo.service.trainer import TrainerRole
+
+    monkeypatch.chdir(tmp_path)
+    role = TrainerRole(_FakeSession(), Path("runs/trainer"), name="t")
+    assert role.workdir == tmp_path / "runs" / "trainer"
+    assert (tmp_path / "runs" / "trainer" / "jobs").is_dir()

@@ -90,7 +90,8 @@ class TrainerRole:
         from drarl_sumo.service.server import worker_name
 
         self.name = self.name or worker_name()
-        self.workdir = Path(self.workdir)
+        # absolute: the job's child runs in its job folder, where a relative path means nothing
+        self.workdir = Path(self.workdir).resolve()
         (self.workdir / "jobs").mkdir(parents=True, exist_ok=True)
         self._stop = threading.Event()
         self._wake = threading.Event()
