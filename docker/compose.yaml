@@ -1,5 +1,5 @@
 # The drarl service with docker compose: the official zenoh router, one ingest (store owner),
-# two reasoners. Every container reads the same services/ configs (mounted read-only).
+# two reasoners, two trainers. Every container reads the same services/ configs (mounted read-only).
 #
 #   services/tls/make-certs.sh /etc/drarl/tls drarl.example.org      # once, see services/README.md
 #   drarl fleet add vehicle-0001 vehicle-0002                         # the vehicles (users.txt, fleet.json)
@@ -76,6 +76,20 @@ services:
       # Workers scale freely: the store hands each case to one of them.
       replicas: 2
     # SIGTERM: finish the case in hand, hand it in.
+    stop_grace_period: 60s
+
+  trainer:
+    <<: *drarl
+    command: ["serve", "--config", "services/drarl.toml", "--role", "trainer", "--trainer-dir", "/var/lib/drarl-trainer"]
+    volumes:
+      - ../services:/opt/drarl/services:ro
+      # The job folders of each trainer (scratch: the checkpoints live in the store).
+      - /var/lib/drarl-trainer
+    deploy:
+      # One job per trainer at a time; the store hands each job to one of them, and a job whose
+      # trainer dies resumes on the other from its last checkpoint.
+      replicas: 2
+    # SIGTERM: the job goes back to the queue with its last checkpoint.
     stop_grace_period: 60s
 
 volumes:

@@ -386,6 +386,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", default=None, choices=("router", "peer", "client"), help="zenoh mode override")
     p.add_argument("--data", default=None, help="case store folder (default data/service)")
     p.add_argument("--predictor", default=None, help="reasoner predictor (default: the shipped one)")
+    p.add_argument(
+        "--trainer-dir", default=None, help="where the trainer runs its jobs (default DATA/trainer)"
+    )
     p.add_argument("--max-upload-mb", type=positive_int, default=None, help="upload size limit (default 64)")
     p.add_argument(
         "--allow-no-crc", action="store_true", help="accept uploads written without MCAP data/chunk CRCs"

@@ -196,14 +196,35 @@ def test_acl_entries_of_one_vehicle() -> None:
             "messages": ["reply"],
             "key_exprs": keys,
         },
+        {
+            "id": "vehicle:vehicle-0001:policy-query",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": ["query"],
+            "key_exprs": ["drarl/policies/current/**"],
+        },
+        {
+            "id": "vehicle:vehicle-0001:policy-reply",
+            "permission": "allow",
+            "flows": ["egress"],
+            "messages": ["reply"],
+            "key_exprs": ["drarl/policies/current/**"],
+        },
     ]
     assert policies == [
         {
             "id": "vehicle:vehicle-0001",
             "subjects": ["vehicle:vehicle-0001"],
-            "rules": ["vehicle:vehicle-0001:upload-query", "vehicle:vehicle-0001:upload-reply"],
+            "rules": [
+                f"vehicle:vehicle-0001:{r}"
+                for r in ("upload-query", "upload-reply", "policy-query", "policy-reply")
+            ],
         }
     ]
+    # a vehicle may fetch the current policy of any net, and no other policy key
+    fetch = zenoh.KeyExpr("drarl/policies/current/**")
+    assert fetch.includes(zenoh.KeyExpr(bus.current_policy_key("intersection")))
+    assert not fetch.includes(zenoh.KeyExpr(bus.policy_key("intersection-v2")))
     # the upload key of that vehicle is one of the rule's keys, another vehicle's is not
     rule = zenoh.KeyExpr(keys[0])
     assert rule.includes(zenoh.KeyExpr(bus.ingest_key("vehicle-0001", "case-1")))

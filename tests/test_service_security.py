@@ -40,7 +40,7 @@ from drarl_sumo.mcap_io import case_to_bytes
 from drarl_sumo.service import bus, client
 
 ZENOH_DIR = REPO / "services" / "zenoh"
-CLIENT_CONFIGS = ("ingest", "reasoner", "fleet", "analyst")
+CLIENT_CONFIGS = ("ingest", "reasoner", "trainer", "fleet", "analyst")
 CASE_FILE = next((REPO / "scenarios" / "samples" / "pedestrian_rush" / "cases").glob("*.mcap"))
 #: The two test vehicles of the registry, and one added then removed (``drarl fleet remove``).
 CAR_A, CAR_B, CAR_GONE = "test-car-a", "test-car-b", "test-car-gone"
@@ -461,6 +461,10 @@ def test_a_vehicle_cannot_answer_reasons(service, fleet, analyst, uploaded) -> N
         bus.reason_key(CAR_A, CASE_FILE.stem),
         bus.STATUS,
         f"{bus.WORK_CLAIM}?worker=car1",
+        f"{bus.JOB_CLAIM}?worker=car1",
+        bus.JOBS_ALL,
+        f"{bus.PREFIX}/policies/*",
+        bus.policy_key("intersection-v1"),
     ],
 )
 def test_a_vehicle_cannot_read_reasons_status_or_work(service, fleet, uploaded, selector: str) -> None:
@@ -517,6 +521,69 @@ def test_analyst_reads_the_reason_of_the_uploaded_case(analyst, analyst_events, 
     assert answers[-1]["verdict"] in ("policy_failure", "casual")
     key = bus.reason_event_key(CAR_A, case_id)
     assert _wait_until(lambda: key in analyst_events, timeout=5.0), analyst_events
+
+
+# ======================================================================= jobs and policies
+
+
+def _ok(replies: list[tuple[str, str]]) -> list[str]:
+    return [payload for kind, payload in replies if kind == "ok"]
+
+
+def test_a_vehicle_fetches_its_nets_current_policy_and_nothing_else_new(service, fleet, tmp_path) -> None:
+    """``drarl policy fetch`` with a vehicle's credential: the current policy's archive comes
+    back; a submit, a publish or another vehicle's work gets no answer."""
+    with closing(_open(fleet.creds[CAR_A], service)) as car:
+        got = list(car.get(bus.current_policy_key("intersection"), timeout=10.0))
+        assert len(got) == 1
+        assert got[0].ok is not None
+        assert json.loads(got[0].ok.attachment.to_bytes())["version"] == "intersection-v1"
+        submit = _replies(car, bus.JOBS_SUBMIT, payload=b'{"net": "intersection"}')
+        publish = _replies(car, bus.publish_key("intersection-v1") + "?force")
+    assert submit == []
+    assert publish == []
+    fetched = _cli(
+        ["policy", "fetch", "--net", "two_lane_road", "--out", str(tmp_path / "p"), "--json"],
+        fleet.creds[CAR_B],
+        service,
+    )
+    assert fetched.returncode == 0, fetched.stderr
+    assert json.loads(fetched.stdout)["version"] == "two_lane_road-v1"
+    assert (tmp_path / "p" / "policy.pt").is_file()
+
+
+def test_an_analyst_reads_jobs_and_policies_but_cannot_submit_or_publish(service, analyst) -> None:
+    versions = [json.loads(p)["version"] for p in _ok(_replies(analyst, f"{bus.PREFIX}/policies/*"))]
+    assert {"intersection-v1", "two_lane_road-v1"} <= set(versions)
+    assert [k for k, _p in _replies(analyst, bus.JOBS_ALL) if k == "err"] == []
+    assert _replies(analyst, bus.JOBS_SUBMIT, payload=b'{"net": "two_lane_road"}') == []
+    assert _replies(analyst, bus.publish_key("intersection-v1")) == []
+    denied = _cli(["job", "submit", "--net", "two_lane_road"], USERS["analyst"], service)
+    assert denied.returncode == 2
+    assert "no service answered" in denied.stderr
+
+
+def test_an_operator_submits_jobs_and_publishes(service) -> None:
+    """An operator's submit reaches the service (here refused there: no case of that net is
+    stored), and so does a publish."""
+    submit = _cli(["job", "submit", "--net", "two_lane_road"], USERS["operator"], service)
+    assert submit.returncode == 2
+    assert "no reasoned case of net 'two_lane_road'" in submit.stderr
+    publish = _cli(["job", "publish", "intersection-v1", "--json"], USERS["operator"], service)
+    assert publish.returncode == 0, publish.stderr
+    assert json.loads(publish.stdout)["state"] == "published"
+
+
+def test_a_vehicle_or_analyst_cannot_be_a_trainer(service, fleet, analyst) -> None:
+    """A trainer's liveliness token or job claim from a non-service credential never arrives."""
+    with closing(_open(fleet.creds[CAR_A], service)) as car:
+        token = car.liveliness().declare_token(bus.alive_key("trainer", "forged-trainer"))
+        time.sleep(1.0)
+        roles = client.status(analyst)["roles"]
+        token.undeclare()
+    assert not any("forged-trainer" in role for role in roles)
+    assert any(role.startswith("trainer/") for role in roles)
+    assert _ok(_replies(analyst, f"{bus.JOB_CLAIM}?worker=ana")) == []
 
 
 # ================================================================================== control

@@ -272,7 +272,9 @@ def acl_entries(vehicle_ids: Iterable[str]) -> tuple[list[dict], list[dict], lis
 
     Per vehicle ``V``: subject ``vehicle:V`` (username ``V``), rules ``vehicle:V:upload-query``
     (``query`` ingress) and ``vehicle:V:upload-reply`` (``reply`` egress), both on
-    ``drarl/ingest/V/*`` (exactly the upload keys: one case id chunk), and policy ``vehicle:V``.
+    ``drarl/ingest/V/*`` (exactly the upload keys: one case id chunk), rules
+    ``vehicle:V:policy-query`` / ``vehicle:V:policy-reply`` on ``drarl/policies/current/**``
+    (a vehicle fetches its net's published policy, nothing else), and policy ``vehicle:V``.
 
     Raises:
         ConfigError: a bad or repeated id.
@@ -290,7 +292,18 @@ def acl_entries(vehicle_ids: Iterable[str]) -> tuple[list[dict], list[dict], lis
         subjects.append({"id": subject, "usernames": [vehicle_id]})
         rules.append({**query, "messages": ["query"], "key_exprs": keys})
         rules.append({**reply, "messages": ["reply"], "key_exprs": keys})
-        policies.append({"id": subject, "subjects": [subject], "rules": [query["id"], reply["id"]]})
+        fetch = [f"{PREFIX}/policies/current/**"]
+        pquery = {"id": f"{subject}:policy-query", "permission": "allow", "flows": ["ingress"]}
+        preply = {"id": f"{subject}:policy-reply", "permission": "allow", "flows": ["egress"]}
+        rules.append({**pquery, "messages": ["query"], "key_exprs": fetch})
+        rules.append({**preply, "messages": ["reply"], "key_exprs": fetch})
+        policies.append(
+            {
+                "id": subject,
+                "subjects": [subject],
+                "rules": [query["id"], reply["id"], pquery["id"], preply["id"]],
+            }
+        )
     return subjects, rules, policies
 
 
