@@ -11,9 +11,16 @@ Real processes: ``drarl serve --role ingest`` as the zenoh router on a free port
 * ``service_reason_1w`` / ``service_reason_2w``: reasoned cases/s with 1 and 2 reasoner
   processes (default reasoning settings, the shipped predictor), on distinct copies of the real
   sample cases; the clock runs from the first upload to the last reason.
+* ``service_job``: one retrain job through the service (a router + ingest, a reasoner, a
+  trainer process): ``drarl generate pedestrian_rush`` cases uploaded and reasoned, a ``drarl``
+  job of ``--job-frames`` frames on one of them with the others held out, and its wall time by
+  phase as the trainer measured it (normal driving + set-up, collection, SAC updates, and the
+  gate: held-out imagination episodes, mild cases, normal traffic), the claim-to-candidate time
+  from the store, and what that makes per hour for one trainer.
 
 One JSON line each on stdout. Run: ``.venv/bin/python benchmarks/bench_service.py [--uploads N]
-[--cases N]``. On a 2-core machine the 2-worker figure is bounded by the cores.
+[--cases N] [--job-frames N] [--only job]``. On a 2-core machine the 2-worker figure is bounded
+by the cores.
 """
 
 from __future__ import annotations
@@ -158,16 +165,103 @@ def bench_reasoning(n_workers: int, samples, n_cases: int, ingest, tmp: Path) ->
     )
 
 
+#: The job bench's gate: the production defaults (services/drarl.toml) but for the held-out cases,
+#: which are whatever the generated set leaves.
+JOB_TOML = """
+[trainer]
+in_all = false
+"""
+
+
+def bench_job(frames: int, n_cases: int, ingest, tmp: Path) -> None:
+    """One retrain job's wall time by phase (see the module doc)."""
+    from drarl_sumo.service import bus, client
+
+    cases_dir = tmp / "job_cases"
+    subprocess.run(
+        [
+            *DRARL,
+            "generate",
+            "pedestrian_rush",
+            "--n",
+            str(n_cases),
+            "--seed",
+            "21",
+            "--out",
+            str(cases_dir),
+            "--quiet",
+        ],
+        check=True,
+        cwd=ROOT,
+    )
+    port, proc = ingest("job")
+    config = tmp / "job.toml"
+    config.write_text(JOB_TOML)
+    connect = ["--connect", f"tcp/127.0.0.1:{port}", "--config", str(config)]
+    reasoner = _start(["--role", "reasoner", *connect], tmp / "job-reasoner.log")
+    trainer = _start(
+        ["--role", "trainer", *connect, "--trainer-dir", str(tmp / "job-trainer")], tmp / "job-trainer.log"
+    )
+    session = bus.client([f"tcp/127.0.0.1:{port}"]).open()
+    try:
+        files = sorted((cases_dir / "cases").glob("*.mcap"))
+        subprocess.run(
+            [*DRARL, "upload", *map(str, files), "--connect", f"tcp/127.0.0.1:{port}"],
+            check=True,
+            cwd=ROOT,
+            capture_output=True,
+        )
+        client.wait_for_reasons(session, [f.stem for f in files], timeout=600)
+        t0 = time.perf_counter()
+        job = client.submit_job(session, {"net": "intersection", "limit": 1, "frames": frames, "seed": 0})
+        job = client.wait_for_job(session, job["job_id"], timeout=6 * 3600)
+        wall = time.perf_counter() - t0
+    finally:
+        session.close()
+        _stop(trainer, reasoner, proc)
+    timing = (job.get("gate") or {}).get("timing", {})
+    other = timing.get("train_s", 0.0) - (timing.get("collect_s") or 0.0) - (timing.get("update_s") or 0.0)
+    print(
+        json.dumps(
+            {
+                "bench": "service_job",
+                "state": job["state"],
+                "frames": frames,
+                "heldout_cases": len(job["heldout"]),
+                "wall_s": round(wall, 1),
+                "normal_driving_and_setup_s": round(other, 1),
+                "collect_s": round(timing.get("collect_s") or 0.0, 1),
+                "update_s": round(timing.get("update_s") or 0.0, 1),
+                "gate_s": round(timing.get("gate_s", 0.0), 1),
+                "gate_heldout_s": round(timing.get("heldout_s", 0.0), 1),
+                "gate_mild_s": round(timing.get("mild_s", 0.0), 1),
+                "gate_traffic_s": round(timing.get("traffic_s", 0.0), 1),
+                "jobs_per_hour_per_trainer": round(3600.0 / wall, 2),
+                "cpus": os.cpu_count(),
+            }
+        ),
+        flush=True,
+    )
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--uploads", type=int, default=40, help="1 MB uploads timed")
     p.add_argument("--queries", type=int, default=300, help="reason queries timed")
     p.add_argument("--cases", type=int, default=48, help="cases reasoned per worker count")
+    p.add_argument(
+        "--job-frames", type=int, default=15_000, help="frames of the job bench (the default job's)"
+    )
+    p.add_argument("--job-cases", type=int, default=6, help="generated cases of the job bench")
+    p.add_argument("--only", choices=("job",), default=None, help="just the job row")
     args = p.parse_args()
     from drarl_sumo.mcap_io import case_to_bytes
     from drarl_sumo.service import bus, client
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_service_"))
+    if args.only == "job":
+        bench_job(args.job_frames, args.job_cases, _ingest_factory(tmp), tmp)
+        return 0
     samples = _samples()
     big = big_case(samples[0])
     uploads = [
@@ -176,22 +270,7 @@ def main() -> int:
     ]
     size_mb = statistics.mean(len(b) for _, b in uploads) / 2**20
 
-    def ingest(name: str):
-        port = _port()
-        proc = _start(
-            [
-                "--role",
-                "ingest",
-                "--mode",
-                "router",
-                "--listen",
-                f"tcp/127.0.0.1:{port}",
-                "--data",
-                str(tmp / name),
-            ],
-            tmp / f"{name}.log",
-        )
-        return port, proc
+    ingest = _ingest_factory(tmp)
 
     # ---------------------------------------------------------------- uploads and queries
     port, proc = ingest("upload")
@@ -239,7 +318,31 @@ def main() -> int:
 
     for n_workers in (1, 2):
         bench_reasoning(n_workers, samples, args.cases, ingest, tmp)
+    bench_job(args.job_frames, args.job_cases, ingest, tmp)
     return 0
+
+
+def _ingest_factory(tmp: Path):
+    """``ingest(name) -> (port, process)``: an ingest role that is its own router, store tmp/name."""
+
+    def ingest(name: str):
+        port = _port()
+        proc = _start(
+            [
+                "--role",
+                "ingest",
+                "--mode",
+                "router",
+                "--listen",
+                f"tcp/127.0.0.1:{port}",
+                "--data",
+                str(tmp / name),
+            ],
+            tmp / f"{name}.log",
+        )
+        return port, proc
+
+    return ingest
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ import random
 import shutil
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -448,12 +448,15 @@ def _set_rng_state(state: dict[str, Any]) -> None:
 
 @dataclass
 class TrainState:
-    """Counters that a checkpoint carries."""
+    """Counters that a checkpoint carries (``collect_s`` / ``update_s``: wall time spent waiting
+    for the collector's batches / in SAC updates)."""
 
     frames: int = 0
     episodes: int = 0
     updates: int = 0
     wall_s: float = 0.0
+    collect_s: float = 0.0
+    update_s: float = 0.0
 
 
 def save_checkpoint(
@@ -623,6 +626,8 @@ class MetricsLog:
             "alpha": alpha,
             "frames_per_s": (state.frames - self._frames) / max(now - self._t, 1e-9),
             "elapsed_s": elapsed_s,
+            "collect_s": state.collect_s,
+            "update_s": state.update_s,
         }
         with self.file.open("a") as fh:
             fh.write(json.dumps(row) + "\n")
@@ -890,10 +895,25 @@ def _update_phase(
     anchor: AnchorPenalty | None = None,
 ) -> None:
     """``utd * new_frames`` SAC updates on replay samples."""
+    t0 = time.perf_counter()
     for _ in range(max(1, round(new_frames * cfg.utd))):
         batch = sample_batch(cfg, rb, setup)
         metrics.add_losses(sac_update(loss, target, optims, batch, cfg.residual_l2, anchor))
         state.updates += 1
+    state.update_s += time.perf_counter() - t0
+
+
+def _timed(batches: Any, state: TrainState) -> Iterator[TensorDict]:
+    """The collector's batches, the wait for each added to ``state.collect_s``."""
+    it = iter(batches)
+    while True:
+        t0 = time.perf_counter()
+        try:
+            batch = next(it)
+        except StopIteration:
+            return
+        state.collect_s += time.perf_counter() - t0
+        yield batch
 
 
 def _warm_up(
@@ -1017,7 +1037,7 @@ def main(
     next_ckpt = (state.frames // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     bar = tqdm(total=cfg.frames, initial=state.frames, unit="frame", desc=title, disable=not progress)
     try:
-        for batch in collector:
+        for batch in _timed(collector, state):
             n = batch.numel()
             rb.extend(_stored(batch, cfg, setup.mixing))
             state.frames += n

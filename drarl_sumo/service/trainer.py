@@ -504,13 +504,17 @@ def run_job(folder: Path, out: Any, mild_cache: Path) -> int:
         on_checkpoint=on_checkpoint,
     )
     train_s = time.perf_counter() - t0
+    last = Path("run/metrics.jsonl").read_text().strip().splitlines()[-1:]
+    phases = json.loads(last[0]) if last else {}
     _json_line(out, {"event": "evaluating", "frames": cfg.frames})
     t1 = time.perf_counter()
     result = run_gate(
         job, gate, mild_cache, lambda: _json_line(out, {"event": "heartbeat", "frames": cfg.frames})
     )
     result["timing"] = {
-        "train_s": train_s,
+        "train_s": train_s,  # this attempt's: normal driving, set-up, collection, updates, checkpoints
+        "collect_s": phases.get("collect_s"),  # the whole run's (a resumed run carries them on)
+        "update_s": phases.get("update_s"),
         "gate_s": time.perf_counter() - t1,
         **result["timing"],
         "resumed": resume,
