@@ -296,8 +296,17 @@ def test_an_expired_lease_and_a_trainer_not_alive_give_the_job_back(registry: Jo
 class _FakeSession:
     """Just what TrainerRole declares at start (no zenoh)."""
 
+    def __init__(self) -> None:
+        self.puts: list[str] = []
+
     def declare_subscriber(self, *_a):
         return self
+
+    def declare_queryable(self, *_a):
+        return self
+
+    def put(self, key, _payload) -> None:
+        self.puts.append(str(key))
 
     def liveliness(self):
         return self
@@ -318,3 +327,24 @@ def test_a_trainer_given_a_relative_workdir_runs_its_jobs_where_it_was_started(t
     role = TrainerRole(_FakeSession(), Path("runs/trainer"), name="t")
     assert role.workdir == tmp_path / "runs" / "trainer"
     assert (tmp_path / "runs" / "trainer" / "jobs").is_dir()
+
+
+def test_every_nth_new_policy_failure_queues_an_automatic_job(tmp_path: Path) -> None:
+    from drarl_sumo.service.job_service import JobService
+
+    with CaseStore(tmp_path / "store") as store:
+        for i in range(3):
+            _reasoned(store, f"pf-{i}")
+        session = _FakeSession()
+        auto = {"net": "intersection", "limit": 1, "frames": 100}
+        svc = JobService(session, store, gate=GATE, retrain_every=2, auto_job=auto)
+        svc.on_reasoned("policy_failure")
+        svc.on_reasoned("casual")  # the filter's casual cases are not what retraining is for
+        assert svc.registry.jobs() == []
+        svc.on_reasoned("policy_failure")
+        (job,) = svc.registry.jobs()
+        assert job.auto
+        assert job.spec["frames"] == 100
+        assert session.puts == [f"drarl/events/jobs/{job.job_id}"]
+        with pytest.raises(ConfigError, match="frames"):
+            JobService(session, store, retrain_every=1, auto_job={"frames": 0})
