@@ -99,7 +99,8 @@ class GateConfig:
         mild_stuck_margin: stuck rate it may exceed the parent's by on the mild variants.
         traffic_pass_margin: normal-traffic pass rate it may lose against the parent.
         bootstrap: resamples of the paired bootstrap.
-        confidence: the bootstrap bound's level (the lower bound of the held-out gain must be > 0).
+        confidence: the level of the bootstrap interval of the held-out gain (its lower end must be
+            above 0).
     """
 
     heldout_cases: int = 20
@@ -276,23 +277,30 @@ def unpack_archive(data: bytes, dest: Path) -> list[str]:
 def paired_bootstrap(
     candidate: Sequence[float], parent: Sequence[float], *, resamples: int, confidence: float, seed: int
 ) -> dict[str, float]:
-    """Mean of ``candidate - parent`` over paired episodes and its one-sided lower bound.
+    """Mean of ``candidate - parent`` over paired episodes, the lower end of its ``confidence``
+    bootstrap interval (TorchRL's ``paired_comparison``: percentile bootstrap of the paired
+    differences, ``resamples`` resamples) and the probability of improvement (nan without pairs)."""
+    import warnings
 
-    The pairs are resampled with replacement ``resamples`` times; ``lower`` is the
-    ``1 - confidence`` quantile of the resampled means (nan without pairs).
-    """
-    a, b = np.asarray(candidate, dtype=float), np.asarray(parent, dtype=float)
+    import torch
+
+    with warnings.catch_warnings():  # torchrl.collectors' import warns about its own deprecations
+        warnings.simplefilter("ignore", DeprecationWarning)
+        from torchrl.collectors import paired_comparison
+
+    a = torch.as_tensor(np.asarray(candidate, dtype=np.float64))
+    b = torch.as_tensor(np.asarray(parent, dtype=np.float64))
     if a.shape != b.shape:
-        raise ValueError(f"paired samples of different sizes: {a.shape} vs {b.shape}")
-    if a.size == 0:
-        return {"mean": float("nan"), "lower": float("nan"), "pairs": 0}
-    diff = a - b
-    rng = np.random.default_rng(seed)
-    means = diff[rng.integers(0, diff.size, size=(resamples, diff.size))].mean(axis=1)
+        raise ValueError(f"paired samples of different sizes: {tuple(a.shape)} vs {tuple(b.shape)}")
+    if a.numel() == 0:
+        return {"mean": float("nan"), "lower": float("nan"), "improvement": float("nan"), "pairs": 0}
+    gen = torch.Generator().manual_seed(seed)
+    out = paired_comparison(a, b, confidence=confidence, num_resamples=resamples, generator=gen)
     return {
-        "mean": float(diff.mean()),
-        "lower": float(np.quantile(means, 1 - confidence)),
-        "pairs": int(diff.size),
+        "mean": float(out["estimate"]),
+        "lower": float(out["ci_low"]),
+        "improvement": float(out["probability_of_improvement"]),
+        "pairs": int(a.numel()),
     }
 
 
@@ -319,12 +327,13 @@ def gate_lines(results: Mapping[str, Any], cfg: GateConfig) -> list[dict[str, An
         lines.append(
             {
                 "line": (
-                    f"held-out pass better than the parent's ({cfg.confidence:.0%} lower bound of gain > 0)"
+                    f"held-out pass better than the parent's ({cfg.confidence:.0%} CI of the gain above 0)"
                 ),
                 "candidate": _rate(cand["passed"]),
                 "parent": _rate(par["passed"]),
                 "gain": boot["mean"],
                 "lower_bound": boot["lower"],
+                "probability_of_improvement": boot["improvement"],
                 "episodes": boot["pairs"],
                 "ok": bool(ok),
             }
