@@ -348,3 +348,29 @@ def test_every_nth_new_policy_failure_queues_an_automatic_job(tmp_path: Path) ->
         assert session.puts == [f"drarl/events/jobs/{job.job_id}"]
         with pytest.raises(ConfigError, match="frames"):
             JobService(session, store, retrain_every=1, auto_job={"frames": 0})
+
+
+@pytest.mark.parametrize(
+    ("argv", "named"),
+    [
+        (["job", "submit", "--set", "no_such_field=1"], "no_such_field"),
+        (["job", "submit", "--method", "ppo"], "ppo"),
+        (["job", "submit", "--vehicle", "../x"], "vehicle"),
+        (["policy", "fetch", "--out", "x"], "--net"),
+    ],
+)
+def test_bad_job_and_policy_commands_exit_2_with_one_line_before_any_session(argv, named, capsys) -> None:
+    """Checked before zenoh is touched: no service runs here, and the line names the input."""
+    from drarl_sumo.cli import main
+
+    assert main([*argv, "--connect", "tcp/127.0.0.1:9"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert named in err[0]
+
+
+def test_a_job_command_without_a_service_says_so(capsys) -> None:
+    from drarl_sumo.cli import main
+
+    assert main(["job", "list", "--connect", "tcp/127.0.0.1:9"]) == 2
+    assert "cannot open a session" in capsys.readouterr().err
