@@ -144,44 +144,49 @@ def alive_key(role: str, name: str) -> str:
     return f"{PREFIX}/alive/{role}/{check_id('name', name)}"
 
 
+def _id_key(prefix: str, field: str, value: str) -> str:
+    """``drarl/{prefix}/{value}``, the value checked as an id."""
+    return f"{PREFIX}/{prefix}/{check_id(field, value)}"
+
+
 def job_key(job_id: str) -> str:
     """``drarl/jobs/{job_id}``."""
-    return f"{PREFIX}/jobs/{check_id('job_id', job_id)}"
+    return _id_key("jobs", "job_id", job_id)
 
 
 def job_event_key(job_id: str) -> str:
     """``drarl/events/jobs/{job_id}``."""
-    return f"{PREFIX}/events/jobs/{check_id('job_id', job_id)}"
+    return _id_key("events/jobs", "job_id", job_id)
 
 
 def job_progress_key(job_id: str) -> str:
     """``drarl/work/jobs/progress/{job_id}``."""
-    return f"{PREFIX}/work/jobs/progress/{check_id('job_id', job_id)}"
+    return _id_key("work/jobs/progress", "job_id", job_id)
 
 
 def job_input_key(job_id: str) -> str:
     """``drarl/work/jobs/input/{job_id}``."""
-    return f"{PREFIX}/work/jobs/input/{check_id('job_id', job_id)}"
+    return _id_key("work/jobs/input", "job_id", job_id)
 
 
 def job_done_key(job_id: str) -> str:
     """``drarl/work/jobs/done/{job_id}``."""
-    return f"{PREFIX}/work/jobs/done/{check_id('job_id', job_id)}"
+    return _id_key("work/jobs/done", "job_id", job_id)
 
 
 def current_policy_key(net: str) -> str:
     """``drarl/policies/current/{net}``."""
-    return f"{PREFIX}/policies/current/{check_id('net', net)}"
+    return _id_key("policies/current", "net", net)
 
 
 def policy_key(version: str) -> str:
     """``drarl/policies/{version}``."""
-    return f"{PREFIX}/policies/{check_id('version', version)}"
+    return _id_key("policies", "version", version)
 
 
 def publish_key(version: str) -> str:
     """``drarl/admin/publish/{version}``."""
-    return f"{PREFIX}/admin/publish/{check_id('version', version)}"
+    return _id_key("admin/publish", "version", version)
 
 
 def parse_one(key: str, prefix: str) -> str | None:

@@ -238,16 +238,21 @@ def job(session, job_id: str, *, timeout: float = 10.0) -> dict[str, Any]:
     return json.loads(_one(session, bus.job_key(job_id), f"job {job_id}", timeout=timeout).payload.to_bytes())
 
 
-def jobs(session, *, state: str | None = None, timeout: float = 10.0) -> list[dict[str, Any]]:
-    """Every job (oldest first), or those in ``state``."""
-    selector = bus.JOBS_ALL + (f"?state={state}" if state else "")
+def _listing(session, selector: str, timeout: float) -> list[dict[str, Any]]:
+    """The JSON of every reply to a listing (an error reply raises)."""
     out = []
     for reply in _answers(session, selector, timeout=timeout):
         if reply.ok is not None:
             out.append(json.loads(reply.ok.payload.to_bytes()))
         elif reply.err is not None:
             raise ServiceError(_error_text(reply))
-    return sorted(out, key=lambda j: j.get("created_at", 0))
+    return out
+
+
+def jobs(session, *, state: str | None = None, timeout: float = 10.0) -> list[dict[str, Any]]:
+    """Every job (oldest first), or those in ``state``."""
+    selector = bus.JOBS_ALL + (f"?state={state}" if state else "")
+    return sorted(_listing(session, selector, timeout), key=lambda j: j.get("created_at", 0))
 
 
 def wait_for_job(
@@ -274,13 +279,7 @@ def policies(session, *, net: str | None = None, state: str | None = None, timeo
     """Every policy version's metadata (by net, then version number)."""
     params = ";".join(f"{k}={v}" for k, v in (("net", net), ("state", state)) if v)
     selector = f"{bus.PREFIX}/policies/*" + (f"?{params}" if params else "")
-    out = []
-    for reply in _answers(session, selector, timeout=timeout):
-        if reply.ok is not None:
-            out.append(json.loads(reply.ok.payload.to_bytes()))
-        elif reply.err is not None:
-            raise ServiceError(_error_text(reply))
-    return sorted(out, key=lambda p: (p["net"], p["seq"]))
+    return sorted(_listing(session, selector, timeout), key=lambda p: (p["net"], p["seq"]))
 
 
 def fetch_policy(

@@ -74,6 +74,14 @@ def _failure(query, exc: BaseException, key: str) -> None:
     _reply_error(query, message, key=key)
 
 
+def _named(key: str, prefix: str) -> str:
+    """The job id of ``drarl/{prefix}/{job_id}`` (a wildcard is refused: name the job)."""
+    job_id = bus.parse_one(key, prefix)
+    if job_id is None:
+        raise ConfigError(f"key {key!r}: name the job")
+    return job_id
+
+
 def _add(tar: tarfile.TarFile, name: str, data: bytes) -> None:
     info = tarfile.TarInfo(name)
     info.size, info.mtime, info.mode = len(data), 0, 0o644
@@ -359,9 +367,7 @@ class JobService:
         with query:
             key = str(query.key_expr)
             try:
-                job_id = bus.parse_one(key, "work/jobs/input")
-                if job_id is None:
-                    raise ConfigError(f"key {key!r}: name the job")
+                job_id = _named(key, "work/jobs/input")
                 params = bus.parse_parameters(str(query.parameters))
                 if not self.registry.holds(job_id, params.get("worker", "")):
                     raise ConfigError(f"job {job_id} is not held by {params.get('worker', '')!r}")
@@ -419,9 +425,7 @@ class JobService:
         with query:
             key = str(query.key_expr)
             try:
-                job_id = bus.parse_one(key, "work/jobs/progress")
-                if job_id is None:
-                    raise ConfigError(f"key {key!r}: name the job")
+                job_id = _named(key, "work/jobs/progress")
                 params = bus.parse_parameters(str(query.parameters))
                 worker = params.get("worker", "")
                 state = params.get("state") or None
@@ -453,9 +457,7 @@ class JobService:
         with query:
             key = str(query.key_expr)
             try:
-                job_id = bus.parse_one(key, "work/jobs/done")
-                if job_id is None:
-                    raise ConfigError(f"key {key!r}: name the job")
+                job_id = _named(key, "work/jobs/done")
                 params = bus.parse_parameters(str(query.parameters))
                 worker = params.get("worker", "")
                 if "error" in params:
