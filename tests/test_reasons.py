@@ -193,13 +193,16 @@ def _hand_in(payload: str, case_id: str = LINE["case_id"]) -> tuple[_Query, list
 
     stored: list = []
     put: list = []
+    counted: list = []
     role = SimpleNamespace(
         store=SimpleNamespace(complete=lambda *args: stored.append(args) or True),
         session=SimpleNamespace(put=lambda key, value: put.append((key, value))),
+        jobs=SimpleNamespace(on_reasoned=counted.append),  # the automatic jobs' counter
     )
     query = _Query(f"drarl/work/done/av-1/{case_id}", "worker=w1;predictor=p1", payload)
     IngestRole._on_done(role, query)
     assert len(put) == len(stored)  # an event for every stored reason, none for a refused one
+    assert counted == [args[3] for args in stored]  # and every stored verdict counted once
     return query, stored
 
 

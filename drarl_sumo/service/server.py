@@ -434,8 +434,6 @@ class IngestRole:
                 predictor = params.get("predictor", "unknown")
                 ok = self.store.complete(vehicle_id, case_id, worker, reason.verdict, reason_json, predictor)
                 _reply_json(query, key, {"accepted": ok})
-                if ok:
-                    self.jobs.on_reasoned(reason.verdict)
             except (ValueError, KeyError, TypeError, ReasonFormatError) as exc:  # a malformed reason
                 _reply_error(query, f"bad reason: {type(exc).__name__}: {exc}", key=key)
                 return
@@ -444,6 +442,10 @@ class IngestRole:
                 return
         if ok:
             self.session.put(bus.reason_event_key(vehicle_id, case_id), reason_json.encode())
+            try:  # after the reply and the event: an automatic job's trouble is the job's, not the reason's
+                self.jobs.on_reasoned(reason.verdict)
+            except Exception:
+                log.exception("automatic retrain job after %s/%s", vehicle_id, case_id)
 
     def _on_retry(self, query) -> None:
         """An operator queues a failed case again (``drarl case retry``); the ACL decides who may."""
