@@ -138,8 +138,11 @@ def serve_config(args: argparse.Namespace):
         worker=WorkerLimits(**{k: reasoner[key] for key, k in _WORKER_KEYS.items() if key in reasoner}),
         jobs=_jobs_config(_table(data, "jobs", _JOBS_KEYS, where), where),
         trainer_dir=Path(
-            trainer.get("workdir") or Path(args.data or serve.get("data", "data/service")) / "trainer"
+            getattr(args, "trainer_dir", None)
+            or trainer.get("workdir")
+            or Path(args.data or serve.get("data", "data/service")) / "trainer"
         ),
+        trainer_in_all=_flag(trainer, "in_all", False, where) if "in_all" in trainer else True,
     )
 
 

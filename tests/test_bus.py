@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 import pytest
 
@@ -157,3 +158,39 @@ def test_serve_refuses_a_worker_timeout_at_or_over_the_lease() -> None:
 
     with pytest.raises(ConfigError, match="worker_timeout_s = 600 must be below lease_s = 600"):
         serve(ServeConfig(worker=WorkerLimits(timeout_s=600.0), lease_s=600.0))
+
+
+def test_serve_trainer_settings_reach_the_serve_config(tmp_path) -> None:
+    """[trainer] and [jobs] of the TOML and --trainer-dir (which wins) reach ServeConfig: the
+    first version read neither --trainer-dir nor in_all (a review found it)."""
+    toml = tmp_path / "drarl.toml"
+    toml.write_text(
+        """
+[serve]
+data = "/srv/drarl"
+[trainer]
+workdir = "/srv/trainer"
+in_all = false
+[jobs]
+lease_s = 120
+retrain_every = 3
+[jobs.auto]
+net = "intersection"
+frames = 500
+[jobs.gate]
+mild_cases = 4
+"""
+    )
+    cfg = serve_config(_args(config=str(toml)))
+    assert cfg.trainer_in_all is False
+    assert cfg.trainer_dir == Path("/srv/trainer")
+    assert cfg.jobs["lease_s"] == 120
+    assert cfg.jobs["retrain_every"] == 3
+    assert cfg.jobs["gate"].mild_cases == 4
+    given = serve_config(_args(config=str(toml), role="trainer", trainer_dir="/var/lib/t-1"))
+    assert given.trainer_dir == Path("/var/lib/t-1")
+    assert serve_config(_args()).trainer_in_all is True
+    assert serve_config(_args(data="/d")).trainer_dir == Path("/d/trainer")
+    toml.write_text("[jobs]\nretrain_every = 2\n[jobs.auto]\nframes = 0\n")
+    with pytest.raises(ConfigError, match=r"\[jobs.auto\]"):
+        serve_config(_args(config=str(toml)))
