@@ -36,7 +36,7 @@ def _meta(case_id: str, net: str = "intersection", vehicle: str = "av-1") -> Cas
 
 def _reasoned(store: CaseStore, case_id: str, verdict: str = "policy_failure", **kw) -> None:
     meta = _meta(case_id, **kw)
-    assert store.put(random.Random(case_id).randbytes(300), meta).status == "stored"
+    assert store.put(random.Random(f"{meta.vehicle_id}/{case_id}").randbytes(300), meta).status == "stored"
     claim = store.claim("w")
     assert claim is not None
     assert claim.case_id == case_id
@@ -240,8 +240,10 @@ def test_a_job_whose_trainer_dies_resumes_from_its_checkpoint_and_ends_with_one_
     assert registry.checkpoint_file(second).read_bytes() == b"checkpoint at 50"
     assert not registry.progress(job.job_id, "t1", 60, 60)  # a report of the dead trainer is dropped
     assert registry.finish(job.job_id, "t1", policy=_policy_archive(tmp_path, "stale")) is None
-    lines = gate_lines(_results([1] * 20, [0] * 20), GATE)
-    done = registry.finish(job.job_id, "t2", policy=_policy_archive(tmp_path, "new"), gate={"lines": lines})
+    gate = {"results": _results([1] * 20, [0] * 20)}
+    done = registry.finish(
+        job.job_id, "t2", policy=_policy_archive(tmp_path, "new"), gate=gate, gate_config=GATE
+    )
     assert done is not None
     assert done.state == "published"
     assert done.candidate_version == "intersection-v2"
@@ -258,7 +260,7 @@ def test_a_rejected_candidate_is_published_only_by_force_and_that_is_recorded(
     _reasoned(registry.store, "pf-0")
     job = registry.submit(JobSpec(net="intersection", limit=1, frames=100), GATE)
     registry.claim("t", 60)
-    done = registry.finish(job.job_id, "t", policy=_policy_archive(tmp_path, "c"), gate={"lines": []})
+    done = registry.finish(job.job_id, "t", policy=_policy_archive(tmp_path, "c"), gate={"results": {}})
     assert done.state == "rejected"
     assert registry.current("intersection").version == "intersection-v1"
     with pytest.raises(JobError, match="--force"):
@@ -374,3 +376,96 @@ def test_a_job_command_without_a_service_says_so(capsys) -> None:
 
     assert main(["job", "list", "--connect", "tcp/127.0.0.1:9"]) == 2
     assert "cannot open a session" in capsys.readouterr().err
+
+
+def test_the_store_decides_the_gate_from_the_episodes_not_from_the_trainers_verdict(
+    registry: JobRegistry, tmp_path: Path
+) -> None:
+    _reasoned(registry.store, "pf-0")
+    job = registry.submit(JobSpec(net="intersection", limit=1, frames=100), GATE)
+    registry.claim("t", 60)
+    claimed_ok = [{"line": "held-out pass better", "candidate": 1, "parent": 0, "ok": True}]
+    gate = {"lines": claimed_ok, "results": _results([0] * 20, [1] * 20)}  # a worse candidate
+    done = registry.finish(
+        job.job_id, "t", policy=_policy_archive(tmp_path, "c"), gate=gate, gate_config=GATE
+    )
+    assert done.state == "rejected"
+    assert not done.gate["passed"]
+    assert "held-out pass" in done.gate["failing"][0]
+
+
+def test_a_candidate_whose_parent_was_replaced_meanwhile_is_not_published(
+    registry: JobRegistry, tmp_path: Path
+) -> None:
+    """Two trainers, two jobs from v1: the second to finish was never compared with the first's
+    version, so it stays a candidate (publishable by hand) and v2 stays current."""
+    for i in range(3):
+        _reasoned(registry.store, f"pf-{i}")
+    a = registry.submit(JobSpec(net="intersection", limit=1, frames=100, seed=1), GATE)
+    b = registry.submit(JobSpec(net="intersection", limit=1, frames=100, seed=2), GATE)
+    registry.claim("ta", 60)
+    registry.claim("tb", 60)
+    good = {"results": _results([1] * 20, [0] * 20)}
+    first = registry.finish(
+        a.job_id, "ta", policy=_policy_archive(tmp_path, "a"), gate=good, gate_config=GATE
+    )
+    second = registry.finish(
+        b.job_id, "tb", policy=_policy_archive(tmp_path, "b"), gate=good, gate_config=GATE
+    )
+    assert first.state == "published"
+    assert second.state == "rejected"
+    assert "no longer the current policy (intersection-v2 is)" in second.gate["failing"][0]
+    assert registry.policy(second.candidate_version).state == "candidate"
+    assert registry.current("intersection").version == "intersection-v2"
+    assert registry.publish(second.candidate_version).state == "published"  # a candidate needs no --force
+
+
+@pytest.mark.parametrize(
+    ("names", "why"), [(("policy.pt", "run.sh"), "run.sh"), (("config.json",), "no policy.pt")]
+)
+def test_a_candidate_archive_must_be_a_policy_folder(
+    registry: JobRegistry, tmp_path: Path, names, why: str
+) -> None:
+    _reasoned(registry.store, "pf-0")
+    job = registry.submit(JobSpec(net="intersection", limit=1, frames=100), GATE)
+    registry.claim("t", 60)
+    folder = tmp_path / "odd"
+    folder.mkdir()
+    for n in names:
+        (folder / n).write_text("x")
+    with pytest.raises(ConfigError, match=why):
+        registry.finish(job.job_id, "t", policy=pack_folder(folder), gate={})
+    assert registry.job(job.job_id).state == "running"  # nothing recorded
+
+
+def test_one_job_per_trainer_a_repeated_claim_gets_the_same_job_and_a_release_requeues_it(
+    registry: JobRegistry, tmp_path: Path
+) -> None:
+    for i in range(2):
+        _reasoned(registry.store, f"pf-{i}")
+    a = registry.submit(JobSpec(net="intersection", limit=1, frames=100), GATE)
+    registry.submit(JobSpec(net="intersection", limit=1, frames=100, seed=1), GATE)
+    first = registry.claim("t", 60)
+    again = registry.claim("t", 60)  # the first reply was lost
+    assert first.job_id == again.job_id == a.job_id
+    assert again.attempts == 1
+    assert registry.release(a.job_id, "t")
+    assert registry.job(a.job_id).state == "queued"
+    ckpt = tmp_path / "c.tar"
+    ckpt.write_bytes(b"ckpt")
+    assert registry.claim("t", 60).job_id == a.job_id
+    registry.progress(a.job_id, "t", 10, 60, checkpoint=ckpt)
+    assert list(registry.checkpoints_dir.glob(f"{a.job_id}.*.tar"))
+    registry.finish(a.job_id, "t", error="boom")
+    assert not list(registry.checkpoints_dir.glob(f"{a.job_id}.*.tar"))  # an ended job keeps no checkpoint
+
+
+def test_held_out_cases_come_from_the_whole_store_and_one_case_per_id(registry: JobRegistry) -> None:
+    _reasoned(registry.store, "mine-0", vehicle="av-1")
+    for i in range(3):
+        _reasoned(registry.store, f"other-{i}", vehicle="av-2")
+    _reasoned(registry.store, "other-0", vehicle="av-3")  # the same id on another vehicle
+    job = registry.submit(JobSpec(net="intersection", vehicle="av-1", limit=1, frames=100), GATE)
+    assert [c["case_id"] for c in job.cases] == ["mine-0"]
+    held = [(c["vehicle_id"], c["case_id"]) for c in job.heldout]
+    assert sorted(held) == [("av-2", "other-0"), ("av-2", "other-1"), ("av-2", "other-2")]

@@ -470,7 +470,9 @@ class JobService:
                     if not policy:
                         raise ConfigError("a finished job hands in its candidate's archive as the payload")
                     gate = json.loads(query.attachment.to_bytes()) if query.attachment is not None else {}
-                    job = self.registry.finish(job_id, worker, policy=policy, gate=gate)
+                    job = self.registry.finish(
+                        job_id, worker, policy=policy, gate=gate, gate_config=self.gate
+                    )
                 _reply_json(
                     query, key, {"accepted": job is not None, **({"job": job.to_json()} if job else {})}
                 )

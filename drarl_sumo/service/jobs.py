@@ -273,6 +273,27 @@ def unpack_archive(data: bytes, dest: Path) -> list[str]:
     return [m.name for m in members]
 
 
+def check_policy_archive(data: bytes) -> list[str]:
+    """The member names of a policy archive, checked: only regular files of :data:`POLICY_FILES`
+    with ``policy.pt`` among them (what a vehicle will unpack and load).
+
+    Raises:
+        ConfigError: anything else (named).
+    """
+    try:
+        with tarfile.open(fileobj=io.BytesIO(data), mode="r:") as tar:
+            members = tar.getmembers()
+    except tarfile.TarError as exc:
+        raise ConfigError(f"bad policy archive: {exc}") from None
+    names = [m.name for m in members]
+    odd = [m.name for m in members if not m.isfile() or m.name not in POLICY_FILES]
+    if odd:
+        raise ConfigError(f"bad policy archive: {odd[0]!r} is not one of {', '.join(POLICY_FILES)}")
+    if "policy.pt" not in names:
+        raise ConfigError("bad policy archive: no policy.pt")
+    return names
+
+
 # ============================================================================ the gate
 def paired_bootstrap(
     candidate: Sequence[float], parent: Sequence[float], *, resamples: int, confidence: float, seed: int
@@ -719,10 +740,17 @@ class JobRegistry:
                 raise ConfigError(f"base_version {spec.base_version!r}: no such policy version")
             if base.net != net:
                 raise ConfigError(f"base_version {base.version} is a policy of net {base.net!r}, not {net!r}")
+        matching = _one_per_case_id(matching)
         rng = np.random.default_rng(spec.seed)
         order = rng.permutation(len(matching)).tolist()
         train = sorted((matching[i] for i in order[: spec.limit]), key=lambda c: c["received_at"])
-        heldout = [matching[i] for i in order[spec.limit : spec.limit + gate.heldout_cases]]
+        # held out: the store's other policy-failure cases of the net, whatever the selector (a
+        # --vehicle or --since job is still gated on everything the fleet has seen)
+        taken = {c["case_id"] for c in train}
+        pool = _one_per_case_id(self._matching_cases(JobSpec(net=net, frames=1)))
+        pool = [c for c in pool if c["net"] == net and c["case_id"] not in taken]
+        pick = rng.permutation(len(pool)).tolist()[: gate.heldout_cases]
+        heldout = [pool[i] for i in sorted(pick)]
         job_id = new_job_id(now)
         with self.store._tx() as conn:
             conn.execute(
@@ -783,21 +811,35 @@ class JobRegistry:
         if state is not None:
             sql += " WHERE state = ?"
             params.append(state)
-        return [
-            JobRecord.from_row(r) for r in self._query(sql + " ORDER BY created_at LIMIT ?", (*params, limit))
-        ]
+        rows = self._query(sql + " ORDER BY created_at DESC LIMIT ?", (*params, limit))
+        return [JobRecord.from_row(r) for r in reversed(rows)]  # the newest ``limit``, oldest first
 
     def claim(self, worker: str, lease_s: float) -> JobRecord | None:
-        """Hand the oldest queued job to ``worker`` (one transaction: two trainers never get one job)."""
+        """Hand the oldest queued job to ``worker`` (one transaction: two trainers never get one
+        job). A worker that already holds a job gets that one again (its claim reply was lost):
+        one job per trainer at a time."""
         now = time.time()
         with self.store._tx() as conn:
-            row = conn.execute(
-                "UPDATE jobs SET state = 'running', worker = ?, lease_until = ?, attempts = attempts + 1, "
-                "updated_at = ? WHERE job_id = (SELECT job_id FROM jobs WHERE state = 'queued' "
-                "ORDER BY created_at LIMIT 1) RETURNING job_id",
-                (worker, now + lease_s, now),
+            held = conn.execute(
+                "UPDATE jobs SET lease_until = ?, updated_at = ? WHERE job_id = (SELECT job_id FROM jobs "
+                "WHERE worker = ? AND state IN ('running', 'evaluating') LIMIT 1) RETURNING job_id",
+                (now + lease_s, now, worker),
             ).fetchone()
+            row = (
+                held
+                or conn.execute(
+                    "UPDATE jobs SET state = 'running', worker = ?, lease_until = ?, "
+                    "attempts = attempts + 1, "
+                    "updated_at = ? WHERE job_id = (SELECT job_id FROM jobs WHERE state = 'queued' "
+                    "ORDER BY created_at LIMIT 1) RETURNING job_id",
+                    (worker, now + lease_s, now),
+                ).fetchone()
+            )
         return None if row is None else self.job(row[0])
+
+    def release(self, job_id: str, worker: str) -> bool:
+        """``worker`` gives back a job it could not start (its inputs did not arrive): queued again."""
+        return bool(self.requeue_worker(worker, job_id))
 
     def holds(self, job_id: str, worker: str) -> bool:
         """Whether ``worker`` holds the job now (running or evaluating it)."""
@@ -875,16 +917,29 @@ class JobRegistry:
         *,
         policy: bytes | None = None,
         gate: dict[str, Any] | None = None,
+        gate_config: GateConfig | None = None,
         error: str | None = None,
     ) -> JobRecord | None:
-        """A trainer hands a job in: the candidate and its gate (published or rejected by the
-        gate's lines), or the error that failed it. None: the job is not this trainer's any
-        more (dropped: a job ends with exactly one candidate)."""
+        """A trainer hands a job in: the candidate and its gate, or the error that failed it.
+
+        The gate's lines are computed here, from the episodes' results the trainer measured
+        (``gate["results"]``) and the store's own ``gate_config``: a trainer reports outcomes,
+        it does not decide. A candidate that passes is published, unless its parent is no longer
+        the net's current policy (another job published meanwhile): then it stays a
+        ``candidate`` (it was never compared with the current one; `drarl job publish` after a
+        look, or submit again). The job's checkpoints are removed. None: the job is not this
+        trainer's any more (dropped: a job ends with exactly one candidate).
+
+        Raises:
+            ConfigError: the archive is not a policy folder's (a regular ``policy.pt`` and only
+                the files of :data:`POLICY_FILES`).
+        """
         now = time.time()
         sha = None
         if policy is not None:
             if len(policy) > MAX_ARCHIVE_BYTES:
                 raise ConfigError(f"policy archive of {len(policy)} bytes > {MAX_ARCHIVE_BYTES}")
+            check_policy_archive(policy)
             sha = self._write_policy_file(policy)
         with self.store._tx() as conn:
             if self._held(conn, job_id, worker) is None:
@@ -896,49 +951,78 @@ class JobRegistry:
                     (error or "the trainer handed in no policy", now, job_id),
                 )
             else:
-                job = JobRecord.from_row(
-                    conn.execute(f"SELECT {_JOB_COLUMNS} FROM jobs WHERE job_id = ?", (job_id,)).fetchone()
-                )
-                lines = list((gate or {}).get("lines", []))
-                ok = gate_passed(lines)
-                state = "published" if ok else "rejected"
-                seq = conn.execute(
-                    "SELECT COALESCE(MAX(seq), 0) + 1 FROM policies WHERE net = ?", (job.net,)
-                ).fetchone()[0]
-                version = version_name(job.net, seq)
-                gate = {**(gate or {}), "passed": ok, "failing": failing_lines(lines)}
-                conn.execute(
-                    f"INSERT INTO policies ({_POLICY_COLUMNS}) "
-                    "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 0, NULL, ?, ?)",
-                    (
-                        version,
-                        job.net,
-                        seq,
-                        sha,
-                        len(policy),
-                        job.base_version,
-                        job_id,
-                        job.spec.get("method", "drarl"),
-                        state,
-                        json.dumps(gate),
-                        now,
-                        now if ok else None,
-                    ),
-                )
-                conn.execute(
-                    "UPDATE jobs SET state = ?, candidate_version = ?, gate_json = ?, worker = NULL, "
-                    "lease_until = NULL, frames_done = frames_total, updated_at = ? WHERE job_id = ?",
-                    (state, version, json.dumps(gate), now, job_id),
-                )
+                self._register_candidate(conn, job_id, sha, len(policy), gate or {}, gate_config, now)
+        for path in self.checkpoints_dir.glob(f"{job_id}.*.tar"):
+            path.unlink(missing_ok=True)
         return self.job(job_id)
 
-    def requeue_worker(self, worker: str) -> list[str]:
-        """Give back every job ``worker`` holds (it died); returns their ids."""
+    def _register_candidate(
+        self,
+        conn: Any,
+        job_id: str,
+        sha: str,
+        size: int,
+        gate: dict[str, Any],
+        cfg: GateConfig | None,
+        now: float,
+    ) -> None:
+        job = JobRecord.from_row(
+            conn.execute(f"SELECT {_JOB_COLUMNS} FROM jobs WHERE job_id = ?", (job_id,)).fetchone()
+        )
+        results = gate.get("results")
+        lines = gate_lines(results, cfg or GateConfig()) if isinstance(results, dict) else []
+        failing = failing_lines(lines)
+        ok = gate_passed(lines)
+        current = conn.execute(
+            "SELECT version FROM policies WHERE net = ? AND state = 'published' "
+            "ORDER BY published_at DESC, seq DESC LIMIT 1",
+            (job.net,),
+        ).fetchone()
+        stale = ok and current is not None and current[0] != job.base_version
+        if stale:
+            failing = [
+                f"its parent {job.base_version} is no longer the current policy ({current[0]} is): it was "
+                "never compared with that one"
+            ]
+        version_state = "candidate" if stale else ("published" if ok else "rejected")
+        job_state = "published" if version_state == "published" else "rejected"
+        seq = conn.execute(
+            "SELECT COALESCE(MAX(seq), 0) + 1 FROM policies WHERE net = ?", (job.net,)
+        ).fetchone()[0]
+        version = version_name(job.net, seq)
+        stored = {**gate, "lines": lines, "passed": ok and not stale, "failing": failing}
+        conn.execute(
+            f"INSERT INTO policies ({_POLICY_COLUMNS}) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 0, NULL, ?, ?)",
+            (
+                version,
+                job.net,
+                seq,
+                sha,
+                size,
+                job.base_version,
+                job_id,
+                job.spec.get("method", "drarl"),
+                version_state,
+                json.dumps(stored),
+                now,
+                now if version_state == "published" else None,
+            ),
+        )
+        conn.execute(
+            "UPDATE jobs SET state = ?, candidate_version = ?, gate_json = ?, worker = NULL, "
+            "lease_until = NULL, frames_done = frames_total, updated_at = ? WHERE job_id = ?",
+            (job_state, version, json.dumps(stored), now, job_id),
+        )
+
+    def requeue_worker(self, worker: str, job_id: str | None = None) -> list[str]:
+        """Give back every job ``worker`` holds (it died), or just ``job_id``; returns their ids."""
         now = time.time()
+        only = "" if job_id is None else " AND job_id = ?"
         with self.store._tx() as conn:
             rows = conn.execute(
-                f"{_REQUEUE_JOB} WHERE state IN ('running', 'evaluating') AND worker = ? RETURNING job_id",
-                (now, worker),
+                f"{_REQUEUE_JOB} WHERE state IN ('running', 'evaluating') AND worker = ?{only} "
+                "RETURNING job_id",
+                (now, worker, *([] if job_id is None else [job_id])),
             ).fetchall()
         return [r[0] for r in rows]
 
@@ -964,6 +1048,18 @@ class JobRegistry:
     def counts(self) -> dict[str, int]:
         found = dict(self._query("SELECT state, COUNT(*) FROM jobs GROUP BY state"))
         return {s: int(found.get(s, 0)) for s in JOB_STATES}
+
+
+def _one_per_case_id(cases: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The first received case of each case id: a job's cases are read by id (``drarl retrain``),
+    so two vehicles' cases of one id cannot both be in one job."""
+    seen: set[str] = set()
+    out = []
+    for c in cases:
+        if c["case_id"] not in seen:
+            seen.add(c["case_id"])
+            out.append(c)
+    return out
 
 
 def _selector_text(spec: JobSpec) -> str:

@@ -435,7 +435,6 @@ def run_gate(
             for k, p in loaded.items()
         }
         timing["traffic_s"] = time.perf_counter() - t0
-    lines = gate_lines(results, gate)
     summary = {
         part: {
             k: {m: v for m, v in r.items() if m in ("pass_rate", "collision_rate", "stuck_rate", "episodes")}
@@ -453,8 +452,14 @@ def run_gate(
             }
             for k, r in results["heldout"].items()
         }
+    # what the store decides on (it computes the lines itself, with its gate settings): the
+    # held-out episodes one by one (paired), the rates of the rest
+    measured = {k: v for k, v in summary.items() if k != "heldout"}
+    if "heldout" in results:
+        measured["heldout"] = results["heldout"]
     return {
-        "lines": lines,
+        "results": measured,
+        "lines": gate_lines(measured, gate),  # the trainer's own view, replaced by the store's
         "summary": summary,
         "config": gate.__dict__,
         "timing": timing,
