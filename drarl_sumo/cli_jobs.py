@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -86,9 +87,10 @@ def cmd_job_submit(args: argparse.Namespace) -> int:
     session = _session(args)
     try:
         job = client.submit_job(session, spec)
-        print(
+        print(  # with --json on stderr: stdout is the job's JSON alone
             f"{job['job_id']}: queued ({len(job['cases'])} training cases, {len(job['heldout'])} held out, "
             f"from {job['base_version']})",
+            file=sys.stderr if args.json else sys.stdout,
             flush=True,
         )
         if args.wait:

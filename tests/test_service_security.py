@@ -556,6 +556,10 @@ def test_an_analyst_reads_jobs_and_policies_but_cannot_submit_or_publish(service
     versions = [json.loads(p)["version"] for p in _ok(_replies(analyst, f"{bus.PREFIX}/policies/*"))]
     assert {"intersection-v1", "two_lane_road-v1"} <= set(versions)
     assert [k for k, _p in _replies(analyst, bus.JOBS_ALL) if k == "err"] == []
+    unknown = _replies(analyst, bus.job_key("job-20000101-000000-abcdef"))  # the query and its answer pass
+    assert len(unknown) == 1
+    assert unknown[0][0] == "err"
+    assert "unknown job" in unknown[0][1]
     assert _replies(analyst, bus.JOBS_SUBMIT, payload=b'{"net": "two_lane_road"}') == []
     assert _replies(analyst, bus.publish_key("intersection-v1")) == []
     denied = _cli(["job", "submit", "--net", "two_lane_road"], USERS["analyst"], service)
@@ -569,9 +573,15 @@ def test_an_operator_submits_jobs_and_publishes(service) -> None:
     submit = _cli(["job", "submit", "--net", "two_lane_road"], USERS["operator"], service)
     assert submit.returncode == 2
     assert "no reasoned case of net 'two_lane_road'" in submit.stderr
-    publish = _cli(["job", "publish", "intersection-v1", "--json"], USERS["operator"], service)
+    note = "checked by hand; force=1"  # a note is text: it must not become the force parameter
+    publish = _cli(
+        ["job", "publish", "intersection-v1", "--note", note, "--json"], USERS["operator"], service
+    )
     assert publish.returncode == 0, publish.stderr
-    assert json.loads(publish.stdout)["state"] == "published"
+    answer = json.loads(publish.stdout)
+    assert answer["state"] == "published"
+    assert answer["note"] == note
+    assert answer["forced"] is False
 
 
 def test_a_vehicle_or_analyst_cannot_be_a_trainer(service, fleet, analyst) -> None:

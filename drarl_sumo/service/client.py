@@ -298,6 +298,11 @@ def fetch_policy(
 
 def publish(session, version: str, *, force: bool = False, note: str | None = None, timeout: float = 10.0):
     """An operator publishes a version (``force``: over its gate's rejection)."""
-    params = ";".join(p for p in ("force" if force else "", f"note={note}" if note else "") if p)
+    from urllib.parse import quote
+
+    # the note is percent-encoded: a `;` or `=` in it must not become a selector parameter
+    params = ";".join(
+        p for p in ("force=1" if force else "", f"note={quote(note, safe='')}" if note else "") if p
+    )
     selector = bus.publish_key(version) + (f"?{params}" if params else "")
     return json.loads(_one(session, selector, f"publish {version}", timeout=timeout).payload.to_bytes())

@@ -28,6 +28,7 @@ import tarfile
 import threading
 from dataclasses import dataclass, field
 from typing import Any
+from urllib.parse import unquote
 
 from drarl_sumo.errors import ConfigError, DrarlError
 from drarl_sumo.service import bus
@@ -282,8 +283,9 @@ class JobService:
                 if version is None:
                     raise ConfigError(f"key {key!r}: name the version")
                 params = bus.parse_parameters(str(query.parameters))
-                forced = "force" in params
-                rec = self.registry.publish(version, forced=forced, note=params.get("note") or None)
+                forced = params.get("force") == "1"
+                note = unquote(params["note"]) if params.get("note") else None
+                rec = self.registry.publish(version, forced=forced, note=note)
                 log.warning(
                     "policy %s published by an operator%s", version, " (gate overridden)" if forced else ""
                 )
@@ -355,7 +357,8 @@ class JobService:
             except Exception as exc:
                 if job is not None:  # the trainer never got it: back to the queue at once
                     with contextlib.suppress(Exception):
-                        self.registry.requeue_worker(worker)
+                        self.registry.requeue_worker(worker, job.job_id)
+                        self._event(self.registry.job(job.job_id))
                     job = None
                 _failure(query, exc, bus.JOB_CLAIM)
                 return
@@ -391,20 +394,27 @@ class JobService:
                 _failure(query, exc, key)
 
     def _upload_part(self, job_id: str, worker: str, params: dict[str, str], data: bytes):
-        """Append one part of a checkpoint upload; the whole file (checked) after the last part."""
+        """Write one part of a checkpoint upload at its offset; the whole file (checked) after
+        the last part. A part sent again (its reply was lost, the ingest restarted) is written
+        again in place; a part after a gap is refused (the trainer starts the upload over). The
+        file lives in ``checkpoints/uploads/`` (not ``tmp/``, which a restart clears), so an
+        upload goes on across an ingest restart."""
         if not self.registry.holds(job_id, worker):
             return None, False
         part, parts = int(params["part"]), int(params["parts"])
-        path = self.store.tmp_dir / f"{job_id}.checkpoint.upload"
+        if not 0 <= part < parts:
+            raise ConfigError(f"checkpoint part {part} of {parts}")
+        uploads = self.registry.checkpoints_dir / "uploads"
+        uploads.mkdir(exist_ok=True)
+        path = uploads / f"{job_id}.upload"
         size = path.stat().st_size if path.exists() else 0
-        if part == 0:
-            size = 0
-        elif size != part * CHUNK_BYTES:
-            raise ConfigError(f"checkpoint part {part} out of order ({size} bytes received)")
-        if size + len(data) > MAX_ARCHIVE_BYTES:
+        offset = part * CHUNK_BYTES
+        if offset > size:
+            raise ConfigError(f"checkpoint part {part} after a gap ({size} bytes received): start at part 0")
+        if offset + len(data) > MAX_ARCHIVE_BYTES:
             raise ConfigError(f"checkpoint over {MAX_ARCHIVE_BYTES} bytes")
-        with path.open("r+b" if part else "wb") as f:
-            f.seek(size)
+        with path.open("r+b" if path.exists() else "wb") as f:
+            f.seek(offset)
             f.truncate()
             f.write(data)
             f.flush()
@@ -460,7 +470,11 @@ class JobService:
                 job_id = _named(key, "work/jobs/done")
                 params = bus.parse_parameters(str(query.parameters))
                 worker = params.get("worker", "")
-                if "error" in params:
+                if "release" in params:  # the trainer could not start it: not the job's fault
+                    released = self.registry.release(job_id, worker)
+                    log.warning("job %s given back by %s", job_id, worker)
+                    job = self.registry.job(job_id) if released else None
+                elif "error" in params:
                     body = query.payload.to_string() if query.payload is not None else ""
                     job = self.registry.finish(
                         job_id, worker, error=body or params["error"] or "training failed"

@@ -952,7 +952,10 @@ class JobRegistry:
                 )
             else:
                 self._register_candidate(conn, job_id, sha, len(policy), gate or {}, gate_config, now)
-        for path in self.checkpoints_dir.glob(f"{job_id}.*.tar"):
+        for path in [
+            *self.checkpoints_dir.glob(f"{job_id}.*.tar"),
+            self.checkpoints_dir / "uploads" / f"{job_id}.upload",
+        ]:
             path.unlink(missing_ok=True)
         return self.job(job_id)
 

@@ -57,6 +57,8 @@ from drarl_sumo.service.jobs import (
 log = logging.getLogger("drarl.service")
 #: Shortest pause between two progress reports without a checkpoint [s].
 REPORT_EVERY_S = 5.0
+#: Why a job's child was stopped when the store gave the job to another trainer.
+LOST = "lost the job"
 
 
 def _json_line(out: Any, obj: dict[str, Any]) -> None:
@@ -65,6 +67,13 @@ def _json_line(out: Any, obj: dict[str, Any]) -> None:
 
 
 # ================================================================================ the role
+def _verdict(answer: dict | None) -> str:
+    """A report's fate from the store's answer (None: an error reply or none at all)."""
+    if answer is None:
+        return "failed"
+    return "ok" if answer.get("accepted") else "lost"
+
+
 @dataclass
 class TrainerRole:
     """A trainer: one job at a time (see the module doc).
@@ -158,21 +167,28 @@ class TrainerRole:
 
     def _progress(
         self, job_id: str, frames: int, *, state: str | None = None, checkpoint: bytes | None = None
-    ) -> bool:
+    ) -> str:
+        """Report to the store: ``"ok"``, ``"lost"`` (the job is no longer this trainer's: stop
+        it) or ``"failed"`` (an error reply, or no answer for 10 min: the job goes on, and a
+        checkpoint is tried again at the next one)."""
         params = f"worker={self.name};frames={int(frames)}" + (f";state={state}" if state else "")
         if checkpoint is None:
-            answer = self._send(bus.job_progress_key(job_id), params)
-            return bool(answer and answer.get("accepted"))
+            return _verdict(self._send(bus.job_progress_key(job_id), params))
         sha = hashlib.sha256(checkpoint).hexdigest()
         parts = max(1, -(-len(checkpoint) // CHUNK_BYTES))
-        for i in range(parts):
-            chunk = checkpoint[i * CHUNK_BYTES : (i + 1) * CHUNK_BYTES]
-            answer = self._send(
-                bus.job_progress_key(job_id), f"{params};part={i};parts={parts};sha256={sha}", chunk
-            )
-            if not (answer and answer.get("accepted")):
-                return False
-        return True
+        verdict = "failed"
+        for _attempt in range(2):  # a part refused (a gap after an ingest restart): start over once
+            for i in range(parts):
+                chunk = checkpoint[i * CHUNK_BYTES : (i + 1) * CHUNK_BYTES]
+                answer = self._send(
+                    bus.job_progress_key(job_id), f"{params};part={i};parts={parts};sha256={sha}", chunk
+                )
+                verdict = _verdict(answer)
+                if verdict != "ok":
+                    break
+            if verdict != "failed":
+                return verdict
+        return verdict
 
     def _fetch(self, job_id: str, name: str, part: int = 0) -> bytes | None:
         """One input of the job held (a case, or a part of its checkpoint); None if refused."""
@@ -214,20 +230,14 @@ class TrainerRole:
             data = self._fetch(job_id, name)
             if data is None:
                 log.warning("trainer %s: job %s: input %s could not be fetched", self.name, job_id, name)
-                self._stop.wait(self.idle_s)
-                return True  # the lease runs out and the job goes back to the queue
+                return self._give_back(job_id)
             (folder / name).parent.mkdir(parents=True, exist_ok=True)
             (folder / name).write_bytes(data)
         if head.get("checkpoint"):
             data = self._fetch_checkpoint(job_id, head["checkpoint"])
             if data is None:
-                log.warning(
-                    "trainer %s: job %s: its checkpoint could not be fetched; giving it back",
-                    self.name,
-                    job_id,
-                )
-                self._stop.wait(self.idle_s)
-                return True  # the lease runs out and the job goes back to the queue
+                log.warning("trainer %s: job %s: its checkpoint could not be fetched", self.name, job_id)
+                return self._give_back(job_id)
             unpack_archive(data, folder / "run")
         (folder / "job.json").write_text(json.dumps(head, indent=1))
         log.info(
@@ -241,6 +251,9 @@ class TrainerRole:
         ok, detail = self._run_child(job_id, folder)
         if self._stop.is_set():
             log.warning("trainer %s: stopped during job %s (it goes back to the queue)", self.name, job_id)
+            return True
+        if detail == LOST:  # another trainer has it now: hand nothing in
+            log.warning("trainer %s: job %s is no longer ours; dropped", self.name, job_id)
             return True
         if ok:
             params = f"worker={self.name}"
@@ -266,6 +279,12 @@ class TrainerRole:
             shutil.rmtree(folder, ignore_errors=True)
         return True
 
+    def _give_back(self, job_id: str) -> bool:
+        """Release a job this trainer could not start (it goes back to the queue at once)."""
+        self._send(bus.job_done_key(job_id), f"worker={self.name};release")
+        self._stop.wait(self.idle_s)
+        return True
+
     def _run_child(self, job_id: str, folder: Path) -> tuple[bool, str]:
         """Run the job's child, relaying its events; ``(finished, why not)``."""
         cmd = [sys.executable, "-m", "drarl_sumo.service.trainer", str(folder), "--parent", str(os.getpid())]
@@ -285,21 +304,24 @@ class TrainerRole:
                     continue
                 kind = event.get("event")
                 now = time.monotonic()
+                report = None
                 if kind == "checkpoint":
                     path = folder / str(event["file"])
-                    data = path.read_bytes()
-                    if not self._progress(job_id, int(event["frames"]), checkpoint=data):
-                        log.warning("trainer %s: job %s is no longer ours", self.name, job_id)
-                        proc.kill()
-                        return False, "lost the job"
+                    report = self._progress(job_id, int(event["frames"]), checkpoint=path.read_bytes())
+                    if report == "failed":
+                        log.warning(
+                            "trainer %s: job %s: checkpoint not handed in (next one)", self.name, job_id
+                        )
                     path.unlink(missing_ok=True)
-                    last_report = now
                 elif kind == "evaluating":
-                    self._progress(job_id, int(event.get("frames", 0)), state="evaluating")
-                    last_report = now
+                    report = self._progress(job_id, int(event.get("frames", 0)), state="evaluating")
                 elif kind in ("metrics", "heartbeat") and now - last_report >= REPORT_EVERY_S:
-                    self._progress(job_id, int(event.get("frames", 0)))
+                    report = self._progress(job_id, int(event.get("frames", 0)))
+                if report is not None:
                     last_report = now
+                if report == "lost":
+                    proc.kill()
+                    return False, LOST
                 elif kind == "done":
                     done = True
             proc.wait()
