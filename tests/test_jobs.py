@@ -331,23 +331,32 @@ def test_a_trainer_given_a_relative_workdir_runs_its_jobs_where_it_was_started(t
     assert (tmp_path / "runs" / "trainer" / "jobs").is_dir()
 
 
-def test_every_nth_new_policy_failure_queues_an_automatic_job(tmp_path: Path) -> None:
+def test_every_nth_new_policy_failure_queues_an_automatic_job_across_restarts(tmp_path: Path) -> None:
+    import time
+
     from drarl_sumo.service.job_service import JobService
 
     with CaseStore(tmp_path / "store") as store:
-        for i in range(3):
-            _reasoned(store, f"pf-{i}")
+        _reasoned(store, "before")  # reasoned before automatic jobs were on: not counted
         session = _FakeSession()
         auto = {"net": "intersection", "limit": 1, "frames": 100}
+        time.sleep(0.01)
         svc = JobService(session, store, gate=GATE, retrain_every=2, auto_job=auto)
+        _reasoned(store, "pf-0")
         svc.on_reasoned("policy_failure")
+        _reasoned(store, "calm", verdict="casual")
         svc.on_reasoned("casual")  # the filter's casual cases are not what retraining is for
         assert svc.registry.jobs() == []
-        svc.on_reasoned("policy_failure")
-        (job,) = svc.registry.jobs()
+        restarted = JobService(session, store, gate=GATE, retrain_every=2, auto_job=auto)  # the count is kept
+        _reasoned(store, "pf-1")
+        restarted.on_reasoned("policy_failure")
+        (job,) = restarted.registry.jobs()
         assert job.auto
         assert job.spec["frames"] == 100
         assert session.puts == [f"drarl/events/jobs/{job.job_id}"]
+        _reasoned(store, "pf-2")
+        restarted.on_reasoned("policy_failure")
+        assert len(restarted.registry.jobs()) == 1  # the count starts again after the job
         with pytest.raises(ConfigError, match="frames"):
             JobService(session, store, retrain_every=1, auto_job={"frames": 0})
 
@@ -469,3 +478,36 @@ def test_held_out_cases_come_from_the_whole_store_and_one_case_per_id(registry: 
     assert [c["case_id"] for c in job.cases] == ["mine-0"]
     held = [(c["vehicle_id"], c["case_id"]) for c in job.heldout]
     assert sorted(held) == [("av-2", "other-0"), ("av-2", "other-1"), ("av-2", "other-2")]
+
+
+def test_a_checkpoint_upload_takes_a_part_sent_again_and_refuses_a_gap(tmp_path: Path, monkeypatch) -> None:
+    """Parts come one by one; a part whose reply was lost is sent again (written in place), a
+    part after a gap is refused (the trainer starts over), and the whole file must match."""
+    import hashlib
+
+    from drarl_sumo.service import job_service
+
+    monkeypatch.setattr(job_service, "CHUNK_BYTES", 4)
+    with CaseStore(tmp_path / "store") as store:
+        _reasoned(store, "pf-0")
+        svc = job_service.JobService(_FakeSession(), store, gate=GATE)
+        job = svc.registry.submit(JobSpec(net="intersection", limit=1, frames=100), GATE)
+        svc.registry.claim("t", 60)
+        data = b"0123456789"  # 3 parts of 4, 4, 2 bytes
+        sha = hashlib.sha256(data).hexdigest()
+
+        def part(i: int, worker: str = "t"):
+            params = {"part": str(i), "parts": "3", "sha256": sha}
+            return svc._upload_part(job.job_id, worker, params, data[i * 4 : (i + 1) * 4])
+
+        assert part(0) == (None, True)
+        assert part(1) == (None, True)
+        assert part(1) == (None, True)  # again: its reply was lost
+        with pytest.raises(ConfigError, match="after a gap"):
+            svc._upload_part(job.job_id, "t", {"part": "5", "parts": "6", "sha256": sha}, b"x")
+        assert part(0, worker="stranger") == (None, False)  # only the job's trainer may upload
+        path, ok = part(2)
+        assert ok
+        assert path.read_bytes() == data
+        assert svc.registry.progress(job.job_id, "t", 50, 60, checkpoint=path)
+        assert svc.registry.checkpoint_file(svc.registry.job(job.job_id)).read_bytes() == data

@@ -119,7 +119,8 @@ class JobService:
         if self.retrain_every:
             JobSpec.from_json(self.auto_job)  # a bad automatic job stops the start, not the 50th reason
         self.registry = JobRegistry(self.store)
-        self._new_failures = 0
+        if self.retrain_every:
+            self.registry.policy_failures_since_auto_job()  # counting starts now (kept in the store)
         self._count_lock = threading.Lock()
         s = self.session
         self._handles = [
@@ -168,15 +169,14 @@ class JobService:
         return job
 
     def on_reasoned(self, verdict: str) -> None:
-        """Count a new reason; every ``retrain_every`` policy failures queue an automatic job."""
+        """After a new reason: once ``retrain_every`` policy-failure reasons have landed since the
+        last automatic job (or since automatic jobs were first on), queue one. Counted from the
+        store, so an ingest restart loses no count."""
         if not self.retrain_every or verdict != "policy_failure":
             return
         with self._count_lock:
-            self._new_failures += 1
-            due = self._new_failures >= self.retrain_every
-            if due:
-                self._new_failures = 0
-        if due:
+            if self.registry.policy_failures_since_auto_job() < self.retrain_every:
+                return
             try:
                 self.submit(JobSpec.from_json(self.auto_job), auto=True)
             except DrarlError as exc:

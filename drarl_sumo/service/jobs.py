@@ -1048,6 +1048,22 @@ class JobRegistry:
                 ).fetchall()
         return [r[0] for r in rows]
 
+    def policy_failures_since_auto_job(self) -> int:
+        """Policy-failure reasons stored after the last automatic job was queued, or, before the
+        first one, after automatic jobs were first asked for (that moment is kept in ``meta``)."""
+        with self.store._tx() as conn:
+            conn.execute(
+                "INSERT OR IGNORE INTO meta (key, value) VALUES ('auto_jobs_since', ?)", (repr(time.time()),)
+            )
+            since = float(conn.execute("SELECT value FROM meta WHERE key = 'auto_jobs_since'").fetchone()[0])
+            last = conn.execute("SELECT MAX(created_at) FROM jobs WHERE auto = 1").fetchone()[0]
+            return int(
+                conn.execute(
+                    "SELECT COUNT(*) FROM reasons WHERE verdict = 'policy_failure' AND reasoned_at > ?",
+                    (max(since, last or 0.0),),
+                ).fetchone()[0]
+            )
+
     def counts(self) -> dict[str, int]:
         found = dict(self._query("SELECT state, COUNT(*) FROM jobs GROUP BY state"))
         return {s: int(found.get(s, 0)) for s in JOB_STATES}
