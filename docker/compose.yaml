@@ -81,6 +81,9 @@ services:
   trainer:
     <<: *drarl
     command: ["serve", "--config", "services/drarl.toml", "--role", "trainer", "--trainer-dir", "/var/lib/drarl-trainer"]
+    # the trainer credential (drarl-trainer: the job queue only), not the service's
+    env_file:
+      - ${DRARL_ETC:-/etc/drarl}/trainer.env
     volumes:
       - ../services:/opt/drarl/services:ro
       # The job folders of each trainer (scratch: the checkpoints live in the store).

@@ -62,6 +62,7 @@ USERS = {
     "service": Cred("svc", "svc-test-password-1", "ingest"),
     "analyst": Cred("ana", "ana-test-password-3", "analyst"),
     "operator": Cred("ops", "ops-test-password-5", "analyst"),
+    "trainer": Cred("trn", "trn-test-password-6", "trainer"),
 }
 #: What a forging vehicle session answers on drarl/reasons/**.
 FAKE_REASON = {"case_id": "forged", "verdict": "casual", "objects": [], "forged_by": "fleet"}
@@ -594,6 +595,35 @@ def test_a_vehicle_or_analyst_cannot_be_a_trainer(service, fleet, analyst) -> No
     assert not any("forged-trainer" in role for role in roles)
     assert any(role.startswith("trainer/") for role in roles)
     assert _ok(_replies(analyst, f"{bus.JOB_CLAIM}?worker=ana")) == []
+
+
+def test_a_trainer_credential_works_the_job_queue_and_nothing_else(service, analyst) -> None:
+    """The `trainer` subject: it may claim (the store answers: no job queued), hold a trainer
+    token; it may not publish, submit, read reasons, or answer policy queries with its own."""
+    with closing(_open(USERS["trainer"], service)) as trainer:
+        claim = list(trainer.get(f"{bus.JOB_CLAIM}?worker=trn-1", timeout=10.0))
+        assert len(claim) == 1
+        assert json.loads(claim[0].ok.attachment.to_bytes()) == {"job_id": None}
+        token = trainer.liveliness().declare_token(bus.alive_key("trainer", "trn-1"))
+        forged = trainer.declare_queryable(
+            f"{bus.PREFIX}/policies/**",
+            lambda q: (q.reply(q.key_expr, b'{"forged_by": "trainer"}'), q.drop()),
+        )
+        time.sleep(1.0)
+        roles = client.status(analyst)["roles"]
+        listed = _replies(analyst, f"{bus.PREFIX}/policies/*")
+        denied = {
+            "publish": _replies(trainer, bus.publish_key("intersection-v1") + "?force=1"),
+            "submit": _replies(trainer, bus.JOBS_SUBMIT, payload=b'{"net": "intersection"}'),
+            "reasons": _replies(trainer, bus.REASONS_ALL),
+            "status": _replies(trainer, bus.STATUS),
+        }
+        forged.undeclare()
+        token.undeclare()
+    assert any(role == "trainer/trn-1" for role in roles)
+    assert listed
+    assert not any(_is_forged(p) for _k, p in listed)
+    assert denied == {"publish": [], "submit": [], "reasons": [], "status": []}
 
 
 # ================================================================================== control
