@@ -215,3 +215,26 @@ def test_bad_jobs_get_an_error_reply_naming_the_problem(cluster) -> None:
     reply = next(iter(s.get(bus.JOBS_SUBMIT, payload=b"{not json", timeout=10.0)))
     assert reply.ok is None
     assert "not JSON" in reply.err.payload.to_string()
+
+
+def test_two_trainers_take_one_job_each(cluster) -> None:
+    s = cluster["session"]
+    jobs = [
+        client.submit_job(
+            s, {"net": "intersection", "limit": 1, "frames": 200, "seed": 10 + i, "retrain": SMALL}
+        )
+        for i in range(2)
+    ]
+    trainers = [_trainer(cluster, f"pair-{i}") for i in range(2)]
+    try:
+        finals = [client.wait_for_job(s, j["job_id"], timeout=300) for j in jobs]
+    finally:
+        for t in trainers:
+            assert t.stop() == 0, t.text()
+    assert all(f["state"] in ("published", "rejected") for f in finals), [f.get("error") for f in finals]
+    assert all(f["attempts"] == 1 for f in finals)
+    ran = [
+        [j["job_id"] for j in jobs if f"trainer {t.proc.pid}" in t.text() or j["job_id"] in t.text()]
+        for t in trainers
+    ]
+    assert sorted(len(r) for r in ran) == [1, 1], ran  # one job each, at the same time
