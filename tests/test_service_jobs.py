@@ -233,8 +233,5 @@ def test_two_trainers_take_one_job_each(cluster) -> None:
             assert t.stop() == 0, t.text()
     assert all(f["state"] in ("published", "rejected") for f in finals), [f.get("error") for f in finals]
     assert all(f["attempts"] == 1 for f in finals)
-    ran = [
-        [j["job_id"] for j in jobs if f"trainer {t.proc.pid}" in t.text() or j["job_id"] in t.text()]
-        for t in trainers
-    ]
+    ran = [[j["job_id"] for j in jobs if j["job_id"] in t.text()] for t in trainers]
     assert sorted(len(r) for r in ran) == [1, 1], ran  # one job each, at the same time
