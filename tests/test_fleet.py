@@ -291,7 +291,7 @@ def test_bus_config_merges_the_fleet_only_into_an_enabled_acl(etc) -> None:
     _add(etc, "vehicle-0001")
     router = bus.BusConfig(config_file=ZENOH_DIR / "router.json5", fleet=etc / "fleet.json")
     subjects = {s["id"] for s in _acl(router.zenoh_config())["subjects"]}
-    assert subjects == {"service", "analyst", "operator", "vehicle:vehicle-0001"}
+    assert subjects == {"service", "analyst", "operator", "trainer", "vehicle:vehicle-0001"}
     missing = bus.BusConfig(config_file=ZENOH_DIR / "router.json5", fleet=etc / "missing.json")
     with pytest.raises(ConfigError, match=f"fleet registry {etc / 'missing.json'}: no such file"):
         missing.zenoh_config()
