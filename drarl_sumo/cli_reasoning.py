@@ -202,25 +202,65 @@ def cmd_eval_reasoning(args: argparse.Namespace) -> int:
     from drarl_sumo.experiments.reasoning_eval import eval_reasoning, format_table, write_result
     from drarl_sumo.reasoning.cvae import load_predictor
 
+    if len(args.dir) > 1 and not args.sweep:
+        raise ConfigError("eval-reasoning: several folders only with --sweep (one folder's table otherwise)")
     path = resolve_predictor(args.predictor)
     model = load_predictor(path)
     radii = [None] + [r for r in args.radius if r is not None]
-    result = eval_reasoning(
-        args.dir,
-        model,
-        _reason_config(args, None),
-        radii=radii,
-        limit=args.limit,
-        progress=not args.quiet,
-        workers=args.workers,
-        predictor_path=path,
-    )
+    sweep = _sweep_points(args) if args.sweep else ()
+    results = [
+        eval_reasoning(
+            folder,
+            model,
+            _reason_config(args, None),
+            radii=radii,
+            limit=args.limit,
+            progress=not args.quiet,
+            workers=args.workers,
+            predictor_path=path,
+            sweep=sweep,
+        )
+        for folder in args.dir
+    ]
+    if args.sweep:
+        return _write_sweep(args, results, radii, sweep)
+    result = results[0]
     if args.out is not None:
         write_result(result, args.out)
     if args.json:
         print(json.dumps({k: v for k, v in result.items() if k != "cases"}))
     else:
         print(format_table(result))
+    return 0
+
+
+def _sweep_points(args: argparse.Namespace) -> tuple[tuple[float, int], ...]:
+    from drarl_sumo.experiments.reasoning_eval import SWEEP_E_O, SWEEP_PERSISTENCE
+
+    e_os = args.sweep_e_o or SWEEP_E_O
+    return tuple((e, p) for p in (args.sweep_persistence or SWEEP_PERSISTENCE) for e in sorted(e_os))
+
+
+def _write_sweep(args: argparse.Namespace, results: list, radii: list, sweep: tuple) -> int:
+    """The operating curve of ``--sweep``: a table on stdout; with ``--out DIR``, ``curve.json``,
+    ``curve.md`` and ``curve.png`` there."""
+    from drarl_sumo.durable import write_text_atomic
+    from drarl_sumo.experiments.reasoning_eval import format_curve, operating_curve, plot_curve
+
+    rows = operating_curve(results, radii, sweep)
+    table = format_curve(rows)
+    if args.json:
+        print(json.dumps(rows))
+    else:
+        print(table)
+    if args.out is not None:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        folders = [r["folder"] for r in results]
+        write_text_atomic(out / "curve.json", json.dumps({"folders": folders, "rows": rows}, indent=1))
+        write_text_atomic(out / "curve.md", table + "\n")
+        plot_curve(rows, out / "curve.png")
+        print(f"operating curve: {out / 'curve.md'}, {out / 'curve.png'}")
     return 0
 
 
@@ -330,8 +370,17 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     _add_limit_args(p)
     p.set_defaults(func=cmd_reason)
 
+    _add_eval_parser(sub, existing_dir, nonneg_int, positive_int)
+
+
+def _add_eval_parser(sub: argparse._SubParsersAction, existing_dir, nonneg_int, positive_int) -> None:
     p = sub.add_parser("eval-reasoning", help="reasons of a generated folder checked against labels.jsonl")
-    p.add_argument("dir", type=existing_dir, help="a `drarl generate` folder (labels.jsonl)")
+    p.add_argument(
+        "dir",
+        type=existing_dir,
+        nargs="+",
+        help="a `drarl generate` folder (labels.jsonl); several with --sweep",
+    )
     _add_reason_args(p, nonneg_int, positive_int)
     p.add_argument(
         "--radius",
@@ -342,7 +391,20 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--limit", type=positive_int, default=None, help="only the first N cases")
     p.add_argument("--workers", type=positive_int, default=1, help="processes (one torch thread each)")
-    p.add_argument("--out", default=None, help="write the full result (per-case rows too) as JSON")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="write the full result (per-case rows too) as JSON; with --sweep: a folder",
+    )
+    p.add_argument(
+        "--sweep",
+        action="store_true",
+        help="the operating curve: casual identification against reason recall / precision over e_o",
+    )
+    p.add_argument(
+        "--sweep-e-o", type=_probability, action="append", default=None, help="a threshold (repeatable)"
+    )
+    p.add_argument("--sweep-persistence", type=positive_int, action="append", default=None, help="repeatable")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_eval_reasoning)

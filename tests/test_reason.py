@@ -359,6 +359,53 @@ def test_eval_reasoning_against_labels(predictor, rush_case, tmp_path, capsys) -
     assert out["by_radius"]["all"]["casual"]["cases"] == 1
 
 
+def test_the_operating_curve_reuses_the_scores_and_spans_the_thresholds(
+    predictor, rush_case, tmp_path, capsys
+) -> None:
+    """--sweep: every (e_o, persistence) point from one scoring; the default point equals the
+    plain row, a persistence longer than any case flags nothing (all casual, recall 0), and the
+    files are written."""
+    from drarl_sumo.experiments.reasoning_eval import format_curve, operating_curve, sweep_key
+
+    casual = _case(_normal_objects(), "case-casual")
+    labels = [
+        CaseLabel("case-rush", "pedestrian_rush", "cases/rush.mcap", (ReasonObject("rusher", ONSET_S),)),
+        CaseLabel("case-casual", "casual", "cases/casual.mcap"),
+    ]
+    (tmp_path / "cases").mkdir()
+    write_case(rush_case, tmp_path / "cases/rush.mcap")
+    write_case(casual, tmp_path / "cases/casual.mcap")
+    write_labels(tmp_path / "labels.jsonl", labels)
+    sweep = ((FAST.e_o, 10_000), (FAST.e_o, FAST.persistence))
+    result = eval_reasoning(tmp_path, load_predictor(predictor), FAST, progress=False, sweep=sweep)
+    assert result["cases"][sweep_key(None, FAST.e_o, FAST.persistence)] == result["cases"]["all"]
+    rows = operating_curve([result], [None, 20.0], sweep)
+    assert len(rows) == 4
+    none_flagged = next(r for r in rows if r["persistence"] == 10_000 and r["radius"] == "all")
+    assert none_flagged["casual_casual"] == 1.0
+    assert none_flagged["recall"] == 0.0
+    default = next(r for r in rows if r["persistence"] == FAST.persistence and r["radius"] == "all")
+    assert default["recall"] == 1.0
+    assert f"| all | {FAST.e_o:g} | {FAST.persistence} | 100.0 % | 100.0 % / 100.0 % |" in format_curve(rows)
+    out = tmp_path / "curve"
+    argv = [
+        "eval-reasoning",
+        str(tmp_path),
+        str(tmp_path),
+        "--sweep",
+        "--sweep-e-o",
+        "1e-6",
+        "--sweep-persistence",
+        "2",
+    ]
+    rc = main([*argv, "--predictor", str(predictor), "--samples", "300", "--out", str(out), "--quiet"])
+    assert rc == 0
+    assert (out / "curve.png").stat().st_size > 10_000
+    assert len(json.loads((out / "curve.json").read_text())["rows"]) == 2  # 2 radii x 1 point
+    assert main(["eval-reasoning", str(tmp_path), str(tmp_path), "--predictor", str(predictor)]) == 2
+    assert "only with --sweep" in capsys.readouterr().err
+
+
 def test_summary_counts_false_flags_and_onset_errors() -> None:
     from drarl_sumo.reasoning.reason import ObjectReason
 

@@ -31,6 +31,15 @@ from drarl_sumo.reasoning.cvae import TrajectoryCVAE
 from drarl_sumo.reasoning.reason import ReasonConfig, filter_radius, score_pairs, split_reactions, trace_back
 
 POLICY_FAMILIES = ("pedestrian_rush", "cut_in", "pedestrian_rush_mild", "cut_in_mild")
+#: The families with a reason object (recall and precision) on the operating curve.
+REASON_FAMILIES = ("pedestrian_rush", "cut_in")
+#: The operating curve's thresholds and persistence rules (``--sweep``).
+SWEEP_E_O = (1e-8, 1e-7, 1e-6, 1e-5, 3e-5, 1e-4, 3e-4, 1e-3, 3e-3, 1e-2)
+SWEEP_PERSISTENCE = (1, 2, 3)
+#: The paper's identification rates of casual disengagements (Table II): with the 20 m filter,
+#: and without it; and issue 15's reason recall / precision target.
+PAPER_CASUAL = {"20m": 0.997, "all": 0.925}
+TARGET_RECALL = 0.95
 NOT_POLICY_FAMILIES = ("casual", "non_policy")
 ONSET_TOLERANCE_S = 1.0
 
@@ -88,8 +97,18 @@ def summarise(outcomes: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def sweep_key(radius_m: float | None, e_o: float, persistence: int) -> str:
+    """The row of one operating point: ``"20m e_o=0.0001 p=2"``."""
+    return f"{_radius_key(radius_m)} e_o={e_o:g} p={persistence}"
+
+
 def _case_rows(
-    folder: Path, label, model: TrajectoryCVAE, config: ReasonConfig, radii: Sequence[float | None]
+    folder: Path,
+    label,
+    model: TrajectoryCVAE,
+    config: ReasonConfig,
+    radii: Sequence[float | None],
+    sweep: Sequence[tuple[float, int]] = (),
 ) -> tuple[dict[str, dict[str, Any]], int]:
     from drarl_sumo.mcap_io import read_case
 
@@ -107,6 +126,11 @@ def _case_rows(
             rows[f"{_radius_key(r)} with-reactions"] = case_outcome(label, flagged)
         if config.persistence != 1 or config.reaction_radius_m is not None:  # the paper's rule, same scores
             rows[f"{_radius_key(r)} paper-rule"] = case_outcome(label, trace_back(case, near, config.e_o, 1))
+        for e_o, persistence in sweep:  # the operating curve: the same scores, other rules (e is e_o-free)
+            found, _ = split_reactions(
+                case, trace_back(case, near, e_o, persistence), config.reaction_radius_m
+            )
+            rows[sweep_key(r, e_o, persistence)] = case_outcome(label, found)
     return rows, int(scores.e.size)
 
 
@@ -123,8 +147,8 @@ def _worker_init(predictor_path: str, threads: int) -> None:
 
 
 def _worker_case(job: tuple) -> tuple[dict[str, dict[str, Any]], int]:
-    folder, label, config, radii = job
-    return _case_rows(folder, label, _WORKER["model"], config, radii)
+    folder, label, config, radii, sweep = job
+    return _case_rows(folder, label, _WORKER["model"], config, radii, sweep)
 
 
 def eval_reasoning(
@@ -137,6 +161,7 @@ def eval_reasoning(
     progress: bool = True,
     workers: int = 1,
     predictor_path: Path | str | None = None,
+    sweep: Sequence[tuple[float, int]] = (),
 ) -> dict[str, Any]:
     """Reason every labelled case of a ``drarl generate`` folder; compare with its labels.
 
@@ -149,6 +174,8 @@ def eval_reasoning(
         progress: show a tqdm bar.
         workers: processes (each loads ``predictor_path``, one torch thread); 1 runs here.
         predictor_path: the file ``model`` was loaded from (needed when ``workers > 1``).
+        sweep: ``(e_o, persistence)`` operating points also reported, per radius, on the same
+            scores (rows :func:`sweep_key`).
 
     Returns:
         ``{"folder", "settings", "by_radius": {"all"|"20m": {family: summary}}, "cases":
@@ -180,7 +207,7 @@ def eval_reasoning(
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
-        jobs = [(folder, label, config, tuple(radii)) for label in labels]
+        jobs = [(folder, label, config, tuple(radii), tuple(sweep)) for label in labels]
         with ctx.Pool(workers, initializer=_worker_init, initargs=(str(predictor_path), 1)) as pool:
             results = []
             for res in pool.imap(_worker_case, jobs, chunksize=4):
@@ -191,7 +218,7 @@ def eval_reasoning(
     else:
         results = []
         for label in labels:
-            results.append(_case_rows(folder, label, model, config, radii))
+            results.append(_case_rows(folder, label, model, config, radii, sweep))
             bar.update()
     bar.close()
     for rows, n in results:
@@ -247,3 +274,103 @@ def write_result(result: dict[str, Any], path: Path | str) -> Path:
     from drarl_sumo.durable import write_text_atomic
 
     return write_text_atomic(Path(path), json.dumps(result, indent=2))
+
+
+# ------------------------------------------------------------------------ the operating curve
+def operating_curve(
+    results: Sequence[dict[str, Any]],
+    radii: Sequence[float | None],
+    sweep: Sequence[tuple[float, int]],
+) -> list[dict[str, Any]]:
+    """One row per (radius, e_o, persistence) over the folders of ``results``: the casual
+    identification rate of each not-policy family, and recall / precision per reason family and
+    pooled over them (cases and flags summed)."""
+    rows = []
+    for r in radii:
+        for e_o, persistence in sweep:
+            key = sweep_key(r, e_o, persistence)
+            row: dict[str, Any] = {"radius": _radius_key(r), "e_o": e_o, "persistence": persistence}
+            found = cases = true_flags = flags = 0
+            for res in results:
+                for family, s in res["by_radius"].get(key, {}).items():
+                    if family in NOT_POLICY_FAMILIES:
+                        row[f"{family}_casual"] = s["casual_rate"]
+                    if family in REASON_FAMILIES:
+                        row[f"{family}_recall"] = s["recall"]
+                        row[f"{family}_precision"] = s["precision"]
+                        outcomes = [o for o in res["cases"][key] if o["family"] == family]
+                        found += sum(bool(o["found"]) for o in outcomes)
+                        cases += len(outcomes)
+                        true_flags += sum(o["true_flags"] for o in outcomes)
+                        flags += sum(o["true_flags"] + o["false_flags"] for o in outcomes)
+            row["recall"] = found / cases if cases else None
+            row["precision"] = true_flags / flags if flags else None
+            rows.append(row)
+    return rows
+
+
+def format_curve(rows: Sequence[dict[str, Any]]) -> str:
+    """The operating curve as a markdown table."""
+
+    def pct(v: Any) -> str:
+        return "-" if v is None else f"{100 * v:.1f} %"
+
+    cols = [c for c in ("casual_casual", "non_policy_casual") if any(c in r for r in rows)]
+    fams = [f for f in REASON_FAMILIES if any(f"{f}_recall" in r for r in rows)]
+    head = ["radius", "e_o", "persistence", *[c.split("_casual")[0] + " casual" for c in cols]]
+    head += [f"{f} recall / precision" for f in fams] + ["pooled recall / precision"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [r["radius"], f"{r['e_o']:g}", str(r["persistence"]), *[pct(r.get(c)) for c in cols]]
+        cells += [f"{pct(r.get(f + '_recall'))} / {pct(r.get(f + '_precision'))}" for f in fams]
+        cells.append(f"{pct(r['recall'])} / {pct(r['precision'])}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def plot_curve(
+    rows: Sequence[dict[str, Any]], png: Path | str, default: tuple[float, int] = (1e-4, 2)
+) -> Path:
+    """Casual identification against pooled recall (and precision), one line per radius and
+    persistence over ``e_o``; the paper's casual rates and the recall target marked."""
+    import matplotlib as mpl
+
+    mpl.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5), sharex=True)
+    groups = sorted({(r["radius"], r["persistence"]) for r in rows})
+    for radius, persistence in groups:
+        pts = [
+            r
+            for r in rows
+            if (r["radius"], r["persistence"]) == (radius, persistence) and "casual_casual" in r
+        ]
+        if not pts:
+            continue
+        xs = [p["casual_casual"] for p in pts]
+        for ax, metric in zip(axes, ("recall", "precision"), strict=True):
+            ys = [p[metric] if p[metric] is not None else float("nan") for p in pts]
+            (line,) = ax.plot(xs, ys, "o-", label=f"{radius}, persistence {persistence}", ms=4)
+            for p, x, y in zip(pts, xs, ys, strict=True):
+                if (p["e_o"], p["persistence"]) == default:
+                    ax.plot([x], [y], "*", ms=14, color=line.get_color())
+                if persistence == groups[0][1] or (p["e_o"], p["persistence"]) == default:
+                    ax.annotate(
+                        f"{p['e_o']:g}", (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points"
+                    )
+    for ax, metric in zip(axes, ("reason recall", "reason precision"), strict=True):
+        for radius, rate in PAPER_CASUAL.items():
+            ax.axvline(rate, color="grey", ls=":", lw=1)
+            ax.text(rate, 0.02, f" paper casual ({radius})", rotation=90, fontsize=7, color="grey")
+        ax.axhline(TARGET_RECALL, color="tab:red", ls="--", lw=1, label="target 95 %")
+        ax.set_xlabel("casual disengagements identified as casual")
+        ax.set_ylabel(f"{metric} (pedestrian_rush + cut_in)")
+        ax.set_ylim(0, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, loc="lower left")
+    axes[0].set_title("operating curve over e_o (* = the default: 1e-4, persistence 2)")
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return Path(png)
