@@ -49,31 +49,45 @@ def _wait(predicate, timeout: float, what: str):
 
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
+    """The module's router, ingest and (for the set-up) reasoner; every process a test starts
+    through :func:`_trainer` or by replacing ``cluster["ingest"]`` is stopped at the end, also when
+    a set-up step or a test fails (no `drarl serve` outlives the module)."""
     tmp = tmp_path_factory.mktemp("jobs")
     port = free_port()
     config = tmp / "serve.toml"
     config.write_text(GATE_TOML.replace("in_all = false", f'in_all = false\nworkdir = "{tmp / "trainer"}"'))
     data = tmp / "data"
-    router = Serve(["--role", "router", "--listen", endpoint(port)], tmp / "router.log")
-    router.wait_ready()
-    common = ["--connect", endpoint(port), "--config", str(config), "--data", str(data)]
-    ingest = Serve(["--role", "ingest", *common], tmp / "ingest.log")
-    reasoner = Serve(["--role", "reasoner", *common], tmp / "reasoner.log")
-    ingest.wait_ready()
-    reasoner.wait_ready()
-    s = _session(port)
-    # the sample the shipped predictor flags on the intersection (its rush sample it calls casual)
-    cases = case_variants(3, family="pedestrian_rush_mild", prefix="j")
-    for case_id, data_bytes in cases:
-        assert client.upload_bytes(s, data_bytes, case_id, "av-1").status == "stored"
-    done = client.wait_for_reasons(s, [c for c, _ in cases], "av-1", timeout=120)
-    assert all(d.get("verdict") == "policy_failure" for d in done.values()), done
-    reasoner.stop()
-    state = {"port": port, "config": config, "data": data, "tmp": tmp, "ingest": ingest, "session": s}
-    yield state
-    s.close()
-    state["ingest"].stop()
-    router.stop()
+    procs: list[Serve] = []
+    state = {"port": port, "config": config, "data": data, "tmp": tmp, "procs": procs}
+    try:
+        router = Serve(["--role", "router", "--listen", endpoint(port)], tmp / "router.log")
+        procs.append(router)
+        router.wait_ready()
+        common = ["--connect", endpoint(port), "--config", str(config), "--data", str(data)]
+        ingest = Serve(["--role", "ingest", *common], tmp / "ingest.log")
+        reasoner = Serve(["--role", "reasoner", *common], tmp / "reasoner.log")
+        procs.extend([ingest, reasoner])
+        ingest.wait_ready()
+        reasoner.wait_ready()
+        s = _session(port)
+        state.update(ingest=ingest, session=s)
+        # the sample the shipped predictor flags on the intersection (its rush sample it calls casual)
+        cases = case_variants(3, family="pedestrian_rush_mild", prefix="j")
+        for case_id, data_bytes in cases:
+            assert client.upload_bytes(s, data_bytes, case_id, "av-1").status == "stored"
+        done = client.wait_for_reasons(s, [c for c, _ in cases], "av-1", timeout=120)
+        assert all(d.get("verdict") == "policy_failure" for d in done.values()), done
+        reasoner.stop()
+        yield state
+    finally:
+        if "session" in state:
+            state["session"].close()
+        for proc in [*procs, state.get("ingest")]:
+            if proc is not None and proc.proc.poll() is None:
+                try:
+                    proc.stop(timeout=20.0)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
 
 
 def _trainer(cluster, name: str) -> Serve:
@@ -81,6 +95,7 @@ def _trainer(cluster, name: str) -> Serve:
         ["--role", "trainer", "--connect", endpoint(cluster["port"]), "--config", str(cluster["config"])],
         cluster["tmp"] / f"{name}.log",
     )
+    cluster["procs"].append(t)
     t.wait_ready()
     return t
 
