@@ -348,7 +348,14 @@ def cmd_generate(args: argparse.Namespace) -> int:
 
     n = args.n if args.n is not None else PAPER_SIZES.get(args.family, 100)
     report = generate(
-        args.family, n, args.seed, args.out, policy=args.policy, progress=not args.quiet, force=args.force
+        args.family,
+        n,
+        args.seed,
+        args.out,
+        policy=args.policy,
+        progress=not args.quiet,
+        force=args.force,
+        driver=args.driver,
     )
     r = report.to_json()
     print(
@@ -429,6 +436,12 @@ def _add_policy_parsers(sub: argparse._SubParsersAction, nets: tuple[str, ...]) 
     p.add_argument("--policy", default="original", help="the ego: 'original' or a policy.pt / run folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--force", action="store_true", help="replace the dataset in a non-empty --out")
+    p.add_argument(
+        "--driver",
+        choices=("instant", "human"),
+        default=None,
+        help="the safety driver: instant (the family's default) or human (a perception-reaction time)",
+    )
     p.set_defaults(func=cmd_generate)
 
     p = sub.add_parser(

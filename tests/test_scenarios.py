@@ -92,6 +92,10 @@ def test_case_ids_are_opaque_and_unique() -> None:
     }
     assert len(ids) == len(FAMILIES) * 2 * 20 * 2
     assert all(re.fullmatch(r"case-[0-9a-f]{16}", cid) for cid in ids)
+    # a human safety driver's dataset of the same seed has other ids (the service keeps both);
+    # the instant driver keeps the ids the datasets always had
+    assert opaque_case_id("cut_in", 1, 0, driver="human") != opaque_case_id("cut_in", 1, 0)
+    assert opaque_case_id("cut_in", 1, 0, driver="instant") == opaque_case_id("cut_in", 1, 0)
 
 
 def test_families_must_draw_what_their_actor_reads(tmp_path: Path) -> None:
@@ -139,6 +143,38 @@ def test_driver_takes_over_for_imminent_collisions_but_not_for_cars_behind() -> 
     tk = driver.check(5.0, ego, (10.0, 0.0), ahead, unperceived=frozenset({"car"}))
     assert tk is not None
     assert tk.kind == "non_policy"
+
+
+def test_a_human_driver_takes_over_one_reaction_time_after_the_trigger() -> None:
+    """The human-like driver (issue 15): the trigger is remembered, the takeover comes a drawn
+    perception-reaction time later, even if the danger has changed meanwhile; the instant driver
+    draws nothing and takes over at the trigger; a casual takeover is never delayed."""
+    ego = (0.0, 0.0, 0.0, 4.5, 1.8)
+    ahead = (("car",), _obj(12.0, 0.0))
+    gone = (("car",), _obj(40.0, 0.0))
+    human = DriverConfig(reaction="human")
+    draws = [human.draw_reaction_s(np.random.default_rng(s)) for s in range(400)]
+    assert 0.9 < float(np.median(draws)) < 1.1
+    assert min(draws) >= human.reaction_min_s
+    assert max(draws) <= human.reaction_max_s
+    driver = PseudoSafetyDriver(human, rng=np.random.default_rng(3))
+    delay = driver.reaction_s
+    assert driver.check(5.0, ego, (10.0, 0.0), ahead) is None  # seen, not yet acted on
+    assert driver.check(5.0 + delay - 0.05, ego, (10.0, 0.0), gone) is None
+    tk = driver.check(5.0 + delay, ego, (10.0, 0.0), gone)
+    assert tk is not None
+    assert (tk.kind, tk.object_id, tk.trigger_time_s) == ("policy_failure", "car", 5.0)
+    assert tk.time_s == pytest.approx(5.0 + delay)
+    rng = np.random.default_rng(7)
+    instant = PseudoSafetyDriver(DriverConfig(), rng=rng)
+    assert instant.reaction_s == 0.0
+    assert rng.standard_normal() == np.random.default_rng(7).standard_normal()  # no draw taken
+    assert instant.check(5.0, ego, (10.0, 0.0), ahead).time_s == 5.0
+    casual = PseudoSafetyDriver(human, casual_time_s=3.0, rng=np.random.default_rng(1))
+    none = ((), tuple(np.zeros(0) for _ in range(7)))
+    assert casual.check(3.0, ego, (10.0, 0.0), none).kind == "casual"
+    with pytest.raises(ConfigError, match="reaction"):
+        DriverConfig(reaction="sleepy")
 
 
 def test_occupancy_planner_stops_for_debris_in_the_corridor_only() -> None:

@@ -13,6 +13,19 @@ Three triggers, checked at every decision, in this order:
   over when an occupied cell lies in the ego's corridor closer than the distance it needs to stop
   comfortably (``v^2 / (2 b) + margin``).
 - ``casual``: a takeover at a given moment of normal driving (drawn by the scenario).
+
+The driver reacts at once by default (``reaction = "instant"``: the takeover is the moment a
+trigger fires). ``reaction = "human"`` gives it a perception-reaction time drawn once per episode
+from a lognormal distribution (median ``reaction_median_s``, log-sd ``reaction_log_sd``, clipped
+to ``[reaction_min_s, reaction_max_s]``): the takeover comes that long after the trigger first
+fired, and the policy drives on meanwhile (a collision inside that time still ends the case as
+a disengagement). The defaults follow the brake-reaction literature: Green (2000, "How long does
+it take to stop?", Transportation Human Factors 2(3)) puts fully expected signals at 0.70-0.75 s,
+unexpected but common ones at about 1.25 s and surprises at about 1.5 s; Summala (2000, the same
+issue) finds unalerted drivers braking for an obstacle at a time-to-collision of about 4 s after
+1.0-1.3 s on the road. A safety driver watches the road for exactly these events, so the median
+is 1.0 s, and the log-sd 0.3 puts 90 % of the draws in 0.61-1.64 s. A casual takeover is the
+driver's own decision, at its drawn moment: no delay.
 """
 
 from __future__ import annotations
@@ -28,6 +41,8 @@ from drarl_sumo.sim.geometry import box_corners, boxes_overlap
 
 #: Takeover kinds, in the order the driver checks them.
 TAKEOVER_KINDS = ("policy_failure", "non_policy", "casual")
+#: How the driver reacts (see the module doc).
+REACTIONS = ("instant", "human")
 
 
 @dataclass(frozen=True)
@@ -43,6 +58,11 @@ class DriverConfig:
         stop_decel_mps2: the comfortable deceleration the planner stops with [m/s^2].
         stop_margin_m: distance kept to an obstacle when stopped [m].
         corridor_margin_m: the corridor is the ego's width plus this on each side [m].
+        reaction: ``"instant"`` (the takeover when a trigger fires) or ``"human"`` (a drawn
+            perception-reaction time later; see the module doc).
+        reaction_median_s, reaction_log_sd: the lognormal reaction time's median [s] and the
+            standard deviation of its logarithm.
+        reaction_min_s, reaction_max_s: the draw is clipped to this range [s].
     """
 
     ttc_threshold_s: float = 1.0
@@ -54,11 +74,29 @@ class DriverConfig:
     stop_decel_mps2: float = 3.0
     stop_margin_m: float = 6.0
     corridor_margin_m: float = 0.3
+    reaction: str = "instant"
+    reaction_median_s: float = 1.0
+    reaction_log_sd: float = 0.3
+    reaction_min_s: float = 0.4
+    reaction_max_s: float = 2.5
 
     def __post_init__(self) -> None:
         for name in ("ttc_threshold_s", "horizon_s", "step_s", "cell_m", "grid_range_m", "stop_decel_mps2"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"DriverConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if self.reaction not in REACTIONS:
+            raise ConfigError(f"DriverConfig.reaction = {self.reaction!r} (one of {', '.join(REACTIONS)})")
+        if not (0 < self.reaction_min_s <= self.reaction_median_s <= self.reaction_max_s):
+            raise ConfigError("DriverConfig: need 0 < reaction_min_s <= reaction_median_s <= reaction_max_s")
+        if self.reaction_log_sd < 0:
+            raise ConfigError(f"DriverConfig.reaction_log_sd must be >= 0, got {self.reaction_log_sd!r}")
+
+    def draw_reaction_s(self, rng: np.random.Generator) -> float:
+        """One episode's perception-reaction time [s] (0 for the instant driver; no draw then)."""
+        if self.reaction == "instant":
+            return 0.0
+        t = self.reaction_median_s * math.exp(self.reaction_log_sd * float(rng.standard_normal()))
+        return float(min(max(t, self.reaction_min_s), self.reaction_max_s))
 
 
 @dataclass(frozen=True)
@@ -69,6 +107,7 @@ class Takeover:
     kind: str
     object_id: str | None = None
     ttc_s: float | None = None
+    trigger_time_s: float | None = None  # when the trigger fired (a human driver takes over later)
 
 
 def time_to_collision(
@@ -150,11 +189,32 @@ class PseudoSafetyDriver:
         casual_time_s: simulation time of a casual takeover (None: never).
     """
 
-    def __init__(self, config: DriverConfig | None = None, casual_time_s: float | None = None) -> None:
+    def __init__(
+        self,
+        config: DriverConfig | None = None,
+        casual_time_s: float | None = None,
+        rng: np.random.Generator | None = None,
+    ) -> None:
         self.config = config or DriverConfig()
         self.casual_time_s = casual_time_s
+        # drawn only for the human driver, so the instant driver leaves the scenario's draws as they were
+        self.reaction_s = self.config.draw_reaction_s(rng if rng is not None else np.random.default_rng(0))
+        self._pending: Takeover | None = None
 
-    def check(
+    def check(self, time_s: float, *args, **kwargs) -> Takeover | None:
+        """The takeover at this moment, or None (a human driver's comes ``reaction_s`` after its
+        first trigger; see :meth:`trigger` for the arguments)."""
+        if self._pending is None:
+            fired = self.trigger(time_s, *args, **kwargs)
+            if fired is None or self.reaction_s == 0.0 or fired.kind == "casual":
+                return fired
+            self._pending = fired
+        pending = self._pending
+        if time_s + 1e-9 < pending.time_s + self.reaction_s:
+            return None
+        return Takeover(time_s, pending.kind, pending.object_id, pending.ttc_s, trigger_time_s=pending.time_s)
+
+    def trigger(
         self,
         time_s: float,
         ego: tuple[float, float, float, float, float],
@@ -167,7 +227,7 @@ class PseudoSafetyDriver:
         debris: tuple[np.ndarray, ...] | None = None,
         unperceived: frozenset[str] = frozenset(),
     ) -> Takeover | None:
-        """The takeover at this moment, or None.
+        """What the driver sees at this moment that calls for a takeover, or None.
 
         Args:
             time_s: simulation time.

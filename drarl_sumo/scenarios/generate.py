@@ -57,6 +57,7 @@ class GenerateReport:
     attempts: int = 0
     accepted: int = 0
     rejected_outcomes: dict[str, int] = field(default_factory=dict)
+    driver: str = "instant"
 
     def reject(self, why: str) -> None:
         self.rejected_outcomes[why] = self.rejected_outcomes.get(why, 0) + 1
@@ -67,6 +68,7 @@ class GenerateReport:
             "n": self.n,
             "seed": self.seed,
             "policy": self.policy,
+            "driver": self.driver,
             "attempts": self.attempts,
             "accepted": self.accepted,
             "acceptance_rate": round(self.accepted / max(self.attempts, 1), 4),
@@ -74,12 +76,29 @@ class GenerateReport:
         }
 
 
-def opaque_case_id(family: str, seed: int, index: int, policy: str = "original") -> str:
+def opaque_case_id(
+    family: str, seed: int, index: int, policy: str = "original", driver: str = "instant"
+) -> str:
     """A case id that says nothing about the family (ground truth stays in ``labels.jsonl``), unique
-    across families, seeds and generating policies."""
+    across families, seeds, generating policies and safety drivers."""
     key = f"{family}/{seed}/{index}" if policy == "original" else f"{family}/{seed}/{index}/{policy}"
+    if driver != "instant":
+        key += f"/driver={driver}"
     digest = hashlib.sha256(key.encode()).hexdigest()
     return f"case-{digest[:16]}"
+
+
+def _with_driver(fam: Any, driver: str | None) -> Any:
+    """The family with its safety driver's reaction (``DriverConfig.reaction``) set, if given
+    (checked here, before any draw)."""
+    if driver is None:
+        return fam
+    from dataclasses import replace
+
+    from drarl_sumo.scenarios.driver import DriverConfig
+
+    DriverConfig(**{**fam.driver, "reaction": driver})
+    return replace(fam, driver={**fam.driver, "reaction": driver})
 
 
 def _policies(policy: str) -> Callable[[str], Any]:
@@ -105,6 +124,7 @@ def generate(
     max_attempts_per_case: int = 20,
     progress: bool = True,
     force: bool = False,
+    driver: str | None = None,
 ) -> GenerateReport:
     """Generate ``n`` cases of ``family`` into ``out`` (see the module docstring).
 
@@ -118,13 +138,14 @@ def generate(
     """
     from tqdm import tqdm
 
-    fam = load_family(family)
+    fam = _with_driver(load_family(family), driver)
+    reaction = str(fam.driver.get("reaction", "instant"))
     if n < 1:
         raise ConfigError(f"n must be >= 1, got {n!r}")
     out = _prepare_out(Path(out), force)
     rng = np.random.default_rng(seed)
     get_policy = _policies(policy)
-    report = GenerateReport(fam.name, n, seed, policy)
+    report = GenerateReport(fam.name, n, seed, policy, driver=reaction)
     labels: list[CaseLabel] = []
     envs: dict[tuple[str, str], ScenarioEnv] = {}
     bar = tqdm(total=n, desc=f"generate {fam.name}", unit="case", disable=not progress)
@@ -136,7 +157,7 @@ def generate(
                     f"(rejections: {report.rejected_outcomes}); the scenario does not make this "
                     "policy disengage"
                 )
-            case_id = opaque_case_id(fam.name, seed, len(labels), policy)
+            case_id = opaque_case_id(fam.name, seed, len(labels), policy, reaction)
             spec = ScenarioSpec.draw(fam, rng, case_id)
             pol = get_policy(spec.net)
             # one SUMO per process: reuse one env per (net, route); only one is open at a time

@@ -99,7 +99,7 @@ class ScenarioEnv(TrafficEnv):
             self._hidden = frozenset({self.debris_id})
         if "casual_after_s" in spec.params:
             casual_at = sim.time_s + float(spec.params["casual_after_s"])
-        self.safety_driver = PseudoSafetyDriver(self.driver_config, casual_time_s=casual_at)
+        self.safety_driver = PseudoSafetyDriver(self.driver_config, casual_time_s=casual_at, rng=rng)
 
     def _scripted_step(self) -> None:
         if self.actor is not None:
