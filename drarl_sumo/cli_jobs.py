@@ -22,21 +22,16 @@ def _session(args: argparse.Namespace):
     return _client_session(args)
 
 
-def _pct(value: Any) -> str:
-    try:
-        return f"{float(value):.1%}"
-    except (TypeError, ValueError):
-        return "n/a"
-
-
 def gate_table(gate: dict[str, Any] | None) -> str:
     """The gate's lines as a text table (what ``drarl job show`` and ``make run`` print)."""
+    from drarl_sumo.service.jobs import show_rate
+
     if not gate or not gate.get("lines"):
         return "gate: not run"
     rows = [f"{'gate line':<72} {'candidate':>10} {'parent':>8}  ok"]
     for ln in gate["lines"]:
         rows.append(
-            f"{ln['line']:<72} {_pct(ln['candidate']):>10} {_pct(ln['parent']):>8}  "
+            f"{ln['line']:<72} {show_rate(ln['candidate']):>10} {show_rate(ln['parent']):>8}  "
             f"{'yes' if ln['ok'] else 'NO'}"
         )
         if "lower_bound" in ln:

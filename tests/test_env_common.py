@@ -292,8 +292,13 @@ def test_object_features_scale_positions_and_velocities_and_pad_with_zeros() -> 
     # 10 m ahead driving north at 9 m/s, 25 m to the left (west) parked (closing at -3 m/s), and one
     # 80 m away (not observed)
     out = object_features(
-        ego, kinds, _arr(10.0, -15.0, 90.0), _arr(20.0, 10.0, 10.0), _arr(0.0, 0.0, 0.0),
-        _arr(9.0, 0.0, 0.0), cfg,
+        ego,
+        kinds,
+        _arr(10.0, -15.0, 90.0),
+        _arr(20.0, 10.0, 10.0),
+        _arr(0.0, 0.0, 0.0),
+        _arr(9.0, 0.0, 0.0),
+        cfg,
     )
     np.testing.assert_allclose(out[0], [10 / 50, 0.0, 6 / 15, 0.0, 1, 0, 0, 0, 1], atol=1e-6)
     np.testing.assert_allclose(out[1], [0.0, 25 / 50, -3 / 15, 0.0, 0, 0, 0, 1, 1], atol=1e-6)
@@ -309,8 +314,15 @@ def test_no_objects_give_all_zero_blocks() -> None:
 
 def test_object_exactly_at_the_radius_is_observed_just_beyond_is_not() -> None:
     cfg = ObservationConfig(k_nearest=2, radius_m=30.0)
-    out = object_features(_ego(), ("vehicle", "vehicle"), _arr(30.0, -30.001), _arr(0.0, 0.0),
-                          _arr(0.0, 0.0), _arr(0.0, 0.0), cfg)
+    out = object_features(
+        _ego(),
+        ("vehicle", "vehicle"),
+        _arr(30.0, -30.001),
+        _arr(0.0, 0.0),
+        _arr(0.0, 0.0),
+        _arr(0.0, 0.0),
+        cfg,
+    )
     assert out[:, 8].tolist() == [1.0, 0.0]
 
 
@@ -320,8 +332,13 @@ def test_observation_size_matches_build_observation(k: int) -> None:
     for n in (0, 2, 12):
         rng = np.random.default_rng(n)
         obs = build_observation(
-            _ego(), ("vehicle",) * n, rng.uniform(-20, 20, n), rng.uniform(-20, 20, n), np.zeros(n),
-            np.zeros(n), cfg,
+            _ego(),
+            ("vehicle",) * n,
+            rng.uniform(-20, 20, n),
+            rng.uniform(-20, 20, n),
+            np.zeros(n),
+            np.zeros(n),
+            cfg,
         )
         assert obs.shape == (observation_size(cfg),)
         assert observation_size(cfg) == EGO_FEATURES + k * OBJECT_FEATURES
@@ -331,8 +348,15 @@ def test_observation_size_matches_build_observation(k: int) -> None:
 def test_ego_block_layout() -> None:
     cfg = ObservationConfig(speed_ref_mps=12.0)
     ego = _ego(
-        vx=6.0, v_s=6.0, v_d=-1.0, d=0.75, s=50.0, route_length_m=200.0, next_junction_m=-10.0,
-        route_turn=-1.0, prev_action=(0.5, -0.25),
+        vx=6.0,
+        v_s=6.0,
+        v_d=-1.0,
+        d=0.75,
+        s=50.0,
+        route_length_m=200.0,
+        next_junction_m=-10.0,
+        route_turn=-1.0,
+        prev_action=(0.5, -0.25),
     )
     np.testing.assert_allclose(
         ego_features(ego, cfg), [0.5, -0.5, 0.5, 0.25, 1.0, -0.2, -1.0, 0.5, -0.25], atol=1e-6

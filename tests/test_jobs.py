@@ -300,6 +300,7 @@ class _FakeSession:
 
     def __init__(self) -> None:
         self.puts: list[str] = []
+        self.undeclared = 0
 
     def declare_subscriber(self, *_a):
         return self
@@ -317,7 +318,7 @@ class _FakeSession:
         return self
 
     def undeclare(self):
-        pass
+        self.undeclared += 1
 
 
 def test_a_trainer_given_a_relative_workdir_runs_its_jobs_where_it_was_started(tmp_path, monkeypatch) -> None:

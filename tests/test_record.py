@@ -63,8 +63,10 @@ def test_record_config_rejects_bad_values() -> None:
 
 @pytest.mark.sumo
 def test_same_seed_gives_the_same_case(recordings: dict) -> None:
-    for first, again in ((recordings["two_lane_road", 0], recordings["repeat", 0]),
-                         (recordings["intersection", 1], recordings["repeat", 1])):
+    for first, again in (
+        (recordings["two_lane_road", 0], recordings["repeat", 0]),
+        (recordings["intersection", 1], recordings["repeat", 1]),
+    ):
         assert cases_equal(first, again), f"{first.case_id} differs between two recordings"
         assert first.created_at == "2023-11-14T22:13:20+00:00"
 
@@ -76,9 +78,11 @@ def test_different_seeds_give_different_cases(recordings: dict) -> None:
         assert len({c.case_id for c in cases}) == len(SEEDS)
         for a, b in ((0, 1), (0, 2), (1, 2)):
             ca, cb = cases[a], cases[b]
-            same_objects = (ca.objects.ids == cb.objects.ids
-                            and ca.objects.valid.shape == cb.objects.valid.shape
-                            and np.array_equal(ca.objects.x, cb.objects.x, equal_nan=True))
+            same_objects = (
+                ca.objects.ids == cb.objects.ids
+                and ca.objects.valid.shape == cb.objects.valid.shape
+                and np.array_equal(ca.objects.x, cb.objects.x, equal_nan=True)
+            )
             assert not same_objects, f"{net}: seeds {a} and {b} give the same traffic"
 
 

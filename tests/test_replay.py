@@ -72,8 +72,18 @@ def _with_gap(case: Case, start: int, stop: int) -> Case:
     o = case.objects
     valid = o.valid.copy()
     valid[:, start:stop] = False
-    tracks = ObjectTracks(ids=o.ids, kinds=o.kinds, x=o.x, y=o.y, yaw=o.yaw, vx=o.vx, vy=o.vy,
-                          length_m=o.length_m, width_m=o.width_m, valid=valid)
+    tracks = ObjectTracks(
+        ids=o.ids,
+        kinds=o.kinds,
+        x=o.x,
+        y=o.y,
+        yaw=o.yaw,
+        vx=o.vx,
+        vy=o.vy,
+        length_m=o.length_m,
+        width_m=o.width_m,
+        valid=valid,
+    )
     return dataclasses.replace(case, objects=tracks).validate()
 
 
@@ -118,10 +128,13 @@ def measure_replay_accuracy() -> dict:
             "missing": missing,
             "teleports": teleports,
             "replay_case": replay_case(read, seed=seed).to_json(),
-            "gap": {"max_m": gap_rep.errors.max_m, "missing": gap_missing,
-                    "replayed_objects": len(gap_rep.errors.max_by_object),
-                    "present_in_gap": sorted({oid for ids in gap_present[40:50] for oid in ids}),
-                    "present_after_gap": sorted(set(gap_present[50]))},
+            "gap": {
+                "max_m": gap_rep.errors.max_m,
+                "missing": gap_missing,
+                "replayed_objects": len(gap_rep.errors.max_by_object),
+                "present_in_gap": sorted({oid for ids in gap_present[40:50] for oid in ids}),
+                "present_after_gap": sorted(set(gap_present[50])),
+            },
             "ids_at_50": sorted(read.objects.ids[i] for i in np.flatnonzero(read.objects.valid[:, 50])),
         }
     return out
@@ -187,9 +200,16 @@ def test_replay_rejects_a_case_of_another_net() -> None:
 # --- release on two_lane_road -------------------------------------------------------------------
 
 #: Parameters for the released car: a desired speed it cannot have had in the log (lane limit 13.89).
-RELEASE_DRIVER = DriverParams(desired_speed_mps=11.0, delta=4.0, time_gap_s=1.2, jam_distance_m=2.5,
-                              max_accel_mps2=2.0, comfort_decel_mps2=2.5, politeness=0.5,
-                              lc_threshold_mps2=0.1)
+RELEASE_DRIVER = DriverParams(
+    desired_speed_mps=11.0,
+    delta=4.0,
+    time_gap_s=1.2,
+    jam_distance_m=2.5,
+    max_accel_mps2=2.0,
+    comfort_decel_mps2=2.5,
+    politeness=0.5,
+    lc_threshold_mps2=0.1,
+)
 
 
 def measure_release_on_two_lane_road() -> dict:
@@ -199,18 +219,29 @@ def measure_release_on_two_lane_road() -> dict:
     _, case = _record_via_mcap("two_lane_road", 10.0, 0)
     o = case.objects
     candidates = [
-        i for i, kind in enumerate(o.kinds)
-        if kind == "vehicle" and o.valid[i, K - 1 : K + steps].all() and o.speed[i, K] > 2.0
-        and _free_ahead(case, i, K) and 40.0 < o.x[i, K] < 560.0
+        i
+        for i, kind in enumerate(o.kinds)
+        if kind == "vehicle"
+        and o.valid[i, K - 1 : K + steps].all()
+        and o.speed[i, K] > 2.0
+        and _free_ahead(case, i, K)
+        and 40.0 < o.x[i, K] < 560.0
     ]
     if not candidates:
         return {"car": None}
     static = next(i for i, kind in enumerate(o.kinds) if kind == "static" and o.valid[i, K : K + steps].all())
     car, parked = o.ids[candidates[0]], o.ids[static]
-    bikes = [o.ids[i] for i, kind in enumerate(o.kinds)
-             if kind == "cyclist" and o.valid[i, K - 1 : K + 1].all()]
-    out: dict = {"car": car, "bikes": bikes, "log_speed": float(o.speed[candidates[0], K]), "parked": parked,
-                 "parked_log": (float(o.x[static, K]), float(o.y[static, K])), "unknown_error": None}
+    bikes = [
+        o.ids[i] for i, kind in enumerate(o.kinds) if kind == "cyclist" and o.valid[i, K - 1 : K + 1].all()
+    ]
+    out: dict = {
+        "car": car,
+        "bikes": bikes,
+        "log_speed": float(o.speed[candidates[0], K]),
+        "parked": parked,
+        "parked_log": (float(o.x[static, K]), float(o.y[static, K])),
+        "unknown_error": None,
+    }
     with SumoSim(SimConfig(net="two_lane_road", seed=0)) as sim:
         rep = LogReplay(sim, case)
         for k in range(K):
@@ -317,8 +348,11 @@ def measure_release_on_first_appearance() -> dict:
     _, case = _record_via_mcap("two_lane_road", 10.0, 0)
     o = case.objects
     first = o.first_frames()
-    late = [i for i, kind in enumerate(o.kinds)
-            if kind == "vehicle" and 0 < first[i] < case.num_frames - 10 and o.speed[i, first[i]] > 5.0]
+    late = [
+        i
+        for i, kind in enumerate(o.kinds)
+        if kind == "vehicle" and 0 < first[i] < case.num_frames - 10 and o.speed[i, first[i]] > 5.0
+    ]
     if not late:
         return {"car": None}
     i = late[0]
@@ -355,8 +389,12 @@ def _junction_crossing(case: Case, i: int, offset: int) -> tuple[int, str, str] 
     it, when negative); None when the vehicle does not fit."""
     o = case.objects
     frames = np.flatnonzero(o.valid[i])
-    edges = [nearest_lane(case.net, float(o.x[i, k]), float(o.y[i, k]), "passenger",
-                          yaw=float(o.yaw[i, k])).edge_id for k in frames]
+    edges = [
+        nearest_lane(
+            case.net, float(o.x[i, k]), float(o.y[i, k]), "passenger", yaw=float(o.yaw[i, k])
+        ).edge_id
+        for k in frames
+    ]
     inside = [n for n, e in enumerate(edges) if e.startswith(":")]
     if not inside or edges[-1].startswith(":"):
         return None
@@ -375,8 +413,11 @@ def _release_plan(case: Case) -> dict[str, tuple[int, str, str]]:
     vehicles = [i for i, kind in enumerate(o.kinds) if kind == "vehicle"]
     plan: dict[str, tuple[int, str, str]] = {}
     for offset in (-10, 3):
-        fits = [(c, o.ids[i]) for i in vehicles
-                if o.ids[i] not in plan and (c := _junction_crossing(case, i, offset))]
+        fits = [
+            (c, o.ids[i])
+            for i in vehicles
+            if o.ids[i] not in plan and (c := _junction_crossing(case, i, offset))
+        ]
         if fits:
             crossing, first = min(fits)
             plan[first] = crossing
@@ -392,10 +433,15 @@ def measure_release_at_intersection() -> dict:
     if not plan:
         return {"cars": {}}
     K = min(k for k, _, _ in plan.values())
-    walkers = [o.ids[i] for i, kind in enumerate(o.kinds)
-               if kind == "pedestrian" and o.valid[i, K - 1 : K + 50].all() and o.speed[i, K] > 0.5]
-    cars = {car: {"K": k, "start_edge": start, "later_edge": later, "roads": []}
-            for car, (k, start, later) in plan.items()}
+    walkers = [
+        o.ids[i]
+        for i, kind in enumerate(o.kinds)
+        if kind == "pedestrian" and o.valid[i, K - 1 : K + 50].all() and o.speed[i, K] > 0.5
+    ]
+    cars = {
+        car: {"K": k, "start_edge": start, "later_edge": later, "roads": []}
+        for car, (k, start, later) in plan.items()
+    }
     tracks: dict[str, list] = {oid: [] for oid in [*cars, *walkers]}
     teleports: list[str] = []
     with SumoSim(SimConfig(net="intersection", seed=1)) as sim:
@@ -422,8 +468,13 @@ def measure_release_at_intersection() -> dict:
             teleports.extend(sim.teleported_ids())
     for car, c in cars.items():
         c["track"] = tracks[car][c["K"] - 1 :]  # from the last replayed frame on
-    return {"cars": cars, "walkers": walkers, "K": K,
-            "walker_tracks": {p: tracks[p][K - 1 :] for p in walkers}, "teleports": teleports}
+    return {
+        "cars": cars,
+        "walkers": walkers,
+        "K": K,
+        "walker_tracks": {p: tracks[p][K - 1 :] for p in walkers},
+        "teleports": teleports,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -466,8 +517,10 @@ def _heading_for_a_dead_end(case: Case, i: int, k: int, within_m: float = 12.0) 
     o = case.objects
     here = np.array([o.x[i, k], o.y[i, k]])
     heading = np.array([math.cos(o.yaw[i, k]), math.sin(o.yaw[i, k])])
-    return any(np.linalg.norm(end - here) < within_m and (end - here) @ heading > 0.0
-               for end in map(np.asarray, DEAD_ENDS))
+    return any(
+        np.linalg.norm(end - here) < within_m and (end - here) @ heading > 0.0
+        for end in map(np.asarray, DEAD_ENDS)
+    )
 
 
 def measure_release_towards_a_dead_end(seeds: list[int]) -> list[dict]:
@@ -480,9 +533,13 @@ def measure_release_towards_a_dead_end(seeds: list[int]) -> list[dict]:
         for i, kind in enumerate(o.kinds):
             if kind != "pedestrian":
                 continue
-            frames = [k for k in range(1, case.num_frames - 50)
-                      if o.valid[i, k - 1 : k + 51].all() and o.speed[i, k] > 0.5
-                      and _heading_for_a_dead_end(case, i, k)]
+            frames = [
+                k
+                for k in range(1, case.num_frames - 50)
+                if o.valid[i, k - 1 : k + 51].all()
+                and o.speed[i, k] > 0.5
+                and _heading_for_a_dead_end(case, i, k)
+            ]
             if not frames:
                 continue
             K, ped = frames[0], o.ids[i]

@@ -43,8 +43,12 @@ def test_argv_has_the_native_step_collision_options_and_files() -> None:
 
 
 def test_argv_passes_extra_files_and_options() -> None:
-    cfg = SimConfig(net="intersection", additional_files=("/tmp/x.add.xml",), extra_args=("--begin", "5"),
-                    collision_action="remove")
+    cfg = SimConfig(
+        net="intersection",
+        additional_files=("/tmp/x.add.xml",),
+        extra_args=("--begin", "5"),
+        collision_action="remove",
+    )
     argv = cfg.argv()
     assert "/tmp/x.add.xml" in _option(argv, "--additional-files").split(",")
     assert _option(argv, "--collision.action") == "remove"
@@ -59,8 +63,8 @@ def test_unknown_net_is_a_config_error() -> None:
 
 
 @pytest.mark.parametrize(
-    ("field", "value"), [("step_length_s", 0.0), ("step_length_s", 2.0), ("collision_action", "explode"),
-                         ("backend", "carla")]
+    ("field", "value"),
+    [("step_length_s", 0.0), ("step_length_s", 2.0), ("collision_action", "explode"), ("backend", "carla")],
 )
 def test_bad_config_values_name_the_field(field: str, value: object) -> None:
     with pytest.raises(ConfigError, match=field):
@@ -134,15 +138,27 @@ def measure_snapshot_centres() -> dict:
                     continue
                 j = idx[vid]
                 xf, yf = sim.ts.vehicle.getPosition(vid)
-                rows.append({
-                    "id": vid, "kind": snap.kinds[j], "time": snap.time_s,
-                    "x": float(snap.x[j]), "y": float(snap.y[j]), "yaw": float(snap.yaw[j]),
-                    "speed": float(snap.speed[j]), "vx": float(snap.vx[j]), "vy": float(snap.vy[j]),
-                    "length": float(snap.length[j]), "width": float(snap.width[j]),
-                    "xf": xf, "yf": yf, "angle": sim.ts.vehicle.getAngle(vid),
-                    "sumo_length": sim.ts.vehicle.getLength(vid), "sumo_speed": sim.ts.vehicle.getSpeed(vid),
-                    "sumo_lane": sim.ts.vehicle.getLaneID(vid),
-                })
+                rows.append(
+                    {
+                        "id": vid,
+                        "kind": snap.kinds[j],
+                        "time": snap.time_s,
+                        "x": float(snap.x[j]),
+                        "y": float(snap.y[j]),
+                        "yaw": float(snap.yaw[j]),
+                        "speed": float(snap.speed[j]),
+                        "vx": float(snap.vx[j]),
+                        "vy": float(snap.vy[j]),
+                        "length": float(snap.length[j]),
+                        "width": float(snap.width[j]),
+                        "xf": xf,
+                        "yf": yf,
+                        "angle": sim.ts.vehicle.getAngle(vid),
+                        "sumo_length": sim.ts.vehicle.getLength(vid),
+                        "sumo_speed": sim.ts.vehicle.getSpeed(vid),
+                        "sumo_lane": sim.ts.vehicle.getLaneID(vid),
+                    }
+                )
     return {"rows": rows}
 
 
@@ -205,16 +221,26 @@ def measure_ego_in_sumo() -> dict:
                     max_d = max(max_d, abs(ego.state.d))
                     swerve = 0.3 if 50 <= k < 80 else (-0.3 if 80 <= k < 110 else 0.0)
                     ego.apply(0.0, swerve)
-            out[f"{net}:{name}"] = {"errors": errors, "yaw_errors": yaw_errors, "lanes": sorted(lanes),
-                                    "in_snapshot": in_snapshot, "max_d": max_d}
+            out[f"{net}:{name}"] = {
+                "errors": errors,
+                "yaw_errors": yaw_errors,
+                "lanes": sorted(lanes),
+                "in_snapshot": in_snapshot,
+                "max_d": max_d,
+            }
     return out
 
 
 @pytest.mark.sumo
 def test_sumo_shows_the_ego_where_its_kinematics_put_it() -> None:
     out = run_isolated(measure_ego_in_sumo)
-    assert set(out) == {"intersection:straight", "intersection:left", "intersection:right",
-                        "two_lane_road:eastbound", "two_lane_road:westbound"}
+    assert set(out) == {
+        "intersection:straight",
+        "intersection:left",
+        "intersection:right",
+        "two_lane_road:eastbound",
+        "two_lane_road:westbound",
+    }
     for name, r in out.items():
         assert None not in r["errors"], f"{name}: the ego left the simulation"
         assert len(r["errors"]) == 250

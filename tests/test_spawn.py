@@ -28,8 +28,16 @@ from drarl_sumo.sim.spawn import (
 from drarl_sumo.sim.traffic import RandomTraffic, TrafficConfig
 
 #: A driver unlike the vType defaults in every parameter SUMO can be asked about.
-DRIVER = DriverParams(desired_speed_mps=9.0, delta=4.0, time_gap_s=1.7, jam_distance_m=3.5,
-                      max_accel_mps2=1.9, comfort_decel_mps2=2.3, politeness=0.3, lc_threshold_mps2=0.2)
+DRIVER = DriverParams(
+    desired_speed_mps=9.0,
+    delta=4.0,
+    time_gap_s=1.7,
+    jam_distance_m=3.5,
+    max_accel_mps2=1.9,
+    comfort_decel_mps2=2.3,
+    politeness=0.3,
+    lc_threshold_mps2=0.2,
+)
 
 
 def _box(snap: Snapshot, j: int) -> tuple[float, ...]:
@@ -109,12 +117,17 @@ def measure_followers_behind_debris() -> dict:
         apply_driver_params(sim, "tuned", DRIVER)
         sim.step()
         v = sim.ts.vehicle
-        getters = {"max_speed": v.getMaxSpeed("tuned"), "tau": v.getTau("tuned"),
-                   "min_gap": v.getMinGap("tuned"), "accel": v.getAccel("tuned"),
-                   "decel": v.getDecel("tuned"),
-                   "lc_cooperative": float(v.getParameter("tuned", "laneChangeModel.lcCooperative")),
-                   "lc_speed_gain": float(v.getParameter("tuned", "laneChangeModel.lcSpeedGain")),
-                   "plain_min_gap": v.getMinGap("plain"), "plain_tau": v.getTau("plain")}
+        getters = {
+            "max_speed": v.getMaxSpeed("tuned"),
+            "tau": v.getTau("tuned"),
+            "min_gap": v.getMinGap("tuned"),
+            "accel": v.getAccel("tuned"),
+            "decel": v.getDecel("tuned"),
+            "lc_cooperative": float(v.getParameter("tuned", "laneChangeModel.lcCooperative")),
+            "lc_speed_gain": float(v.getParameter("tuned", "laneChangeModel.lcSpeedGain")),
+            "plain_min_gap": v.getMinGap("plain"),
+            "plain_tau": v.getTau("plain"),
+        }
         gaps: dict[str, list[float]] = {"plain": [], "tuned": []}
         speeds: dict[str, list[float]] = {"plain": [], "tuned": []}
         debris_x: list[float] = []
@@ -131,8 +144,14 @@ def measure_followers_behind_debris() -> dict:
                 gaps[car].append(float(box_distance(_box(snap, a), _box(snap, b))))
                 speeds[car].append(float(snap.speed[a]))
             debris_x.append(float(snap.x[idx["debris_w"]]))
-    return {"getters": getters, "gaps": gaps, "speeds": speeds, "collisions": collisions, "kinds": kinds,
-            "debris_x": debris_x}
+    return {
+        "getters": getters,
+        "gaps": gaps,
+        "speeds": speeds,
+        "collisions": collisions,
+        "kinds": kinds,
+        "debris_x": debris_x,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -186,12 +205,27 @@ def measure_parked_car_and_through_traffic() -> dict:
             idx = snap.index()
             if "parked" in idx:
                 j = idx["parked"]
-                parked.append((snap.time_s, float(snap.x[j]), float(snap.y[j]), float(snap.speed[j]),
-                               sim.ts.vehicle.getLaneID("parked"), snap.kinds[j]))
+                parked.append(
+                    (
+                        snap.time_s,
+                        float(snap.x[j]),
+                        float(snap.y[j]),
+                        float(snap.speed[j]),
+                        sim.ts.vehicle.getLaneID("parked"),
+                        snap.kinds[j],
+                    )
+                )
             if "thru" in idx:
                 j = idx["thru"]
-                thru.append((snap.time_s, float(snap.x[j]), float(snap.y[j]), float(snap.speed[j]),
-                             sim.ts.vehicle.getLaneID("thru")))
+                thru.append(
+                    (
+                        snap.time_s,
+                        float(snap.x[j]),
+                        float(snap.y[j]),
+                        float(snap.speed[j]),
+                        sim.ts.vehicle.getLaneID("thru"),
+                    )
+                )
                 if "parked" in idx:
                     gaps.append(float(box_distance(_box(snap, j), _box(snap, idx["parked"]))))
             assert not sim.collisions()
@@ -233,8 +267,10 @@ def measure_random_traffic(net: str, seed: int, config: TrafficConfig, seconds: 
             collisions += len(sim.collisions())
             teleports += len(sim.teleported_ids())
             if k % 100 == 99:
-                samples[f"{snap.time_s:.1f}"] = [(oid, round(float(snap.x[j]), 6), round(float(snap.y[j]), 6))
-                                                 for j, oid in enumerate(snap.ids)]
+                samples[f"{snap.time_s:.1f}"] = [
+                    (oid, round(float(snap.x[j]), 6), round(float(snap.y[j]), 6))
+                    for j, oid in enumerate(snap.ids)
+                ]
     return {"counts": counts, "samples": samples, "collisions": collisions, "teleports": teleports}
 
 
@@ -254,15 +290,21 @@ def traffic_runs() -> dict:
     return run_isolated(measure_random_traffic_runs)
 
 
-_RUNS = [("intersection", TrafficConfig()), ("two_lane_road", TrafficConfig()),
-         ("two_lane_road_small", TrafficConfig(vehicles=4, cyclists=1, pedestrians=3, parked_cars=3,
-                                               max_new_per_check=1))]
+_RUNS = [
+    ("intersection", TrafficConfig()),
+    ("two_lane_road", TrafficConfig()),
+    (
+        "two_lane_road_small",
+        TrafficConfig(vehicles=4, cyclists=1, pedestrians=3, parked_cars=3, max_new_per_check=1),
+    ),
+]
 
 
 @pytest.mark.sumo
 @pytest.mark.parametrize(("run", "cfg"), _RUNS, ids=[r for r, _ in _RUNS])
-def test_random_traffic_keeps_populations_near_their_targets(traffic_runs: dict, run: str,
-                                                             cfg: TrafficConfig) -> None:
+def test_random_traffic_keeps_populations_near_their_targets(
+    traffic_runs: dict, run: str, cfg: TrafficConfig
+) -> None:
     out = traffic_runs[run]
     counts = out["counts"]
     assert len(counts) == 1200
@@ -312,8 +354,10 @@ def test_debris_is_still_from_its_first_step() -> None:
     assert np.ptp(out["x"]) < 1e-6
 
 
-@pytest.mark.parametrize(("field", "value"), [("vehicles", -1), ("pedestrians", -2),
-                                              ("max_new_per_check", -1), ("check_interval_s", 0.0)])
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("vehicles", -1), ("pedestrians", -2), ("max_new_per_check", -1), ("check_interval_s", 0.0)],
+)
 def test_traffic_config_rejects_bad_values(field: str, value: float) -> None:
     with pytest.raises(ConfigError, match=field):
         TrafficConfig(**{field: value})

@@ -42,37 +42,28 @@ from drarl_sumo.service.jobs import (
     JobRegistry,
     JobSpec,
 )
+from drarl_sumo.service.server import _json_bytes, _reply_error, _reply_failure, _reply_json
 
 log = logging.getLogger("drarl.service")
 #: How long a trainer may go without a progress report before its job goes back to the queue [s].
 DEFAULT_JOB_LEASE_S = 900.0
 
 
-def _json_bytes(obj: Any) -> bytes:
-    return json.dumps(obj, separators=(",", ":")).encode()
+def _reply_payload(query, key: str, meta: Any, payload: bytes) -> None:
+    """A reply whose payload is bytes (an archive, a case) and whose attachment is ``meta``'s JSON."""
+    query.reply(key, payload, attachment=_json_bytes(meta))
 
 
-def _reply_json(query, key: str, obj: Any, payload: bytes | None = None) -> None:
-    import zenoh
-
-    if payload is None:
-        query.reply(key, _json_bytes(obj), encoding=zenoh.Encoding.APPLICATION_JSON)
-    else:
-        query.reply(key, payload, attachment=_json_bytes(obj))
-
-
-def _reply_error(query, message: str, **extra: Any) -> None:
-    import zenoh
-
-    with contextlib.suppress(Exception):
-        query.reply_err(_json_bytes({"error": message, **extra}), encoding=zenoh.Encoding.APPLICATION_JSON)
-
-
-def _failure(query, exc: BaseException, key: str) -> None:
-    if not isinstance(exc, DrarlError):
-        log.error("%s: internal error", key, exc_info=exc)
-    message = str(exc) if isinstance(exc, DrarlError) else f"internal error: {type(exc).__name__}: {exc}"
-    _reply_error(query, message, key=key)
+def _selector(query, allowed: tuple[str, ...], states: tuple[str, ...]) -> tuple[dict[str, str], str | None]:
+    """A listing's selector parameters (only ``allowed`` ones) and its ``state`` (checked), if any."""
+    params = bus.parse_parameters(str(query.parameters))
+    unknown = sorted(set(params) - set(allowed))
+    if unknown:
+        raise ConfigError(f"unknown selector parameters {unknown} ({', '.join(allowed)})")
+    state = params.get("state") or None
+    if state is not None and state not in states:
+        raise ConfigError(f"state = {state!r} (one of {', '.join(states)})")
+    return params, state
 
 
 def _named(key: str, prefix: str) -> str:
@@ -212,13 +203,7 @@ class JobService:
                         return
                     _reply_json(query, bus.job_key(job_id), job.to_json())
                     return
-                params = bus.parse_parameters(str(query.parameters))
-                unknown = sorted(set(params) - {"state", "limit"})
-                if unknown:
-                    raise ConfigError(f"unknown selector parameters {unknown} (state, limit)")
-                state = params.get("state") or None
-                if state is not None and state not in JOB_STATES:
-                    raise ConfigError(f"state = {state!r} (one of {', '.join(JOB_STATES)})")
+                params, state = _selector(query, ("state", "limit"), JOB_STATES)
                 try:
                     limit = int(params.get("limit", "1000"))
                 except ValueError:
@@ -226,7 +211,7 @@ class JobService:
                 for job in self.registry.jobs(state=state, limit=max(1, limit)):
                     _reply_json(query, bus.job_key(job.job_id), job.to_json())
             except Exception as exc:
-                _failure(query, exc, key)
+                _reply_failure(query, exc, key)
 
     # ------------------------------------------------------------------ policies keys
     def _on_policies(self, query) -> None:
@@ -236,17 +221,17 @@ class JobService:
                 rest = key[len(f"{bus.PREFIX}/policies/") :]
                 if rest.startswith("current/"):
                     net = bus.parse_one(key, "policies/current")
-                    if net is None:
-                        for rec in self.registry.policies(state="published"):
-                            cur = self.registry.current(rec.net)
-                            if cur is not None and cur.version == rec.version:
-                                _reply_json(query, bus.current_policy_key(rec.net), rec.to_json())
+                    if net is None:  # drarl/policies/current/*: each net's current version
+                        for each in sorted({p.net for p in self.registry.policies(state="published")}):
+                            cur = self.registry.current(each)
+                            if cur is not None:
+                                _reply_json(query, bus.current_policy_key(each), cur.to_json())
                         return
                     rec = self.registry.current(net)
                     if rec is None:
                         _reply_error(query, f"net {net!r} has no published policy", net=net)
                         return
-                    _reply_json(
+                    _reply_payload(
                         query,
                         bus.current_policy_key(net),
                         rec.to_json(),
@@ -259,21 +244,15 @@ class JobService:
                     if rec is None:
                         _reply_error(query, "unknown policy version", version=version)
                         return
-                    _reply_json(
+                    _reply_payload(
                         query, bus.policy_key(version), rec.to_json(), self.registry.policy_bytes(version)
                     )
                     return
-                params = bus.parse_parameters(str(query.parameters))
-                unknown = sorted(set(params) - {"net", "state"})
-                if unknown:
-                    raise ConfigError(f"unknown selector parameters {unknown} (net, state)")
-                state = params.get("state") or None
-                if state is not None and state not in POLICY_STATES:
-                    raise ConfigError(f"state = {state!r} (one of {', '.join(POLICY_STATES)})")
+                params, state = _selector(query, ("net", "state"), POLICY_STATES)
                 for rec in self.registry.policies(net=params.get("net") or None, state=state):
                     _reply_json(query, bus.policy_key(rec.version), rec.to_json())
             except Exception as exc:
-                _failure(query, exc, key)
+                _reply_failure(query, exc, key)
 
     def _on_publish(self, query) -> None:
         with query:
@@ -291,7 +270,7 @@ class JobService:
                 )
                 _reply_json(query, bus.publish_key(version), rec.to_json())
             except Exception as exc:
-                _failure(query, exc, key)
+                _reply_failure(query, exc, key)
                 return
         if rec.job_id:
             self._event(self.registry.job(rec.job_id))
@@ -360,7 +339,7 @@ class JobService:
                         self.registry.requeue_worker(worker, job.job_id)
                         self._event(self.registry.job(job.job_id))
                     job = None
-                _failure(query, exc, bus.JOB_CLAIM)
+                _reply_failure(query, exc, bus.JOB_CLAIM)
                 return
         log.info("job %s claimed by %s (attempt %d)", job.job_id, worker, job.attempts)
         self._event(job)
@@ -391,7 +370,7 @@ class JobService:
                     f.seek(part * CHUNK_BYTES)
                     query.reply(key, f.read(CHUNK_BYTES))
             except Exception as exc:
-                _failure(query, exc, key)
+                _reply_failure(query, exc, key)
 
     def _upload_part(self, job_id: str, worker: str, params: dict[str, str], data: bytes):
         """Write one part of a checkpoint upload at its offset; the whole file (checked) after
@@ -459,7 +438,7 @@ class JobService:
                 if ok and before is not None and state is not None and state != before.state:
                     changed = self.registry.job(job_id)
             except Exception as exc:
-                _failure(query, exc, key)
+                _reply_failure(query, exc, key)
         self._event(changed)
 
     def _on_done(self, query) -> None:
@@ -491,7 +470,7 @@ class JobService:
                     query, key, {"accepted": job is not None, **({"job": job.to_json()} if job else {})}
                 )
             except Exception as exc:
-                _failure(query, exc, key)
+                _reply_failure(query, exc, key)
                 return
         if job is not None:
             log.info("job %s %s (candidate %s)", job.job_id, job.state, job.candidate_version)

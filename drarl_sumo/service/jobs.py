@@ -416,18 +416,19 @@ def failing_lines(lines: Sequence[Mapping[str, Any]]) -> list[str]:
     for ln in lines:
         if not ln["ok"]:
             out.append(
-                f"{ln['line']}: candidate {_show_rate(ln['candidate'])}, parent {_show_rate(ln['parent'])}"
+                f"{ln['line']}: candidate {show_rate(ln['candidate'])}, parent {show_rate(ln['parent'])}"
             )
     if not any(ln["line"].startswith("held-out pass") for ln in lines):
         out.append("no held-out case: the gate has nothing to compare on")
     return out
 
 
-def _show_rate(value: Any) -> str:
+def show_rate(value: Any) -> str:
+    """A rate as a percentage (``n/a`` for nan or a non-number)."""
     try:
         v = float(value)
     except (TypeError, ValueError):
-        return str(value)
+        return "n/a"
     return "n/a" if math.isnan(v) else f"{v:.1%}"
 
 

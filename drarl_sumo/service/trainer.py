@@ -337,12 +337,6 @@ class TrainerRole:
 
 
 # ================================================================================ the child
-def _die_with_parent(parent: int) -> None:
-    from drarl_sumo.service.worker import _die_with_parent as die
-
-    die(parent)
-
-
 def _pack_checkpoint(run: Path, dest: Path) -> None:
     """The run folder's resumable state (checkpoint, its buffer, the normal-driving buffer,
     metrics, config, current policy) as one archive, written atomically."""
@@ -560,6 +554,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--parent", type=int, default=os.getppid())
     parser.add_argument("--mild-cache", type=Path, required=True)
     args = parser.parse_args(argv)
+    from drarl_sumo.service.worker import _die_with_parent  # the reasoning worker's, the same need
+
     _die_with_parent(args.parent)
     out = os.fdopen(os.dup(1), "wb")  # the events' own descriptor; library prints go to job.log
     os.dup2(2, 1)
