@@ -331,16 +331,20 @@ def test_reason_cli_names_a_missing_predictor(rush_case, tmp_path, capsys) -> No
     assert "none.pt" in capsys.readouterr().err
 
 
-def test_eval_reasoning_against_labels(predictor, rush_case, tmp_path, capsys) -> None:
-    casual = _case(_normal_objects(), "case-casual")
+def _labelled_folder(folder, rush_case) -> None:
+    """A `drarl generate`-like folder: the rush case and a casual one, with their labels."""
     labels = [
         CaseLabel("case-rush", "pedestrian_rush", "cases/rush.mcap", (ReasonObject("rusher", ONSET_S),)),
         CaseLabel("case-casual", "casual", "cases/casual.mcap"),
     ]
-    (tmp_path / "cases").mkdir()
-    write_case(rush_case, tmp_path / "cases/rush.mcap")
-    write_case(casual, tmp_path / "cases/casual.mcap")
-    write_labels(tmp_path / "labels.jsonl", labels)
+    (folder / "cases").mkdir()
+    write_case(rush_case, folder / "cases/rush.mcap")
+    write_case(_case(_normal_objects(), "case-casual"), folder / "cases/casual.mcap")
+    write_labels(folder / "labels.jsonl", labels)
+
+
+def test_eval_reasoning_against_labels(predictor, rush_case, tmp_path, capsys) -> None:
+    _labelled_folder(tmp_path, rush_case)
     result = eval_reasoning(tmp_path, load_predictor(predictor), FAST, progress=False)
     rush = result["by_radius"]["all"]["pedestrian_rush"]
     assert rush["recall"] == 1.0
@@ -367,15 +371,7 @@ def test_the_operating_curve_reuses_the_scores_and_spans_the_thresholds(
     files are written."""
     from drarl_sumo.experiments.reasoning_eval import format_curve, operating_curve, sweep_key
 
-    casual = _case(_normal_objects(), "case-casual")
-    labels = [
-        CaseLabel("case-rush", "pedestrian_rush", "cases/rush.mcap", (ReasonObject("rusher", ONSET_S),)),
-        CaseLabel("case-casual", "casual", "cases/casual.mcap"),
-    ]
-    (tmp_path / "cases").mkdir()
-    write_case(rush_case, tmp_path / "cases/rush.mcap")
-    write_case(casual, tmp_path / "cases/casual.mcap")
-    write_labels(tmp_path / "labels.jsonl", labels)
+    _labelled_folder(tmp_path, rush_case)
     sweep = ((FAST.e_o, 10_000), (FAST.e_o, FAST.persistence))
     result = eval_reasoning(tmp_path, load_predictor(predictor), FAST, progress=False, sweep=sweep)
     assert result["cases"][sweep_key(None, FAST.e_o, FAST.persistence)] == result["cases"]["all"]
