@@ -390,14 +390,24 @@ def test_leases_expire_and_renew_extends_them(store: CaseStore) -> None:
     assert store.renew("av-1", short.case_id, "w1") is False
 
 
-def _claim_until_empty(root: str, worker: str, barrier: object, out: object) -> None:
-    """Child process of the two-process test: claim from its own CaseStore until nothing is left."""
+def _claim_until_empty(
+    root: str, worker: str, barrier: object, mine: object, theirs: object, out: object
+) -> None:
+    """Child process of the two-process test: claim from its own CaseStore until nothing is left.
+
+    After its first claim it waits for the other process's first claim, so both surely take part
+    however the OS schedules them (CI once saw 60 / 0: SQLite's busy handler backs off up to
+    100 ms, and a waiter can miss every gap of a claimer that pauses 1 ms between claims).
+    """
     got = []
     with CaseStore(root) as store:
         barrier.wait()
         while (claim := store.claim(worker)) is not None:
             got.append(claim.case_id)
-            time.sleep(0.001)  # let the other process in between claims
+            if len(got) == 1:
+                mine.set()
+                theirs.wait(timeout=30)
+            time.sleep(0.005)  # let the other process in between claims
     out.put((worker, got))
 
 
@@ -407,7 +417,14 @@ def test_two_processes_never_claim_the_same_case(tmp_path: Path) -> None:
         ids = fill(store, 60)
     ctx = multiprocessing.get_context("spawn")
     barrier, out = ctx.Barrier(2), ctx.Queue()
-    procs = [ctx.Process(target=_claim_until_empty, args=(str(root), f"w{i}", barrier, out)) for i in (1, 2)]
+    first_claims = (ctx.Event(), ctx.Event())
+    procs = [
+        ctx.Process(
+            target=_claim_until_empty,
+            args=(str(root), f"w{i + 1}", barrier, first_claims[i], first_claims[1 - i], out),
+        )
+        for i in (0, 1)
+    ]
     for p in procs:
         p.start()
     results = dict(out.get(timeout=60) for _ in procs)
