@@ -152,7 +152,14 @@ def _reason_config(args: argparse.Namespace, radius: float | None):
         extra["vehicle_min_kernel_std_m"] = args.vehicle_kernel_std
     if hasattr(args, "reaction_radius"):  # absent: the ReasonConfig default
         extra["reaction_radius_m"] = args.reaction_radius
-    return ReasonConfig(samples=args.samples, e_o=args.e_o, radius_m=radius, seed=args.seed, **extra)
+    return ReasonConfig(
+        samples=args.samples,
+        e_o=args.e_o,
+        radius_m=radius,
+        seed=args.seed,
+        calibrated=args.calibration,
+        **extra,
+    )
 
 
 def _plot_path(base: Path, case_id: str, many: bool) -> Path:
@@ -270,6 +277,24 @@ def cmd_predictor_calibrate(args: argparse.Namespace) -> int:
     from drarl_sumo.reasoning.calibrate import calibrate, format_calibration
 
     torch.set_num_threads(1)
+    if args.fit is not None:
+        from drarl_sumo.reasoning.calibrate import fit_calibration
+
+        fitted = fit_calibration(
+            args.history,
+            resolve_predictor(args.predictor),
+            samples=args.samples,
+            max_pairs_per_kind=args.max_pairs,
+            min_pairs=args.min_pairs,
+            seed=args.seed,
+            vehicle_min_kernel_std_m=args.vehicle_kernel_std,
+            split=args.split or "all",
+            progress=not args.quiet,
+        )
+        fitted.save(args.fit)
+        groups = ", ".join(f"{k} {g.pairs}" for k, g in sorted(fitted.groups.items()))
+        print(f"tail calibration ({groups} normal pairs) written to {args.fit}")
+        return 0
     result = calibrate(
         args.history,
         resolve_predictor(args.predictor),
@@ -277,6 +302,8 @@ def cmd_predictor_calibrate(args: argparse.Namespace) -> int:
         max_pairs=args.max_pairs,
         seed=args.seed,
         vehicle_min_kernel_std_m=args.vehicle_kernel_std,
+        split=args.split or "val",
+        steps=args.steps,
         progress=not args.quiet,
     )
     if args.json:
@@ -293,6 +320,12 @@ def _add_reason_args(p: argparse.ArgumentParser, nonneg_int, positive_int) -> No
     p.add_argument("--seed", type=nonneg_int, default=0)
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
     _add_kernel_arg(p)
+    p.add_argument(
+        "--calibration",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="use the predictor's tail calibration (calibration.json next to it) when it has one",
+    )
     p.add_argument(
         "--reaction-radius",
         dest="reaction_radius",
@@ -350,8 +383,40 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--predictor", default=None, help="predictor.pt or its folder (default: the shipped one)")
     p.add_argument("--samples", type=positive_int, default=1000)
-    p.add_argument("--max-pairs", type=positive_int, default=20000, help="validation pairs scored")
+    p.add_argument(
+        "--max-pairs",
+        type=positive_int,
+        default=20000,
+        help="pairs scored per step (with --fit: per kind and step)",
+    )
     p.add_argument("--seed", type=nonneg_int, default=0)
+    p.add_argument(
+        "--split",
+        choices=("val", "all"),
+        default=None,
+        help="the predictor's validation episodes (default) or every episode (default with --fit): "
+        "for histories of a seed the predictor never trained on",
+    )
+    p.add_argument(
+        "--steps",
+        type=positive_int,
+        nargs="+",
+        default=None,
+        help="prediction steps measured (default: gamma; the reasoning also tests 1 before d)",
+    )
+    p.add_argument(
+        "--fit",
+        default=None,
+        metavar="FILE",
+        help="fit the tail calibration on these pairs and write it (calibration.json next to the "
+        "predictor makes it the predictor's)",
+    )
+    p.add_argument(
+        "--min-pairs",
+        type=positive_int,
+        default=1000,
+        help="with --fit: a kind and step with fewer pairs keeps the raw score (default 1000)",
+    )
     _add_kernel_arg(p)
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true")

@@ -457,6 +457,64 @@ def test_calibration_on_held_out_normal_history(predictor, tmp_path, capsys) -> 
     assert "1e-04" in out
 
 
+def test_a_fitted_tail_calibration_becomes_the_predictors_and_flags_at_e_o(
+    predictor, rush_case, tmp_path, capsys
+) -> None:
+    import shutil
+
+    from drarl_sumo.history import HistoryWriter
+    from drarl_sumo.reasoning.calibrate import calibrate
+
+    for name, seed in (("fit", 7), ("measure", 8)):
+        with HistoryWriter(tmp_path / name) as w:
+            for ep in _episodes(seed, 30):
+                w.add(ep)
+    folder = tmp_path / "predictor"
+    folder.mkdir()
+    shutil.copy(predictor, folder / "predictor.pt")  # the module's predictor stays uncalibrated
+    args = ["predictor", "calibrate", "--predictor", str(folder), "--samples", "300", "--quiet"]
+    fit_args = ["--history", str(tmp_path / "fit"), "--max-pairs", "600", "--min-pairs", "100"]
+    assert main([*args, *fit_args, "--fit", str(folder / "calibration.json")]) == 0
+    assert "tail calibration (pedestrian@1" in capsys.readouterr().out
+    model = load_predictor(folder / "predictor.pt")
+    assert set(model.calibration.groups) == {f"{k}@{s}" for k in ("pedestrian", "vehicle") for s in (1, 2)}
+    assert load_predictor(predictor).calibration is None
+
+    # other normal pairs: the calibrated score flags about the share e_o, the raw one does not
+    result = calibrate(
+        [tmp_path / "measure"],
+        folder / "predictor.pt",
+        samples=300,
+        max_pairs=600,
+        split="all",
+        steps=(2, 1),
+        progress=False,
+    )
+    for step in ("1", "2"):
+        rates = {r["e_o"]: r["rate"] for r in result["steps"][step]["calibrated"]["all"]["table"]}
+        assert 0.1 / 2.5 < rates[0.1] < 0.1 * 2.5, (step, rates)
+        assert rates[0.01] < 0.05
+    assert main([*args, "--history", str(tmp_path / "measure"), "--split", "all", "--max-pairs", "50"]) == 0
+    assert "calibrated e" in capsys.readouterr().out
+
+    config = ReasonConfig(samples=300, radius_m=None, e_o=0.01)
+    reason = reason_case(rush_case, model, config)
+    assert [o.id for o in reason.objects] == ["rusher"]
+    n = min(g.pairs for g in model.calibration.groups.values())
+    assert reason.scores.e.min() >= 1 / (n + 1) - 1e-12  # p-values: nothing below the conformal floor
+    raw = reason_case(rush_case, model, dataclasses.replace(config, calibrated=False))
+    assert raw.scores.e.min() < reason.scores.e.min()
+    assert reason_case(_case(_normal_objects(), "case-casual"), model, config).verdict == "casual"
+    with pytest.raises(ConfigError, match=r"samples.*--no-calibration"):
+        reason_case(rush_case, model, dataclasses.replace(config, samples=200))
+    path = write_case(rush_case, tmp_path / "rush.mcap")
+    base = ["reason", str(path), "--predictor", str(folder), "--samples", "300", "--radius", "none", "--json"]
+    assert main([*base, "--samples", "200"]) == 2
+    assert "--no-calibration" in capsys.readouterr().err
+    assert main([*base, "--samples", "200", "--no-calibration"]) == 0
+    assert json.loads(capsys.readouterr().out)["verdict"] == "policy_failure"
+
+
 def test_the_last_second_is_tested_at_the_logged_step(predictor, rush_case) -> None:
     model = load_predictor(predictor)
     gamma = model.config.gamma

@@ -623,6 +623,7 @@ class TrajectoryCVAE(nn.Module):
         super().__init__()
         self.config = CVAEConfig() if config is None else config
         self.features = features
+        self.calibration = None  # a reasoning.tail.TailCalibration, set by load_predictor
         cfg = self.config
         Hh, Hn, E, Z, Hl, Hd = (
             cfg.history_hidden,
@@ -1089,7 +1090,8 @@ def load_predictor(path: Path | str) -> TrajectoryCVAE:
     """The predictor saved by :func:`fit` / :func:`save_predictor`, in eval mode.
 
     The returned model's ``config`` and ``features`` are the saved ones; ``model.metrics``
-    holds the saved held-out metrics (or None).
+    holds the saved held-out metrics (or None), ``model.calibration`` the tail calibration in
+    ``calibration.json`` next to the file (or None).
 
     Raises:
         FileNotFoundError: no such file.
@@ -1112,6 +1114,11 @@ def load_predictor(path: Path | str) -> TrajectoryCVAE:
     except RuntimeError as exc:
         raise ConfigError(f"predictor {path}: state_dict does not match its config ({exc})") from None
     model.metrics = payload.get("metrics")
+    # the tail calibration fitted for this predictor (reasoning/tail.py), if any
+    from drarl_sumo.reasoning.tail import CALIBRATION_FILE, TailCalibration
+
+    sibling = path.parent / CALIBRATION_FILE
+    model.calibration = TailCalibration.load(sibling) if sibling.is_file() else None
     return model.eval()
 
 

@@ -71,6 +71,10 @@ class ReasonConfig:
             flagged object's, within this distance of it [m], is reported as a reaction to it
             (:func:`split_reactions`), not as a reason; None keeps every flagged object a
             reason (the paper).
+        calibrated: replace ``e`` by its p-value among held-out normal pairs of the same kind
+            and prediction step when the predictor has a tail calibration
+            (:mod:`~drarl_sumo.reasoning.tail`; ``calibration.json`` next to ``predictor.pt``),
+            so ``e_o`` is the per-pair false-alarm rate. False: the predictor's raw ``e``.
     """
 
     samples: int = 1000
@@ -84,6 +88,7 @@ class ReasonConfig:
     short_horizon: bool = True
     persistence: int = 2
     reaction_radius_m: float | None = 20.0
+    calibrated: bool = True
 
     def __post_init__(self) -> None:
         for name, minimum in (("samples", 2), ("n_draws", 8), ("chunk", 1), ("seed", 0), ("persistence", 1)):
@@ -107,6 +112,16 @@ class ReasonConfig:
                 and value > 0
             ):
                 raise ConfigError(f"ReasonConfig.{name} = {value!r} (must be > 0, or None for no filter)")
+
+    def test_settings(self) -> dict[str, Any]:
+        """The settings ``e`` depends on (a tail calibration must have been fitted with them)."""
+        vehicle = self.vehicle_min_kernel_std_m
+        return {
+            "samples": self.samples,
+            "n_draws": self.n_draws,
+            "min_kernel_std_m": float(self.min_kernel_std_m),
+            "vehicle_min_kernel_std_m": None if vehicle is None else float(vehicle),
+        }
 
     def kernel_floor_m(self, kind_index: np.ndarray) -> np.ndarray:
         """The smallest kernel standard deviation [m] of each pair, by its kind (:data:`KINDS`)."""
@@ -206,6 +221,7 @@ def score_pairs(
     feats = {k: v[idx] for k, v in feats.items()}
     step, target = step[idx], target[idx]
     e, samples = score_samples(model, feats, step, target, config, keep_samples=keep_samples)
+    e = calibrated_scores(model, config, e, feats["kind_index"], step)
     real = points_to_world(target[:, None, :], feats["origin"], feats["frame_yaw"])[:, 0]
     return PairScores(
         object_row=feats["object"],
@@ -260,6 +276,18 @@ def score_samples(
     if not keep_samples:
         return e, None
     return e, np.concatenate(kept) if kept else np.zeros((0, config.samples, 2), np.float32)
+
+
+def calibrated_scores(
+    model: TrajectoryCVAE, config: ReasonConfig, e: np.ndarray, kind_index: np.ndarray, step: np.ndarray
+) -> np.ndarray:
+    """``e`` as the test compares it with ``e_o``: the predictor's tail calibration applied
+    when it has one and ``config.calibrated`` (else the raw scores)."""
+    calibration = getattr(model, "calibration", None)
+    if not config.calibrated or calibration is None:
+        return e
+    calibration.check_settings(config.test_settings())
+    return calibration.apply(e, kind_index, step, KINDS)
 
 
 def _horizons(
