@@ -382,7 +382,8 @@ def test_the_operating_curve_reuses_the_scores_and_spans_the_thresholds(
     assert none_flagged["recall"] == 0.0
     default = next(r for r in rows if r["persistence"] == FAST.persistence and r["radius"] == "all")
     assert default["recall"] == 1.0
-    assert f"| all | {FAST.e_o:g} | {FAST.persistence} | 100.0 % | 100.0 % / 100.0 % |" in format_curve(rows)
+    line = f"| raw | all | {FAST.e_o:g} | {FAST.persistence} | 100.0 % | 100.0 % / 100.0 % |"
+    assert line in format_curve(rows)
     out = tmp_path / "curve"
     argv = [
         "eval-reasoning",
@@ -507,6 +508,29 @@ def test_a_fitted_tail_calibration_becomes_the_predictors_and_flags_at_e_o(
     assert reason_case(_case(_normal_objects(), "case-casual"), model, config).verdict == "casual"
     with pytest.raises(ConfigError, match=r"samples.*--no-calibration"):
         reason_case(rush_case, model, dataclasses.replace(config, samples=200))
+    # the evaluation and the operating curve report the raw scores of the same pairs next to them
+    from drarl_sumo.experiments.reasoning_eval import operating_curve
+
+    labelled = tmp_path / "labelled"
+    labelled.mkdir()
+    _labelled_folder(labelled, rush_case)
+    sweep = ((0.01, 2), (0.01, 10_000))
+    both = eval_reasoning(labelled, model, config, progress=False, sweep=sweep)
+    assert both["settings"]["calibrated"] is True
+    plain = eval_reasoning(
+        labelled, load_predictor(predictor), dataclasses.replace(config, calibrated=False), progress=False
+    )
+    assert plain["settings"]["calibrated"] is False
+    for key, outcomes in plain["cases"].items():
+        assert both["cases"][f"raw {key}"] == outcomes
+    assert both["by_radius"]["all"]["pedestrian_rush"]["recall"] == 1.0
+    rows = operating_curve([both], [None], sweep)
+    assert [(r["scores"], r["persistence"]) for r in rows] == [
+        ("calibrated", 2),
+        ("calibrated", 10_000),
+        ("raw", 2),
+        ("raw", 10_000),
+    ]
     path = write_case(rush_case, tmp_path / "rush.mcap")
     base = ["reason", str(path), "--predictor", str(folder), "--samples", "300", "--radius", "none", "--json"]
     assert main([*base, "--samples", "200"]) == 2

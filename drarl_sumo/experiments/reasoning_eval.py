@@ -17,6 +17,7 @@ on the same scores (rows ``"<radius> paper-rule"``).
 
 from __future__ import annotations
 
+import itertools
 import json
 from collections import defaultdict
 from collections.abc import Sequence
@@ -97,6 +98,9 @@ def summarise(outcomes: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+RAW_PREFIX = "raw "  # rows on the predictor's own scores, next to the calibrated ones
+
+
 def sweep_key(radius_m: float | None, e_o: float, persistence: int) -> str:
     """The row of one operating point: ``"20m e_o=0.0001 p=2"``."""
     return f"{_radius_key(radius_m)} e_o={e_o:g} p={persistence}"
@@ -117,20 +121,24 @@ def _case_rows(
         raise ConfigError(f"{label.file}: case id {case.case_id!r} but labelled {label.case_id!r}")
     scores = score_pairs(case, model, config)
     rows = {}
-    for r in radii:
-        near = filter_radius(scores, r)
-        flagged = trace_back(case, near, config.e_o, config.persistence)
-        reasons, _ = split_reactions(case, flagged, config.reaction_radius_m)
-        rows[_radius_key(r)] = case_outcome(label, reasons)
-        if config.reaction_radius_m is not None:  # every flagged object counted as a reason
-            rows[f"{_radius_key(r)} with-reactions"] = case_outcome(label, flagged)
-        if config.persistence != 1 or config.reaction_radius_m is not None:  # the paper's rule, same scores
-            rows[f"{_radius_key(r)} paper-rule"] = case_outcome(label, trace_back(case, near, config.e_o, 1))
-        for e_o, persistence in sweep:  # the operating curve: the same scores, other rules (e is e_o-free)
-            found, _ = split_reactions(
-                case, trace_back(case, near, e_o, persistence), config.reaction_radius_m
-            )
-            rows[sweep_key(r, e_o, persistence)] = case_outcome(label, found)
+    # calibrated scores: every row again on the predictor's own scores ("raw ..."), same pairs
+    variants = [("", scores)] + ([(RAW_PREFIX, scores.raw())] if scores.e_raw is not None else [])
+    for prefix, scored in variants:
+        for r in radii:
+            near = filter_radius(scored, r)
+            flagged = trace_back(case, near, config.e_o, config.persistence)
+            reasons, _ = split_reactions(case, flagged, config.reaction_radius_m)
+            key = prefix + _radius_key(r)
+            rows[key] = case_outcome(label, reasons)
+            if config.reaction_radius_m is not None:  # every flagged object counted as a reason
+                rows[f"{key} with-reactions"] = case_outcome(label, flagged)
+            if config.persistence != 1 or config.reaction_radius_m is not None:  # the paper's rule
+                rows[f"{key} paper-rule"] = case_outcome(label, trace_back(case, near, config.e_o, 1))
+            for e_o, persistence in sweep:  # the operating curve: same scores, other rules (e is e_o-free)
+                found, _ = split_reactions(
+                    case, trace_back(case, near, e_o, persistence), config.reaction_radius_m
+                )
+                rows[prefix + sweep_key(r, e_o, persistence)] = case_outcome(label, found)
     return rows, int(scores.e.size)
 
 
@@ -239,6 +247,7 @@ def eval_reasoning(
             "min_kernel_std_m": config.min_kernel_std_m,
             "vehicle_min_kernel_std_m": config.vehicle_min_kernel_std_m,
             "reaction_radius_m": config.reaction_radius_m,
+            "calibrated": bool(config.calibrated and getattr(model, "calibration", None) is not None),
         },
         "by_radius": {k: summarise(v) for k, v in outcomes.items()},
         "cases": dict(outcomes),
@@ -282,30 +291,38 @@ def operating_curve(
     radii: Sequence[float | None],
     sweep: Sequence[tuple[float, int]],
 ) -> list[dict[str, Any]]:
-    """One row per (radius, e_o, persistence) over the folders of ``results``: the casual
+    """One row per (scores, radius, e_o, persistence) over the folders of ``results``: the casual
     identification rate of each not-policy family, and recall / precision per reason family and
-    pooled over them (cases and flags summed)."""
+    pooled over them (cases and flags summed). ``scores`` is ``calibrated`` and ``raw`` (the
+    same pairs, the predictor's own scores) when the predictor has a tail calibration, else
+    ``raw`` only."""
+    calibrated = all(res["settings"].get("calibrated") for res in results)
+    variants = [("calibrated", ""), ("raw", RAW_PREFIX)] if calibrated else [("raw", "")]
     rows = []
-    for r in radii:
-        for e_o, persistence in sweep:
-            key = sweep_key(r, e_o, persistence)
-            row: dict[str, Any] = {"radius": _radius_key(r), "e_o": e_o, "persistence": persistence}
-            found = cases = true_flags = flags = 0
-            for res in results:
-                for family, s in res["by_radius"].get(key, {}).items():
-                    if family in NOT_POLICY_FAMILIES:
-                        row[f"{family}_casual"] = s["casual_rate"]
-                    if family in REASON_FAMILIES:
-                        row[f"{family}_recall"] = s["recall"]
-                        row[f"{family}_precision"] = s["precision"]
-                        outcomes = [o for o in res["cases"][key] if o["family"] == family]
-                        found += sum(bool(o["found"]) for o in outcomes)
-                        cases += len(outcomes)
-                        true_flags += sum(o["true_flags"] for o in outcomes)
-                        flags += sum(o["true_flags"] + o["false_flags"] for o in outcomes)
-            row["recall"] = found / cases if cases else None
-            row["precision"] = true_flags / flags if flags else None
-            rows.append(row)
+    for (name, prefix), r, (e_o, persistence) in itertools.product(variants, radii, sweep):
+        key = prefix + sweep_key(r, e_o, persistence)
+        row: dict[str, Any] = {
+            "scores": name,
+            "radius": _radius_key(r),
+            "e_o": e_o,
+            "persistence": persistence,
+        }
+        found = cases = true_flags = flags = 0
+        for res in results:
+            for family, s in res["by_radius"].get(key, {}).items():
+                if family in NOT_POLICY_FAMILIES:
+                    row[f"{family}_casual"] = s["casual_rate"]
+                if family in REASON_FAMILIES:
+                    row[f"{family}_recall"] = s["recall"]
+                    row[f"{family}_precision"] = s["precision"]
+                    outcomes = [o for o in res["cases"][key] if o["family"] == family]
+                    found += sum(bool(o["found"]) for o in outcomes)
+                    cases += len(outcomes)
+                    true_flags += sum(o["true_flags"] for o in outcomes)
+                    flags += sum(o["true_flags"] + o["false_flags"] for o in outcomes)
+        row["recall"] = found / cases if cases else None
+        row["precision"] = true_flags / flags if flags else None
+        rows.append(row)
     return rows
 
 
@@ -317,11 +334,12 @@ def format_curve(rows: Sequence[dict[str, Any]]) -> str:
 
     cols = [c for c in ("casual_casual", "non_policy_casual") if any(c in r for r in rows)]
     fams = [f for f in REASON_FAMILIES if any(f"{f}_recall" in r for r in rows)]
-    head = ["radius", "e_o", "persistence", *[c.split("_casual")[0] + " casual" for c in cols]]
+    head = ["scores", "radius", "e_o", "persistence", *[c.split("_casual")[0] + " casual" for c in cols]]
     head += [f"{f} recall / precision" for f in fams] + ["pooled recall / precision"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        cells = [r["radius"], f"{r['e_o']:g}", str(r["persistence"]), *[pct(r.get(c)) for c in cols]]
+        cells = [r.get("scores", "raw"), r["radius"], f"{r['e_o']:g}", str(r["persistence"])]
+        cells += [pct(r.get(c)) for c in cols]
         cells += [f"{pct(r.get(f + '_recall'))} / {pct(r.get(f + '_precision'))}" for f in fams]
         cells.append(f"{pct(r['recall'])} / {pct(r['precision'])}")
         lines.append("| " + " | ".join(cells) + " |")
@@ -339,23 +357,25 @@ def plot_curve(
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 5), sharex=True)
-    groups = sorted({(r["radius"], r["persistence"]) for r in rows})
-    for radius, persistence in groups:
+    groups = sorted({(r.get("scores", "raw"), r["radius"], r["persistence"]) for r in rows})
+    for scores, radius, persistence in groups:
         pts = [
             r
             for r in rows
-            if (r["radius"], r["persistence"]) == (radius, persistence) and "casual_casual" in r
+            if (r.get("scores", "raw"), r["radius"], r["persistence"]) == (scores, radius, persistence)
+            and "casual_casual" in r
         ]
         if not pts:
             continue
         xs = [p["casual_casual"] for p in pts]
         for ax, metric in zip(axes, ("recall", "precision"), strict=True):
             ys = [p[metric] if p[metric] is not None else float("nan") for p in pts]
-            (line,) = ax.plot(xs, ys, "o-", label=f"{radius}, persistence {persistence}", ms=4)
+            style = "o--" if scores == "raw" and len({g[0] for g in groups}) > 1 else "o-"
+            (line,) = ax.plot(xs, ys, style, label=f"{scores}, {radius}, persistence {persistence}", ms=4)
             for p, x, y in zip(pts, xs, ys, strict=True):
-                if (p["e_o"], p["persistence"]) == default:
+                if (p["e_o"], p["persistence"]) == default and scores == groups[0][0]:
                     ax.plot([x], [y], "*", ms=14, color=line.get_color())
-                if persistence == groups[0][1] or (p["e_o"], p["persistence"]) == default:
+                if persistence == groups[0][2] or (p["e_o"], p["persistence"]) == default:
                     ax.annotate(
                         f"{p['e_o']:g}", (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points"
                     )

@@ -141,7 +141,8 @@ class PairScores:
         real: (P, 2) real world position at ``t + gamma``; ``origin``: (P, 2) world position
         at ``t``; ``samples``: (P, S, 2) predicted world positions at ``t + gamma`` (only
         when kept, else None); ``horizon_steps``: (P,) the prediction step tested (``gamma``,
-        or fewer for the last frames before ``d`` with ``short_horizon``).
+        or fewer for the last frames before ``d`` with ``short_horizon``); ``e_raw``: (P,) the
+        predictor's own scores when ``e`` is calibrated (:func:`calibrated_scores`), else None.
     """
 
     object_row: np.ndarray
@@ -152,6 +153,11 @@ class PairScores:
     origin: np.ndarray
     samples: np.ndarray | None = None
     horizon_steps: np.ndarray | None = None
+    e_raw: np.ndarray | None = None
+
+    def raw(self) -> PairScores:
+        """The same pairs with the predictor's own scores (itself when ``e`` is not calibrated)."""
+        return self if self.e_raw is None else dataclasses.replace(self, e=self.e_raw, e_raw=None)
 
 
 @dataclass(frozen=True, eq=False)
@@ -220,8 +226,8 @@ def score_pairs(
     idx = np.nonzero(keep)[0]
     feats = {k: v[idx] for k, v in feats.items()}
     step, target = step[idx], target[idx]
-    e, samples = score_samples(model, feats, step, target, config, keep_samples=keep_samples)
-    e = calibrated_scores(model, config, e, feats["kind_index"], step)
+    raw, samples = score_samples(model, feats, step, target, config, keep_samples=keep_samples)
+    e = calibrated_scores(model, config, raw, feats["kind_index"], step)
     real = points_to_world(target[:, None, :], feats["origin"], feats["frame_yaw"])[:, 0]
     return PairScores(
         object_row=feats["object"],
@@ -232,6 +238,7 @@ def score_pairs(
         origin=np.asarray(feats["origin"], dtype=np.float64),
         samples=samples,
         horizon_steps=step,
+        e_raw=None if e is raw else raw,
     )
 
 
@@ -428,6 +435,7 @@ def filter_radius(scores: PairScores, radius_m: float | None) -> PairScores:
         origin=scores.origin[keep],
         samples=None if scores.samples is None else scores.samples[keep],
         horizon_steps=None if scores.horizon_steps is None else scores.horizon_steps[keep],
+        e_raw=None if scores.e_raw is None else scores.e_raw[keep],
     )
 
 
