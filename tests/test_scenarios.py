@@ -249,6 +249,43 @@ def _result(family: str, takeover: Takeover | None, onset: float | None, actor: 
     return ScenarioResult(spec, "takeover", 0.0, 10, takeover, onset, record=object(), actor_id=actor)  # type: ignore[arg-type]
 
 
+def test_a_collision_while_the_human_driver_reacts_is_the_triggers_disengagement() -> None:
+    """The defect the first human-driver datasets had: a collision inside the reaction time was
+    recorded as an anonymous policy failure, so generation rejected it as "another object" (the
+    cut_in set kept 71 of 413 draws, 236 rejected so). It is the disengagement of the trigger the
+    driver was reacting to: its kind, its object, its trigger time."""
+    from drarl_sumo.scenarios.runner import ScenarioEnv
+
+    env = object.__new__(ScenarioEnv)  # no SUMO: only the outcome hook is exercised
+    env.mode, env.takeover = "generate", None
+    env.safety_driver = PseudoSafetyDriver(DriverConfig(reaction="human"), rng=np.random.default_rng(3))
+    ego = (0.0, 0.0, 0.0, 4.5, 1.8)
+    ahead = (("bg_ped3",), _obj(6.0, 0.0))
+
+    class Snap:
+        time_s = 50.0
+
+    env._check_driver = lambda snap: env.safety_driver.check(snap.time_s, ego, (10.0, 0.0), ahead)
+    assert env._scenario_outcome(Snap, "") == ""  # seen at 50.0 s, not yet acted on
+    assert env.safety_driver.pending is not None
+    Snap.time_s = 50.0 + env.safety_driver.reaction_s / 2
+    assert env._scenario_outcome(Snap, "collision") == "collision"
+    tk = env.takeover
+    assert (tk.kind, tk.object_id, tk.trigger_time_s, tk.time_s) == (
+        "policy_failure",
+        "bg_ped3",
+        50.0,
+        Snap.time_s,
+    )
+    assert accept(_result("pedestrian_rush", tk, 49.0))
+    # without a trigger seen (an instant driver always sees one first) it stays anonymous
+    env.takeover = None
+    env.safety_driver = PseudoSafetyDriver(DriverConfig())
+    env._check_driver = lambda snap: None
+    env._scenario_outcome(Snap, "collision")
+    assert (env.takeover.kind, env.takeover.object_id) == ("policy_failure", None)
+
+
 def test_accept_keeps_only_disengagements_of_the_family() -> None:
     rush = "pedestrian_rush"
     assert accept(_result(rush, Takeover(50.0, "policy_failure", "bg_ped3", 0.5), 49.0))

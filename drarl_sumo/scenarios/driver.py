@@ -201,6 +201,11 @@ class PseudoSafetyDriver:
         self.reaction_s = self.config.draw_reaction_s(rng if rng is not None else np.random.default_rng(0))
         self._pending: Takeover | None = None
 
+    @property
+    def pending(self) -> Takeover | None:
+        """The trigger a human driver has seen and not yet acted on (None: none, or instant)."""
+        return self._pending
+
     def check(self, time_s: float, *args, **kwargs) -> Takeover | None:
         """The takeover at this moment, or None (a human driver's comes ``reaction_s`` after its
         first trigger; see :meth:`trigger` for the arguments)."""

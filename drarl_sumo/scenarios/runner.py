@@ -117,7 +117,15 @@ class ScenarioEnv(TrafficEnv):
         if self.takeover is None:
             self.takeover = self._check_driver(snap)
             if self.takeover is None and outcome == "collision":
-                self.takeover = Takeover(snap.time_s, "policy_failure", ttc_s=0.0)
+                # a human driver still reacting to a trigger: the collision is the disengagement
+                # of that trigger (its kind and object), not an anonymous one the family rejects
+                seen = self.safety_driver.pending
+                if seen is None:
+                    self.takeover = Takeover(snap.time_s, "policy_failure", ttc_s=0.0)
+                else:
+                    self.takeover = Takeover(
+                        snap.time_s, seen.kind, seen.object_id, 0.0, trigger_time_s=seen.time_s
+                    )
             if self.takeover is not None:
                 self._record_until = self.takeover.time_s + POST_TAKEOVER_S
         if self.takeover is None or outcome in ("collision", "passed"):
