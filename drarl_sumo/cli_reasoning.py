@@ -252,7 +252,7 @@ def _write_sweep(args: argparse.Namespace, results: list, radii: list, sweep: tu
     """The operating curve of ``--sweep``: a table on stdout; with ``--out DIR``, ``curve.json``,
     ``curve.md`` and ``curve.png`` there."""
     from drarl_sumo.durable import write_text_atomic
-    from drarl_sumo.experiments.reasoning_eval import format_curve, operating_curve, plot_curve
+    from drarl_sumo.experiments.reasoning_eval import format_curve, operating_curve, plot_curve, write_result
 
     rows = operating_curve(results, radii, sweep)
     table = format_curve(rows)
@@ -266,6 +266,10 @@ def _write_sweep(args: argparse.Namespace, results: list, radii: list, sweep: tu
         folders = [r["folder"] for r in results]
         write_text_atomic(out / "curve.json", json.dumps({"folders": folders, "rows": rows}, indent=1))
         write_text_atomic(out / "curve.md", table + "\n")
+        names = [Path(f).name for f in folders]
+        for i, (res, name) in enumerate(zip(results, names, strict=True)):
+            # every folder's whole result (each rule's summaries, per case), e.g. for a table
+            write_result(res, out / f"{name if names.count(name) == 1 else f'{i}-{name}'}.json")
         plot_curve(rows, out / "curve.png")
         print(f"operating curve: {out / 'curve.md'}, {out / 'curve.png'}")
     return 0

@@ -399,6 +399,10 @@ def test_the_operating_curve_reuses_the_scores_and_spans_the_thresholds(
     assert rc == 0
     assert (out / "curve.png").stat().st_size > 10_000
     assert len(json.loads((out / "curve.json").read_text())["rows"]) == 2  # 2 radii x 1 point
+    # each folder's whole result too (the same folder twice: numbered)
+    whole = json.loads((out / f"1-{tmp_path.name}.json").read_text())
+    assert whole["by_radius"]["20m e_o=1e-06 p=2"]["pedestrian_rush"]["cases"] == 1
+    assert (out / f"0-{tmp_path.name}.json").is_file()
     assert main(["eval-reasoning", str(tmp_path), str(tmp_path), "--predictor", str(predictor)]) == 2
     assert "only with --sweep" in capsys.readouterr().err
 
