@@ -252,10 +252,23 @@ def _write_sweep(args: argparse.Namespace, results: list, radii: list, sweep: tu
     """The operating curve of ``--sweep``: a table on stdout; with ``--out DIR``, ``curve.json``,
     ``curve.md`` and ``curve.png`` there."""
     from drarl_sumo.durable import write_text_atomic
-    from drarl_sumo.experiments.reasoning_eval import format_curve, operating_curve, plot_curve, write_result
+    from drarl_sumo.experiments.reasoning_eval import (
+        closest_to_targets,
+        format_curve,
+        operating_curve,
+        plot_curve,
+        target_score,
+        write_result,
+    )
 
     rows = operating_curve(results, radii, sweep)
     table = format_curve(rows)
+    best = closest_to_targets(rows)
+    if best is not None:
+        table += (
+            f"\n\nclosest to every target at once (20 m; the smallest measured / target): {best['scores']} "
+            f"scores, e_o {best['e_o']:g}, persistence {best['persistence']} ({target_score(best):.3f})"
+        )
     if args.json:
         print(json.dumps(rows))
     else:

@@ -407,6 +407,26 @@ def test_the_operating_curve_reuses_the_scores_and_spans_the_thresholds(
     assert "only with --sweep" in capsys.readouterr().err
 
 
+def test_the_operating_point_is_the_one_closest_to_every_target() -> None:
+    from drarl_sumo.experiments.reasoning_eval import closest_to_targets, target_score
+
+    def row(radius, casual, recall, **kw):
+        return {"radius": radius, "casual_casual": casual, "pedestrian_rush_recall": recall, **kw}
+
+    rows = [
+        row("20m", 0.999, 0.50),  # casual met, recall far off: 0.50 / 0.95
+        row("20m", 0.95, 0.90),  # both a little short: the best
+        row("20m", 0.90, 0.99),
+        row("all", 1.0, 1.0),  # another radius
+        {"radius": "20m"},  # nothing measured
+    ]
+    assert closest_to_targets(rows) is rows[1]
+    assert target_score(rows[1]) == pytest.approx(0.90 / 0.95)
+    assert target_score(rows[3]) >= 1.0
+    assert closest_to_targets(rows, "all") is rows[3]
+    assert closest_to_targets([{"radius": "20m"}]) is None
+
+
 def test_summary_counts_false_flags_and_onset_errors() -> None:
     from drarl_sumo.reasoning.reason import ObjectReason
 

@@ -42,6 +42,15 @@ SWEEP_PERSISTENCE = (1, 2, 3)
 PAPER_CASUAL = {"20m": 0.997, "all": 0.925}
 TARGET_RECALL = 0.95
 NOT_POLICY_FAMILIES = ("casual", "non_policy")
+#: Issue 15's targets on the 20 m rows, the operating point is chosen against (:func:`closest_to_targets`)
+TARGETS = {
+    "casual_casual": 0.997,
+    "non_policy_casual": 0.97,
+    "pedestrian_rush_recall": 0.95,
+    "cut_in_recall": 0.95,
+    "pedestrian_rush_precision": 0.95,
+    "cut_in_precision": 0.95,
+}
 ONSET_TOLERANCE_S = 1.0
 
 
@@ -324,6 +333,26 @@ def operating_curve(
         row["precision"] = true_flags / flags if flags else None
         rows.append(row)
     return rows
+
+
+def target_score(row: dict[str, Any], targets: dict[str, float] = TARGETS) -> float | None:
+    """How close a curve row comes to meeting every target at once: the smallest
+    ``measured / target`` over the targets the row has (1.0 or more: all met); None if none."""
+    ratios = [row[k] / t for k, t in targets.items() if row.get(k) is not None]
+    return min(ratios) if ratios else None
+
+
+def closest_to_targets(rows: Sequence[dict[str, Any]], radius: str = "20m") -> dict[str, Any] | None:
+    """The row of ``radius`` with the best :func:`target_score` (the first of equals), or None.
+
+    The rule the operating point is chosen by, fixed before the tuning curve was looked at:
+    no target is traded away for another, the one furthest from its target decides.
+    """
+    scored = [(target_score(r), i) for i, r in enumerate(rows) if r["radius"] == radius]
+    scored = [(sc, i) for sc, i in scored if sc is not None]
+    if not scored:
+        return None
+    return rows[max(scored, key=lambda x: (x[0], -x[1]))[1]]
 
 
 def format_curve(rows: Sequence[dict[str, Any]]) -> str:
