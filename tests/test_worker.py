@@ -182,3 +182,32 @@ def test_a_reasoner_that_cannot_reason_gives_the_claim_back_and_keeps_running() 
     assert asked[-1].startswith("drarl/work/done/av-1/c-1?")
     assert asked[-1].endswith(";release")
     assert role.failed == 0
+
+
+def test_a_calibrated_predictor_with_other_test_settings_refuses_to_start(
+    tmp_path: Path, sample: bytes
+) -> None:
+    """The predictor's tail calibration was fitted with 1 000 samples: a reasoner configured with
+    200 says so at start-up (not once per case); without the calibration it reasons."""
+    import shutil
+
+    import numpy as np
+
+    from drarl_sumo.reasoning.features import KINDS
+    from drarl_sumo.reasoning.reason import ReasonConfig
+    from drarl_sumo.reasoning.tail import CALIBRATION_FILE, fit_tail
+
+    shutil.copy(resolve_predictor(None), tmp_path / "predictor.pt")
+    e = np.random.default_rng(0).uniform(size=2000)
+    fit_tail(e, np.zeros(2000, int), np.full(2000, 2), KINDS, ReasonConfig().test_settings()).save(
+        tmp_path / CALIBRATION_FILE
+    )
+    w = ReasoningWorker(tmp_path / "predictor.pt", FAST, WorkerLimits(timeout_s=60))
+    with pytest.raises(RuntimeError, match=r"did not start: .*samples = 1000.*--no-calibration"):
+        w.start()
+    w = ReasoningWorker(tmp_path / "predictor.pt", {**FAST, "calibrated": False}, WorkerLimits(timeout_s=60))
+    try:
+        ok, _ = w.reason_case(sample)
+        assert ok
+    finally:
+        w.close()

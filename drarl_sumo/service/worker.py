@@ -161,7 +161,10 @@ class ReasoningWorker:
         self.started += 1
         reply = self._receive(self.limits.start_timeout_s, watch_memory=False)
         if not (isinstance(reply, dict) and reply.get("ready")):
-            detail = reply if isinstance(reply, str) else f"unexpected first frame {reply!r}"
+            if isinstance(reply, dict) and "error" in reply:
+                detail = str(reply["error"])
+            else:
+                detail = reply if isinstance(reply, str) else f"unexpected first frame {reply!r}"
             self.close()
             raise RuntimeError(f"the reasoning subprocess did not start: {detail}")
 
@@ -299,6 +302,12 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     model = load_predictor(Path(args.predictor))
     config = ReasonConfig(**json.loads(args.reason))
+    if config.calibrated and model.calibration is not None:
+        try:  # settings the predictor's tail calibration was not fitted with: say so, before any case
+            model.calibration.check_settings(config.test_settings())
+        except ConfigError as exc:
+            _write_frame(out, json.dumps({"ready": False, "error": str(exc)}).encode())
+            return 2
     # the ingest role validated these bytes with its own limits (an upload limit over 64 MiB, an
     # --allow-no-crc fleet): read them again without refusing what it accepted
     limits = dataclasses.replace(DEFAULT_LIMITS, max_bytes=MAX_FRAME, require_crcs=False)
