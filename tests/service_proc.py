@@ -22,6 +22,7 @@ FAST_TOML = """
 [reasoner.reason]
 samples = 200
 n_draws = 32
+calibrated = false  # the shipped tail calibration is for the default samples and draws
 """
 
 

@@ -23,7 +23,7 @@ from drarl_sumo.reasoning.shipped import resolve_predictor
 from drarl_sumo.service.worker import ReasoningWorker, WorkerLimits
 
 SAMPLE = next((Path(__file__).resolve().parents[1] / "scenarios/samples/cut_in/cases").glob("*.mcap"))
-FAST = {"samples": 200, "n_draws": 32}
+FAST = {"samples": 200, "n_draws": 32, "calibrated": False}  # the shipped calibration is for 1000
 #: A sample case peaks near 270 MB in the subprocess, the heavy one near 1 270 MB (measured).
 MEMORY_MB = 400
 
