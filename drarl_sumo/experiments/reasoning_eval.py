@@ -376,7 +376,10 @@ def format_curve(rows: Sequence[dict[str, Any]]) -> str:
 
 
 def plot_curve(
-    rows: Sequence[dict[str, Any]], png: Path | str, default: tuple[float, int] = (1e-4, 2)
+    rows: Sequence[dict[str, Any]],
+    png: Path | str,
+    default: tuple[float, int] = (1e-4, 2),
+    default_scores: str | None = None,
 ) -> Path:
     """Casual identification against pooled recall (and precision), one line per radius and
     persistence over ``e_o``; the paper's casual rates and the recall target marked."""
@@ -402,7 +405,7 @@ def plot_curve(
             style = "o--" if scores == "raw" and len({g[0] for g in groups}) > 1 else "o-"
             (line,) = ax.plot(xs, ys, style, label=f"{scores}, {radius}, persistence {persistence}", ms=4)
             for p, x, y in zip(pts, xs, ys, strict=True):
-                if (p["e_o"], p["persistence"]) == default and scores == groups[0][0]:
+                if (p["e_o"], p["persistence"]) == default and scores == (default_scores or groups[0][0]):
                     ax.plot([x], [y], "*", ms=14, color=line.get_color())
                 if persistence == groups[0][2] or (p["e_o"], p["persistence"]) == default:
                     ax.annotate(
@@ -418,7 +421,10 @@ def plot_curve(
         ax.set_ylim(0, 1.02)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7, loc="lower left")
-    axes[0].set_title("operating curve over e_o (* = the default: 1e-4, persistence 2)")
+    which = f"{default_scores} scores, " if default_scores else ""
+    axes[0].set_title(
+        f"operating curve over e_o (* = the default: {which}{default[0]:g}, persistence {default[1]})"
+    )
     fig.tight_layout()
     fig.savefig(png, dpi=110)
     plt.close(fig)
