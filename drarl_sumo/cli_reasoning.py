@@ -340,8 +340,9 @@ def _add_reason_args(p: argparse.ArgumentParser, nonneg_int, positive_int) -> No
     p.add_argument(
         "--calibration",
         action=argparse.BooleanOptionalAction,
-        default=True,
-        help="use the predictor's tail calibration (calibration.json next to it) when it has one",
+        default=False,
+        help="use the predictor's tail calibration (calibration.json next to it): e_o becomes the "
+        "per-pair false-alarm rate on normal driving (default off)",
     )
     p.add_argument(
         "--reaction-radius",

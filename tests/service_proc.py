@@ -22,7 +22,6 @@ FAST_TOML = """
 [reasoner.reason]
 samples = 200
 n_draws = 32
-calibrated = false  # the shipped tail calibration is for the default samples and draws
 """
 
 

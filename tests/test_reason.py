@@ -522,7 +522,10 @@ def test_a_fitted_tail_calibration_becomes_the_predictors_and_flags_at_e_o(
     assert main([*args, "--history", str(tmp_path / "measure"), "--split", "all", "--max-pairs", "50"]) == 0
     assert "calibrated e" in capsys.readouterr().out
 
-    config = ReasonConfig(samples=300, radius_m=None, e_o=0.01)
+    config = ReasonConfig(samples=300, radius_m=None, e_o=0.01, calibrated=True)
+    assert (
+        reason_case(rush_case, model, ReasonConfig(samples=300, radius_m=None)).scores.e_raw is None
+    )  # off by default
     reason = reason_case(rush_case, model, config)
     assert [o.id for o in reason.objects] == ["rusher"]
     n = min(g.pairs for g in model.calibration.groups.values())
@@ -557,6 +560,7 @@ def test_a_fitted_tail_calibration_becomes_the_predictors_and_flags_at_e_o(
     ]
     path = write_case(rush_case, tmp_path / "rush.mcap")
     base = ["reason", str(path), "--predictor", str(folder), "--samples", "300", "--radius", "none", "--json"]
+    base.append("--calibration")
     assert main([*base, "--samples", "200"]) == 2
     assert "--no-calibration" in capsys.readouterr().err
     assert main([*base, "--samples", "200", "--no-calibration"]) == 0

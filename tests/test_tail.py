@@ -117,3 +117,17 @@ def test_a_calibration_refuses_other_test_settings() -> None:
         cal.check_settings({**SETTINGS, "samples": 300})
     with pytest.raises(ConfigError, match="vehicle_min_kernel_std_m"):
         cal.check_settings({**SETTINGS, "vehicle_min_kernel_std_m": None})
+
+
+def test_the_shipped_predictor_carries_its_calibration_for_the_default_settings() -> None:
+    from drarl_sumo.reasoning.cvae import load_predictor
+    from drarl_sumo.reasoning.reason import ReasonConfig
+    from drarl_sumo.reasoning.shipped import resolve_predictor
+
+    model = load_predictor(resolve_predictor(None))
+    assert model.calibration is not None
+    model.calibration.check_settings(ReasonConfig().test_settings())
+    for kind in ("vehicle", "pedestrian", "cyclist"):
+        for step in (1, 2):
+            assert model.calibration.groups[group_key(kind, step)].pairs >= 10_000
+    assert ReasonConfig().calibrated is False  # opt-in: README "The operating curve with the calibrated tail"

@@ -23,7 +23,7 @@ from drarl_sumo.reasoning.shipped import resolve_predictor
 from drarl_sumo.service.worker import ReasoningWorker, WorkerLimits
 
 SAMPLE = next((Path(__file__).resolve().parents[1] / "scenarios/samples/cut_in/cases").glob("*.mcap"))
-FAST = {"samples": 200, "n_draws": 32, "calibrated": False}  # the shipped calibration is for 1000
+FAST = {"samples": 200, "n_draws": 32}
 #: A sample case peaks near 270 MB in the subprocess, the heavy one near 1 270 MB (measured).
 MEMORY_MB = 400
 
@@ -202,7 +202,7 @@ def test_a_calibrated_predictor_with_other_test_settings_refuses_to_start(
     fit_tail(e, np.zeros(2000, int), np.full(2000, 2), KINDS, ReasonConfig().test_settings()).save(
         tmp_path / CALIBRATION_FILE
     )
-    w = ReasoningWorker(tmp_path / "predictor.pt", FAST, WorkerLimits(timeout_s=60))
+    w = ReasoningWorker(tmp_path / "predictor.pt", {**FAST, "calibrated": True}, WorkerLimits(timeout_s=60))
     with pytest.raises(RuntimeError, match=r"did not start: .*samples = 1000.*--no-calibration"):
         w.start()
     w = ReasoningWorker(tmp_path / "predictor.pt", {**FAST, "calibrated": False}, WorkerLimits(timeout_s=60))

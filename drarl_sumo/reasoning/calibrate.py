@@ -69,7 +69,7 @@ def _score(
 
 def _config(samples: int, seed: int, vehicle_min_kernel_std_m: float | None) -> ReasonConfig:
     extra = {} if vehicle_min_kernel_std_m is None else {"vehicle_min_kernel_std_m": vehicle_min_kernel_std_m}
-    return ReasonConfig(samples=samples, seed=seed, radius_m=None, **extra)
+    return ReasonConfig(samples=samples, seed=seed, radius_m=None, calibrated=True, **extra)
 
 
 def _rates(e: np.ndarray, kind: np.ndarray, thresholds: Sequence[float]) -> dict[str, Any]:

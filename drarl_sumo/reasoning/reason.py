@@ -74,7 +74,9 @@ class ReasonConfig:
         calibrated: replace ``e`` by its p-value among held-out normal pairs of the same kind
             and prediction step when the predictor has a tail calibration
             (:mod:`~drarl_sumo.reasoning.tail`; ``calibration.json`` next to ``predictor.pt``),
-            so ``e_o`` is the per-pair false-alarm rate. False: the predictor's raw ``e``.
+            so ``e_o`` is the per-pair false-alarm rate. Off by default (the predictor's raw
+            ``e``): on the tuning sets it meets the casual targets but loses the rushers
+            (README "The operating curve with the calibrated tail").
     """
 
     samples: int = 1000
@@ -88,7 +90,7 @@ class ReasonConfig:
     short_horizon: bool = True
     persistence: int = 2
     reaction_radius_m: float | None = 20.0
-    calibrated: bool = True
+    calibrated: bool = False
 
     def __post_init__(self) -> None:
         for name, minimum in (("samples", 2), ("n_draws", 8), ("chunk", 1), ("seed", 0), ("persistence", 1)):

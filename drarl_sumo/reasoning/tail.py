@@ -146,7 +146,12 @@ class TailCalibration:
             "settings": dict(self.settings),
             "source": dict(self.source),
             "groups": {
-                k: {"pairs": g.pairs, "log10_e": list(g.log10_e), "count": list(g.count)}
+                # 9 decimals of log10 e (a relative 2e-9 in e), whole counts: a file of a few 100 kB
+                k: {
+                    "pairs": g.pairs,
+                    "log10_e": [round(v, 9) for v in g.log10_e],
+                    "count": [int(c) for c in g.count],
+                }
                 for k, g in sorted(self.groups.items())
             },
         }
