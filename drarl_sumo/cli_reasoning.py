@@ -215,20 +215,23 @@ def cmd_eval_reasoning(args: argparse.Namespace) -> int:
     model = load_predictor(path)
     radii = [None] + [r for r in args.radius if r is not None]
     sweep = _sweep_points(args) if args.sweep else ()
-    results = [
-        eval_reasoning(
-            folder,
-            model,
-            _reason_config(args, None),
-            radii=radii,
-            limit=args.limit,
-            progress=not args.quiet,
-            workers=args.workers,
-            predictor_path=path,
-            sweep=sweep,
+    results = []
+    for folder in args.dir:
+        results.append(
+            eval_reasoning(
+                folder,
+                model,
+                _reason_config(args, None),
+                radii=radii,
+                limit=args.limit,
+                progress=not args.quiet,
+                workers=args.workers,
+                predictor_path=path,
+                sweep=sweep,
+            )
         )
-        for folder in args.dir
-    ]
+        if args.sweep and args.out is not None:  # each folder's result as soon as it is done
+            _write_folder_results(Path(args.out), results, args.dir)
     if args.sweep:
         return _write_sweep(args, results, radii, sweep)
     result = results[0]
@@ -248,6 +251,18 @@ def _sweep_points(args: argparse.Namespace) -> tuple[tuple[float, int], ...]:
     return tuple((e, p) for p in (args.sweep_persistence or SWEEP_PERSISTENCE) for e in sorted(e_os))
 
 
+def _write_folder_results(out: Path, results: list, folders: list) -> None:
+    """Every finished folder's whole result (each rule's summaries, per case) as ``out/NAME.json``
+    (numbered when two folders share a name), so a long sweep keeps what it has done."""
+    from drarl_sumo.experiments.reasoning_eval import write_result
+
+    out.mkdir(parents=True, exist_ok=True)
+    names = [Path(f).name for f in folders]
+    for i, res in enumerate(results):
+        name = names[i]
+        write_result(res, out / f"{name if names.count(name) == 1 else f'{i}-{name}'}.json")
+
+
 def _write_sweep(args: argparse.Namespace, results: list, radii: list, sweep: tuple) -> int:
     """The operating curve of ``--sweep``: a table on stdout; with ``--out DIR``, ``curve.json``,
     ``curve.md`` and ``curve.png`` there."""
@@ -258,7 +273,6 @@ def _write_sweep(args: argparse.Namespace, results: list, radii: list, sweep: tu
         operating_curve,
         plot_curve,
         target_score,
-        write_result,
     )
 
     rows = operating_curve(results, radii, sweep)
@@ -279,10 +293,7 @@ def _write_sweep(args: argparse.Namespace, results: list, radii: list, sweep: tu
         folders = [r["folder"] for r in results]
         write_text_atomic(out / "curve.json", json.dumps({"folders": folders, "rows": rows}, indent=1))
         write_text_atomic(out / "curve.md", table + "\n")
-        names = [Path(f).name for f in folders]
-        for i, (res, name) in enumerate(zip(results, names, strict=True)):
-            # every folder's whole result (each rule's summaries, per case), e.g. for a table
-            write_result(res, out / f"{name if names.count(name) == 1 else f'{i}-{name}'}.json")
+        _write_folder_results(out, results, folders)
         plot_curve(rows, out / "curve.png")
         print(f"operating curve: {out / 'curve.md'}, {out / 'curve.png'}")
     return 0
