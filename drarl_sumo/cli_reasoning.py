@@ -305,19 +305,23 @@ def cmd_predictor_calibrate(args: argparse.Namespace) -> int:
     from drarl_sumo.reasoning.calibrate import calibrate, format_calibration
 
     torch.set_num_threads(1)
+    common = {
+        "samples": args.samples,
+        "seed": args.seed,
+        "vehicle_min_kernel_std_m": args.vehicle_kernel_std,
+        "progress": not args.quiet,
+    }
+    predictor = resolve_predictor(args.predictor)
     if args.fit is not None:
         from drarl_sumo.reasoning.calibrate import fit_calibration
 
         fitted = fit_calibration(
             args.history,
-            resolve_predictor(args.predictor),
-            samples=args.samples,
+            predictor,
             max_pairs_per_kind=args.max_pairs,
             min_pairs=args.min_pairs,
-            seed=args.seed,
-            vehicle_min_kernel_std_m=args.vehicle_kernel_std,
             split=args.split or "all",
-            progress=not args.quiet,
+            **common,
         )
         fitted.save(args.fit)
         groups = ", ".join(f"{k} {g.pairs}" for k, g in sorted(fitted.groups.items()))
@@ -325,14 +329,11 @@ def cmd_predictor_calibrate(args: argparse.Namespace) -> int:
         return 0
     result = calibrate(
         args.history,
-        resolve_predictor(args.predictor),
-        samples=args.samples,
+        predictor,
         max_pairs=args.max_pairs,
-        seed=args.seed,
-        vehicle_min_kernel_std_m=args.vehicle_kernel_std,
         split=args.split or "val",
         steps=args.steps,
-        progress=not args.quiet,
+        **common,
     )
     if args.json:
         print(json.dumps(result))
