@@ -231,7 +231,7 @@ def cmd_eval_reasoning(args: argparse.Namespace) -> int:
             )
         )
         if args.sweep and args.out is not None:  # each folder's result as soon as it is done
-            _write_folder_results(Path(args.out), results, args.dir)
+            _write_folder_result(Path(args.out), len(results) - 1, results[-1], args.dir)
     if args.sweep:
         return _write_sweep(args, results, radii, sweep)
     result = results[0]
@@ -251,16 +251,15 @@ def _sweep_points(args: argparse.Namespace) -> tuple[tuple[float, int], ...]:
     return tuple((e, p) for p in (args.sweep_persistence or SWEEP_PERSISTENCE) for e in sorted(e_os))
 
 
-def _write_folder_results(out: Path, results: list, folders: list) -> None:
-    """Every finished folder's whole result (each rule's summaries, per case) as ``out/NAME.json``
+def _write_folder_result(out: Path, index: int, result: dict, folders: list) -> None:
+    """Folder ``index``'s whole result (each rule's summaries, per case) as ``out/NAME.json``
     (numbered when two folders share a name), so a long sweep keeps what it has done."""
     from drarl_sumo.experiments.reasoning_eval import write_result
 
     out.mkdir(parents=True, exist_ok=True)
     names = [Path(f).name for f in folders]
-    for i, res in enumerate(results):
-        name = names[i]
-        write_result(res, out / f"{name if names.count(name) == 1 else f'{i}-{name}'}.json")
+    name = names[index]
+    write_result(result, out / f"{name if names.count(name) == 1 else f'{index}-{name}'}.json")
 
 
 def _write_sweep(args: argparse.Namespace, results: list, radii: list, sweep: tuple) -> int:
@@ -293,7 +292,6 @@ def _write_sweep(args: argparse.Namespace, results: list, radii: list, sweep: tu
         folders = [r["folder"] for r in results]
         write_text_atomic(out / "curve.json", json.dumps({"folders": folders, "rows": rows}, indent=1))
         write_text_atomic(out / "curve.md", table + "\n")
-        _write_folder_results(out, results, folders)
         plot_curve(rows, out / "curve.png")
         print(f"operating curve: {out / 'curve.md'}, {out / 'curve.png'}")
     return 0

@@ -544,6 +544,12 @@ def test_a_fitted_tail_calibration_becomes_the_predictors_and_flags_at_e_o(
     sweep = ((0.01, 2), (0.01, 10_000))
     both = eval_reasoning(labelled, model, config, progress=False, sweep=sweep)
     assert both["settings"]["calibrated"] is True
+    # with worker processes (no model here: each loads the file) the same rows, and it says so
+    two = eval_reasoning(
+        labelled, None, config, progress=False, sweep=sweep, workers=2, predictor_path=folder / "predictor.pt"
+    )
+    assert two["settings"]["calibrated"] is True
+    assert two["cases"] == both["cases"]
     plain = eval_reasoning(
         labelled, load_predictor(predictor), dataclasses.replace(config, calibrated=False), progress=False
     )

@@ -256,7 +256,8 @@ def eval_reasoning(
             "min_kernel_std_m": config.min_kernel_std_m,
             "vehicle_min_kernel_std_m": config.vehicle_min_kernel_std_m,
             "reaction_radius_m": config.reaction_radius_m,
-            "calibrated": bool(config.calibrated and getattr(model, "calibration", None) is not None),
+            # scored calibrated (with workers, ``model`` may be None): the raw rows are there too
+            "calibrated": any(key.startswith(RAW_PREFIX) for key in outcomes),
         },
         "by_radius": {k: summarise(v) for k, v in outcomes.items()},
         "cases": dict(outcomes),

@@ -197,15 +197,15 @@ def format_calibration(result: dict[str, Any]) -> str:
     """Plain-text tables: e_o, then the share of normal pairs flagged, overall and per kind,
     for every measured step, raw and calibrated."""
     lines = []
-    for step, part in result.get("steps", {"": {**result, "raw": result, "calibrated": None}}).items():
+    for step, part in result["steps"].items():
         for name in ("raw", "calibrated"):
             rates = part[name]
             if rates is None:
                 continue
             kinds = list(rates["per_kind"])
-            what = f"prediction step {step}, " if step else ""
             lines += [
-                f"{part['pairs']} held-out normal pairs (of {part['pairs_available']}), {what}{name} e, "
+                f"{part['pairs']} held-out normal pairs (of {part['pairs_available']}), prediction step "
+                f"{step}, {name} e, "
                 "share flagged:",
                 f"{'e_o':>8} {'all':>10} " + " ".join(f"{k:>10}" for k in kinds),
             ]

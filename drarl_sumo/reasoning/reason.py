@@ -292,11 +292,10 @@ def calibrated_scores(
 ) -> np.ndarray:
     """``e`` as the test compares it with ``e_o``: the predictor's tail calibration applied
     when it has one and ``config.calibrated`` (else the raw scores)."""
-    calibration = getattr(model, "calibration", None)
-    if not config.calibrated or calibration is None:
+    if not config.calibrated or model.calibration is None:
         return e
-    calibration.check_settings(config.test_settings())
-    return calibration.apply(e, kind_index, step, KINDS)
+    model.calibration.check_settings(config.test_settings())
+    return model.calibration.apply(e, kind_index, step, KINDS)
 
 
 def _horizons(
