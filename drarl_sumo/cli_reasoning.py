@@ -341,9 +341,17 @@ def cmd_predictor_calibrate(args: argparse.Namespace) -> int:
 
 
 def _add_reason_args(p: argparse.ArgumentParser, nonneg_int, positive_int) -> None:
+    from drarl_sumo.reasoning.ood import REASON_E_O  # numpy only
+
     p.add_argument("--predictor", default=None, help="predictor.pt or its folder (default: the shipped one)")
     p.add_argument("--samples", type=positive_int, default=1000, help="predicted positions per pair")
-    p.add_argument("--e-o", dest="e_o", type=_probability, default=1e-4, help="OOD threshold (default 1e-4)")
+    p.add_argument(
+        "--e-o",
+        dest="e_o",
+        type=_probability,
+        default=REASON_E_O,
+        help=f"OOD threshold (default {REASON_E_O:g}; the paper's 1e-4)",
+    )
     p.add_argument("--seed", type=nonneg_int, default=0)
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
     _add_kernel_arg(p)

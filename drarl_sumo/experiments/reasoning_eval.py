@@ -29,6 +29,7 @@ import numpy as np
 
 from drarl_sumo.errors import ConfigError
 from drarl_sumo.reasoning.cvae import TrajectoryCVAE
+from drarl_sumo.reasoning.ood import REASON_E_O
 from drarl_sumo.reasoning.reason import ReasonConfig, filter_radius, score_pairs, split_reactions, trace_back
 
 POLICY_FAMILIES = ("pedestrian_rush", "cut_in", "pedestrian_rush_mild", "cut_in_mild")
@@ -379,7 +380,7 @@ def format_curve(rows: Sequence[dict[str, Any]]) -> str:
 def plot_curve(
     rows: Sequence[dict[str, Any]],
     png: Path | str,
-    default: tuple[float, int] = (1e-4, 2),
+    default: tuple[float, int] = (REASON_E_O, 2),
     default_scores: str | None = None,
 ) -> Path:
     """Casual identification against pooled recall (and precision), one line per radius and

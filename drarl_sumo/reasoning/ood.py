@@ -39,7 +39,16 @@ import numpy as np
 from drarl_sumo.errors import ConfigError
 
 #: The paper's OOD threshold on ``e``.
-DEFAULT_E_O = 1e-4
+PAPER_E_O = 1e-4
+#: The default threshold of :func:`is_ood` (the paper's; the reasoning's own default is
+#: :data:`REASON_E_O`).
+DEFAULT_E_O = PAPER_E_O
+#: The reasoning's default OOD threshold on the raw ``e``: 1e-3, ten times the paper's 1e-4.
+#: Chosen by the operating-point rule fixed before looking (``closest_to_targets``: the row whose
+#: worst measured / target ratio is highest) on the seed-1 tuning sets, where it scored 0.789
+#: against 0.747 for 1e-4, and confirmed on the seed-11 sets (README "The seed-11 table"): it
+#: finds more rushers (the worst target) at the cost of some casual cases.
+REASON_E_O = 1e-3
 #: Thresholds of the default calibration table.
 DEFAULT_THRESHOLDS = (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 5e-2, 1e-1)
 #: Floor [m^2] on every eigenvalue of the kernel covariance (1 cm kernel standard deviation).

@@ -39,7 +39,7 @@ from drarl_sumo.cases import Case
 from drarl_sumo.errors import ConfigError
 from drarl_sumo.reasoning.cvae import TrajectoryCVAE, batch_from_samples, sample_paths
 from drarl_sumo.reasoning.features import KINDS, case_features, points_to_world
-from drarl_sumo.reasoning.ood import DEFAULT_E_O, DEFAULT_N_DRAWS, MIN_KERNEL_VAR_M2, tail_probability
+from drarl_sumo.reasoning.ood import DEFAULT_N_DRAWS, MIN_KERNEL_VAR_M2, REASON_E_O, tail_probability
 from drarl_sumo.reasons import VERDICTS, ObjectReason, ReasonRecord  # the result as data (no torch)
 
 PAPER_RADIUS_M = 20.0
@@ -51,7 +51,7 @@ class ReasonConfig:
 
     Attributes:
         samples: ``S``, predicted positions per (object, frame) pair (paper: 1000).
-        e_o: OOD threshold on ``e`` (paper: 1e-4).
+        e_o: OOD threshold on ``e`` (paper: 1e-4; default :data:`REASON_E_O`, 1e-3).
         radius_m: test only objects within this distance of the ego [m]; None tests all.
         n_draws: importance-sampling draws of the tail probability per pair.
         seed: seed of the predictor's and the KDE test's random draws.
@@ -80,7 +80,7 @@ class ReasonConfig:
     """
 
     samples: int = 1000
-    e_o: float = DEFAULT_E_O
+    e_o: float = REASON_E_O
     radius_m: float | None = PAPER_RADIUS_M
     n_draws: int = DEFAULT_N_DRAWS
     seed: int = 0
