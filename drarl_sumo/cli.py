@@ -15,6 +15,9 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn
 
+from drarl_sumo.cli_args import existing_dir as _existing_dir
+from drarl_sumo.cli_args import existing_file as _existing_file
+from drarl_sumo.cli_args import output_dir, output_file
 from drarl_sumo.errors import ConfigError, DrarlError
 
 if TYPE_CHECKING:
@@ -28,7 +31,7 @@ class _Parser(argparse.ArgumentParser):
     """argparse that reports a usage error as one line (argparse prints the usage block too)."""
 
     def error(self, message: str) -> NoReturn:
-        raise ConfigError(f"{self.prog}: {message} (see `{self.prog} --help`)")
+        raise ConfigError(f"{message} (see `{self.prog} --help`)")
 
 
 def _int_at_least(minimum: int) -> Callable[[str], int]:
@@ -61,22 +64,6 @@ def _seconds(text: str) -> float:
     return value
 
 
-def _existing_dir(text: str) -> Path:
-    path = Path(text)
-    if not path.is_dir():
-        raise argparse.ArgumentTypeError(f"no such folder: {text}")
-    return path
-
-
-def _existing_file(text: str) -> Path:
-    path = Path(text)
-    if not path.exists():
-        raise argparse.ArgumentTypeError(f"no such file: {text}")
-    if not path.is_file():
-        raise argparse.ArgumentTypeError(f"not a file: {text}")
-    return path
-
-
 def _limits(args: argparse.Namespace):
     from drarl_sumo.cases import CaseLimits
 
@@ -107,6 +94,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from drarl_sumo.mcap_io import write_case
+    from drarl_sumo.progress import bar_disable
     from drarl_sumo.sim.record import RecordConfig, record_random_traffic
 
     cfg = RecordConfig(net=args.net, seconds=args.seconds, seed=args.seed, ego_route=args.route)
@@ -115,7 +103,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         desc=f"record {args.net}",
         unit="step",
         leave=False,
-        disable=args.quiet or None,
+        disable=bar_disable(not args.quiet),
     ) as bar:
 
         def progress(done: int, total: int) -> None:
@@ -156,11 +144,32 @@ def cmd_case_show(args: argparse.Namespace) -> int:
 
 
 def cmd_case_validate(args: argparse.Namespace) -> int:
+    from drarl_sumo.errors import CaseFormatError
     from drarl_sumo.mcap_io import read_case
 
-    case = read_case(args.file, limits=_limits(args))
+    try:
+        case = read_case(args.file, limits=_limits(args))
+    except CaseFormatError as err:
+        if not args.json:
+            raise
+        _print_json({"file": str(args.file), "valid": False, "error": _one_line(str(err))})
+        return EXIT_BAD_INPUT
+    summary = case.summary()
+    if args.json:
+        _print_json(
+            {
+                "file": str(args.file),
+                "valid": True,
+                "schema_version": summary["schema_version"],
+                "case_id": case.case_id,
+                "net": case.net,
+                "frames": case.num_frames,
+                "objects": case.objects.num_objects,
+            }
+        )
+        return 0
     print(
-        f"{args.file}: valid {case.summary()['schema_version']} case {case.case_id!r} on {case.net}, "
+        f"{args.file}: valid {summary['schema_version']} case {case.case_id!r} on {case.net}, "
         f"{case.num_frames} frames, {case.objects.num_objects} objects"
     )
     return 0
@@ -267,10 +276,24 @@ def cmd_nets_list(args: argparse.Namespace) -> int:
     from drarl_sumo.nets import get_net, known_nets
     from drarl_sumo.sim.netbuild import get_layout
 
+    rows = []
     for name in known_nets():
         layout = get_layout(name)
-        routes = ", ".join(f"{k}={'>'.join(v)}" for k, v in layout.ego_routes.items())
-        print(f"{name}  sha256 {get_net(name).sha256[:16]}  ego routes: {routes}")
+        net = get_net(name)
+        rows.append(
+            {
+                "name": name,
+                "sha256": net.sha256,
+                "net_file": str(net.net_file),
+                "ego_routes": {k: list(v) for k, v in layout.ego_routes.items()},
+            }
+        )
+    if args.json:
+        _print_json(rows)
+        return 0
+    for row in rows:
+        routes = ", ".join(f"{k}={'>'.join(v)}" for k, v in row["ego_routes"].items())
+        print(f"{row['name']}  sha256 {row['sha256'][:16]}  ego routes: {routes}")
     return 0
 
 
@@ -400,7 +423,9 @@ def _add_policy_parsers(sub: argparse._SubParsersAction, nets: tuple[str, ...]) 
     p.add_argument("--net", required=True, choices=(*nets, "all"))
     p.add_argument("--frames", type=_positive_int, default=100_000, help="env frames (decisions) per net")
     p.add_argument("--seed", type=_nonneg_int, default=0)
-    p.add_argument("--out", required=True, help="output folder (one sub-folder per net with --net all)")
+    p.add_argument(
+        "--out", required=True, type=output_dir, help="output folder (one sub-folder per net with --net all)"
+    )
     p.add_argument("--envs", type=_positive_int, default=1, help="SUMO worker processes")
     p.add_argument(
         "--routes", default=None, help="comma-separated ego routes to train on (default: all of the net)"
@@ -432,7 +457,7 @@ def _add_policy_parsers(sub: argparse._SubParsersAction, nets: tuple[str, ...]) 
     p.add_argument("family", choices=family_names())
     p.add_argument("--n", type=_positive_int, default=None, help="cases (default: the paper's size)")
     p.add_argument("--seed", type=_nonneg_int, default=0)
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--out", required=True, type=output_dir, help="output folder")
     p.add_argument("--policy", default="original", help="the ego: 'original' or a policy.pt / run folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--force", action="store_true", help="replace the dataset in a non-empty --out")
@@ -451,7 +476,7 @@ def _add_policy_parsers(sub: argparse._SubParsersAction, nets: tuple[str, ...]) 
     p.add_argument("--net", required=True, choices=nets)
     p.add_argument("--episodes", type=_positive_int, default=200)
     p.add_argument("--seed", type=_nonneg_int, default=0)
-    p.add_argument("--out", required=True, help="empty output folder")
+    p.add_argument("--out", required=True, type=output_dir, help="empty output folder")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_history)
 
@@ -459,7 +484,7 @@ def _add_policy_parsers(sub: argparse._SubParsersAction, nets: tuple[str, ...]) 
 def _add_gallery_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("gallery", help="one PNG grid of bird's-eye plots of the labelled cases of a folder")
     p.add_argument("dir", help="folder holding labels.jsonl (case paths are relative to it)")
-    p.add_argument("-o", "--output", required=True, help="output .png")
+    p.add_argument("-o", "--output", required=True, type=output_file, help="output .png")
     p.add_argument("--family", default=None, help="only the cases of this family")
     p.add_argument("--max", type=_positive_int, default=12, help="at most this many cases (default 12)")
     p.add_argument("--cols", type=_positive_int, default=4, help="panels per row (default 4)")
@@ -467,23 +492,8 @@ def _add_gallery_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_gallery)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The ``drarl`` argument parser."""
-    from drarl_sumo.nets import known_nets
-
-    nets = known_nets()
-    parser = _Parser(prog="drarl", description="DRARL on SUMO: disengagement cases, reasons, retraining.")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
-    p = sub.add_parser("record", help="record a case of random SUMO traffic around a lane-following ego")
-    p.add_argument("--net", required=True, choices=nets)
-    p.add_argument("--seconds", type=_seconds, default=20.0, help="recording length [s] (default 20)")
-    p.add_argument("--seed", type=_nonneg_int, default=0)
-    p.add_argument("--route", default=None, help="named ego route of the net (default: the first)")
-    p.add_argument("--out", required=True, help="output .mcap file")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_record)
-
+def _add_case_parsers(sub: argparse._SubParsersAction) -> argparse._SubParsersAction:
+    """``drarl case show|validate|plot``; returns the ``case`` subcommands (more are added)."""
     case = sub.add_parser("case", help="inspect case files").add_subparsers(
         dest="case_command", required=True, parser_class=_Parser
     )
@@ -494,11 +504,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_case_show)
     p = case.add_parser("validate", help="exit 0 if a case file is valid, else exit 2 with the problem")
     p.add_argument("file", type=_existing_file)
+    p.add_argument("--json", action="store_true", help="one JSON object: valid, and the error or the summary")
     _add_limit_args(p)
     p.set_defaults(func=cmd_case_validate)
     p = case.add_parser("plot", help="bird's-eye PNG of a case")
     p.add_argument("file", type=_existing_file)
-    p.add_argument("-o", "--output", required=True, help="output .png")
+    p.add_argument("-o", "--output", required=True, type=output_file, help="output .png")
     p.add_argument(
         "--labels",
         type=_existing_file,
@@ -507,6 +518,29 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_limit_args(p)
     p.set_defaults(func=cmd_case_plot)
+    return case
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``drarl`` argument parser."""
+    from drarl_sumo import __version__
+    from drarl_sumo.nets import known_nets
+
+    nets = known_nets()
+    parser = _Parser(prog="drarl", description="DRARL on SUMO: disengagement cases, reasons, retraining.")
+    parser.add_argument("--version", action="version", version=f"drarl {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("record", help="record a case of random SUMO traffic around a lane-following ego")
+    p.add_argument("--net", required=True, choices=nets)
+    p.add_argument("--seconds", type=_seconds, default=20.0, help="recording length [s] (default 20)")
+    p.add_argument("--seed", type=_nonneg_int, default=0)
+    p.add_argument("--route", default=None, help="named ego route of the net (default: the first)")
+    p.add_argument("--out", required=True, type=output_file, help="output .mcap file")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_record)
+
+    case = _add_case_parsers(sub)
     _add_gallery_parser(sub)
 
     sim = sub.add_parser("sim", help="run cases in SUMO").add_subparsers(
@@ -538,9 +572,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p = nets_p.add_parser("build", help="rebuild the .net.xml files from their plain-XML sources")
     p.add_argument("names", nargs="*", help="nets to build (default: all)")
-    p.add_argument("--out", default=None, help="write into this folder instead of in place")
+    p.add_argument("--out", default=None, type=output_dir, help="write into this folder instead of in place")
     p.set_defaults(func=cmd_nets_build)
     p = nets_p.add_parser("list", help="list the shipped nets")
+    p.add_argument("--json", action="store_true", help="one JSON array of the nets")
     p.set_defaults(func=cmd_nets_list)
     return parser
 
@@ -558,6 +593,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except DrarlError as err:
         print(f"drarl: error: {_one_line(str(err))}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except BrokenPipeError:  # `drarl ... | head`: the reader left; stop quietly, like other tools
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # Python's flush at exit would fail again
+        return 141
     except OSError as err:
         where = f": {err.filename}" if err.filename else ""
         print(f"drarl: error: {_one_line(f'{err.strerror or err}{where}')}", file=sys.stderr)

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from drarl_sumo.cli_args import output_dir
 from drarl_sumo.errors import ConfigError
 
 
@@ -196,7 +197,7 @@ def cmd_policy_fetch(args: argparse.Namespace) -> int:
     from drarl_sumo.service.jobs import unpack_archive
 
     if args.net is None and args.version is None:
-        raise ConfigError("drarl policy fetch: give --net (its current policy) or --version")
+        raise ConfigError("policy fetch: give --net (its current policy) or --version")
     session = _session(args)
     try:
         meta, data = client.fetch_policy(session, net=args.net, version=args.version)
@@ -288,7 +289,7 @@ def _add_policy_parsers(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--net", default=None)
     p.add_argument("--version", default=None)
-    p.add_argument("--out", required=True, help="folder to write the policy into")
+    p.add_argument("--out", required=True, type=output_dir, help="folder to write the policy into")
     p.add_argument("--force", action="store_true", help="write into a non-empty folder")
     p.add_argument("--json", action="store_true")
     _add_client_args(p)

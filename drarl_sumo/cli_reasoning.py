@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tomllib
 from dataclasses import replace
 from pathlib import Path
@@ -18,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from drarl_sumo.cli_args import output_dir, output_file
 from drarl_sumo.errors import ConfigError
 from drarl_sumo.reasoning.shipped import resolve_predictor
 
@@ -181,10 +183,9 @@ def cmd_reason(args: argparse.Namespace) -> int:
         if case is None:
             failed += 1
             message = " ".join(str(result).split())
-            if args.json:
+            if args.json:  # the JSON stream keeps one line per file; the error also goes to stderr
                 print(json.dumps({"file": str(path), "error": message}), flush=True)
-            else:
-                print(f"{path}: error: {message}", flush=True)
+            print(f"{path}: error: {message}", file=sys.stderr, flush=True)
             continue
         if args.plot is not None:
             from drarl_sumo.reasoning.plot import plot_reason
@@ -211,6 +212,11 @@ def cmd_eval_reasoning(args: argparse.Namespace) -> int:
 
     if len(args.dir) > 1 and not args.sweep:
         raise ConfigError("eval-reasoning: several folders only with --sweep (one folder's table otherwise)")
+    if args.out is not None:  # a folder with --sweep, else a JSON file: checked before the work
+        try:
+            (output_dir if args.sweep else output_file)(args.out)
+        except argparse.ArgumentTypeError as err:
+            raise ConfigError(f"eval-reasoning --out: {err}") from None
     path = resolve_predictor(args.predictor)
     model = load_predictor(path)
     radii = [None] + [r for r in args.radius if r is not None]
@@ -395,7 +401,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--history", action="append", required=True, type=existing_dir, help="history folder (repeatable)"
     )
-    p.add_argument("--out", required=True, help="output folder (predictor.pt, loss_curve.png, eval.json)")
+    p.add_argument(
+        "--out",
+        required=True,
+        type=output_dir,
+        help="output folder (predictor.pt, loss_curve.png, eval.json)",
+    )
     p.add_argument("--epochs", type=positive_int, default=None, help="passes over the samples (default 20)")
     p.add_argument("--max-samples", type=positive_int, default=None, help="subsample the training set")
     p.add_argument("--seed", type=nonneg_int, default=0)
@@ -443,6 +454,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--fit",
         default=None,
+        type=output_file,
         metavar="FILE",
         help="fit the tail calibration on these pairs and write it (calibration.json next to the "
         "predictor makes it the predictor's)",
@@ -467,7 +479,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         "--radius", type=_radius, default=20.0, help="only objects within R m of the ego (default 20; 'none')"
     )
     p.add_argument("--json", action="store_true", help="one JSON line per case")
-    p.add_argument("--plot", default=None, help="PNG of the reason (with many files: one per case, suffixed)")
+    p.add_argument(
+        "--plot",
+        default=None,
+        type=output_file,
+        help="PNG of the reason (with many files: one per case, suffixed)",
+    )
     _add_limit_args(p)
     p.set_defaults(func=cmd_reason)
 
@@ -551,7 +568,12 @@ def add_ethucy_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParse
         "ethucy", help="train and score the CVAE on the ETH/UCY pedestrian benchmark (leave-one-scene-out)"
     )
     p.add_argument("--data", default="../shared/data/ethucy", help="ETH/UCY folder (holding raw/<scene>/...)")
-    p.add_argument("--out", default="runs/ethucy", help="output folder (one sub-folder per scene, table.md)")
+    p.add_argument(
+        "--out",
+        default="runs/ethucy",
+        type=output_dir,
+        help="output folder (one sub-folder per scene, table.md)",
+    )
     p.add_argument(
         "--scenes",
         type=_scene_list,

@@ -11,6 +11,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from drarl_sumo.cli_args import output_dir
+
 
 def cmd_retrain(args: argparse.Namespace) -> int:
     from drarl_sumo.rl.retrain import RetrainConfig, load_cases, retrain, switch_of
@@ -135,7 +137,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--frames", type=positive_int, default=15_000, help="env frames (decisions)")
     p.add_argument("--seed", type=nonneg_int, default=0)
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--out", required=True, type=output_dir, help="output folder")
     p.add_argument("--envs", type=positive_int, default=1, help="SUMO worker processes")
     p.add_argument("--predictor", default=None, help="predictor to reason with when --reasons is not given")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
@@ -161,7 +163,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=positive_int, default=20_000, help="transitions of the actor in traffic")
     p.add_argument("--updates", type=positive_int, default=20_000, help="critic and temperature steps")
     p.add_argument("--seed", type=nonneg_int, default=0)
-    p.add_argument("--out", required=True, help="output folder (policy.pt with the SAC state)")
+    p.add_argument(
+        "--out", required=True, type=output_dir, help="output folder (policy.pt with the SAC state)"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_fit_critics)
 
@@ -194,7 +198,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--traffic-episodes", type=positive_int, default=200, help="normal-traffic episodes per policy"
     )
-    p.add_argument("--out", required=True, help="output folder (a finished part is never redone)")
+    p.add_argument(
+        "--out", required=True, type=output_dir, help="output folder (a finished part is never redone)"
+    )
     p.add_argument(
         "--only",
         action="append",

@@ -15,6 +15,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from drarl_sumo.cli_args import existing_file, output_file
 from drarl_sumo.errors import ConfigError
 
 #: Default zenoh mode of each ``serve`` role: ``all`` and ``router`` are the router; the others
@@ -362,7 +363,7 @@ def _add_fleet_parsers(fleet_p: argparse.ArgumentParser) -> None:
     p = f.add_parser("render", help="a zenoh router config with the fleet merged in (for zenohd)")
     p.add_argument("--zenoh-config", type=Path, required=True, help="the template (router.json5)")
     p.add_argument("--registry", type=Path, default=DEFAULT_REGISTRY, help=registry_help)
-    p.add_argument("-o", "--output", type=Path, required=True, help="the rendered JSON5 file")
+    p.add_argument("-o", "--output", type=output_file, required=True, help="the rendered JSON5 file")
     p.set_defaults(func=cmd_fleet_render)
 
 
@@ -402,7 +403,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("upload", help="upload case files to the service (the fleet client)")
-    p.add_argument("files", nargs="+", help="case .mcap files")
+    p.add_argument(
+        "files", nargs="+", type=existing_file, help="case .mcap files (checked before connecting)"
+    )
     p.add_argument("--vehicle", default=None, help="vehicle id (default: each case's own)")
     p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for each reply")
     p.add_argument("--json", action="store_true", help="one JSON line per file")

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from drarl_sumo.errors import ConfigError
+from drarl_sumo.progress import bar_disable
 from drarl_sumo.reasoning.cvae import TrajectoryCVAE
 from drarl_sumo.reasoning.ood import REASON_E_O
 from drarl_sumo.reasoning.reason import ReasonConfig, filter_radius, score_pairs, split_reactions, trace_back
@@ -218,7 +219,7 @@ def eval_reasoning(
     outcomes: dict[str, list[dict[str, Any]]] = defaultdict(list)
     pairs = 0
     start = time.perf_counter()
-    bar = tqdm(total=len(labels), desc=f"reasoning {folder.name}", unit="case", disable=not progress)
+    bar = tqdm(total=len(labels), desc=f"reasoning {folder.name}", unit="case", disable=bar_disable(progress))
     if workers > 1:
         if predictor_path is None:
             raise ConfigError("eval_reasoning: workers > 1 needs predictor_path")

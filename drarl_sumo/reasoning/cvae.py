@@ -88,6 +88,7 @@ from torch import nn
 
 from drarl_sumo.durable import write_bytes_atomic, write_text_atomic
 from drarl_sumo.errors import ConfigError, int_at_least
+from drarl_sumo.progress import bar_disable
 from drarl_sumo.reasoning.features import EGO_KIND, FEATURES, KINDS, MAP_KEY, FeatureConfig
 
 #: File format tag of ``predictor.pt``.
@@ -1010,7 +1011,7 @@ def evaluate(
     }
     per_row.update(cp=[], cv=[])
     B = int(scored.numel())
-    for lo in tqdm(range(0, B, chunk), desc="cvae eval", unit="chunk", disable=not progress):
+    for lo in tqdm(range(0, B, chunk), desc="cvae eval", unit="chunk", disable=bar_disable(progress)):
         b = _rows(batch, torch.arange(lo, min(lo + chunk, B)))
         fut, fm = b["future"], b["future_mask"].float()
         paths = sample_paths(model, b, N, gen)  # (b, N, G, 2)
@@ -1313,7 +1314,7 @@ def fit(
         range(len(rows), config.epochs),
         desc="cvae",
         unit="epoch",
-        disable=not progress,
+        disable=bar_disable(progress),
         initial=len(rows),
         total=config.epochs,
     )

@@ -54,6 +54,7 @@ import numpy as np
 
 from drarl_sumo.cases import ObjectTracks
 from drarl_sumo.errors import CaseFormatError, ConfigError
+from drarl_sumo.progress import bar_disable
 from drarl_sumo.reasoning.features import FeatureConfig, TrackView, sample_features
 
 if TYPE_CHECKING:  # torch is imported only when a predictor is trained
@@ -677,7 +678,7 @@ def run_ethucy(
     settings = {"epochs": epochs, "max_train_samples": max_train_samples, "seed": seed, "data": str(root)}
     results: dict[str, dict[str, Any]] = {}
     table: dict[str, Any] = make_table(results, config.eval_best_of, settings)
-    bar = tqdm(scenes, desc="ethucy folds", unit="fold", disable=not progress)
+    bar = tqdm(scenes, desc="ethucy folds", unit="fold", disable=bar_disable(progress))
     for scene in bar:
         bar.set_postfix(scene=scene)
         results[scene] = run_fold(

@@ -77,6 +77,7 @@ from drarl_sumo.cases import (
 )
 from drarl_sumo.errors import CaseFormatError, ConfigError, int_at_least
 from drarl_sumo.history import STATE_FIELDS, Episode, HistoryReader, _to_frame
+from drarl_sumo.progress import bar_disable
 from drarl_sumo.sim.netgeom import MAP_LAYERS
 
 #: Per-frame feature layout of ``past`` and ``neighbour_past`` (last axis).
@@ -778,7 +779,7 @@ def build_history_dataset(
         list(zip(entries, is_val.tolist(), strict=True)),
         desc="history samples",
         unit="episode",
-        disable=not progress,
+        disable=bar_disable(progress),
     ):
         ep = reader.load(i)
         feats = sample_features(ep, config, require_target=True)

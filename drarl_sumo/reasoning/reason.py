@@ -37,6 +37,7 @@ import torch
 
 from drarl_sumo.cases import Case
 from drarl_sumo.errors import ConfigError
+from drarl_sumo.progress import bar_disable
 from drarl_sumo.reasoning.cvae import TrajectoryCVAE, batch_from_samples, sample_paths
 from drarl_sumo.reasoning.features import KINDS, case_features, points_to_world
 from drarl_sumo.reasoning.ood import DEFAULT_N_DRAWS, MIN_KERNEL_VAR_M2, REASON_E_O, tail_probability
@@ -267,7 +268,7 @@ def score_samples(
     kept: list[np.ndarray] = []
     gen = torch.Generator().manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
-    for lo in tqdm(range(0, P, config.chunk), desc="pairs", unit="chunk", disable=not progress):
+    for lo in tqdm(range(0, P, config.chunk), desc="pairs", unit="chunk", disable=bar_disable(progress)):
         part = {k: v[lo : lo + config.chunk] for k, v in feats.items()}
         paths = sample_paths(model, batch_from_samples(part), config.samples, gen)  # (b, S, G, 2)
         b = paths.shape[0]

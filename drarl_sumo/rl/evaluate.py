@@ -15,6 +15,7 @@ import numpy as np
 
 from drarl_sumo.envs.common import outcome_rates
 from drarl_sumo.envs.traffic import TrafficEnv, TrafficEnvConfig
+from drarl_sumo.progress import bar_disable
 
 
 def evaluate_policy(
@@ -61,7 +62,7 @@ def evaluate_policy(
     pass_times: list[float] = []
     per_route: dict[str, list[str]] = {}
     try:
-        for i in tqdm(range(episodes), desc=f"evaluate {net}", unit="episode", disable=not progress):
+        for i in tqdm(range(episodes), desc=f"evaluate {net}", unit="episode", disable=bar_disable(progress)):
             obs, info = env.reset(seed=seed + i)
             total, done, steps = 0.0, False, 0
             step_info: dict[str, Any] = {}

@@ -35,6 +35,7 @@ from typing import Any
 
 from drarl_sumo.durable import fsync_tree
 from drarl_sumo.errors import ConfigError
+from drarl_sumo.progress import bar_disable
 from drarl_sumo.rl import checks
 
 METHODS = ("drarl", "sac-replay", "random-reason", "frarl:<seconds>")
@@ -288,7 +289,11 @@ def reason_with_predictor(
     model = load_predictor(resolve_predictor(predictor))
     out: dict[str, Any] = {}
     for path, result, _ in tqdm(
-        reason_files(files, model), total=len(files), desc="reasoning", unit="case", disable=not progress
+        reason_files(files, model),
+        total=len(files),
+        desc="reasoning",
+        unit="case",
+        disable=bar_disable(progress),
     ):
         if isinstance(result, Exception):
             raise ConfigError(f"--cases {path}: {result}")
@@ -460,7 +465,7 @@ def normal_driving(
     collector = make_collector(make_environment(env_cfg, factory), actor, sac_cfg.frames_per_batch, frames)
     from tqdm import tqdm
 
-    bar = tqdm(total=frames, unit="frame", desc="normal driving", disable=not progress)
+    bar = tqdm(total=frames, unit="frame", desc="normal driving", disable=bar_disable(progress))
     try:
         for batch in collector:
             stored = n_step_transitions(batch, sac_cfg.n_step, sac_cfg.gamma).reshape(-1)

@@ -42,6 +42,7 @@ from torch import nn
 from drarl_sumo.durable import fsync_tree, write_bytes_atomic, write_text_atomic
 from drarl_sumo.envs.common import OUTCOMES, outcome_rates
 from drarl_sumo.errors import ConfigError
+from drarl_sumo.progress import bar_disable
 from drarl_sumo.rl import checks
 from drarl_sumo.rl.prior import PRIOR_VERSION
 
@@ -1035,7 +1036,9 @@ def main(
         cfg.frames - state.frames,
     )
     next_ckpt = (state.frames // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-    bar = tqdm(total=cfg.frames, initial=state.frames, unit="frame", desc=title, disable=not progress)
+    bar = tqdm(
+        total=cfg.frames, initial=state.frames, unit="frame", desc=title, disable=bar_disable(progress)
+    )
     try:
         for batch in _timed(collector, state):
             n = batch.numel()
@@ -1106,7 +1109,7 @@ def fit_critics(
     actor, loss, target, rb, optims, obs_dim = build_learner(cfg, factory)
     actor.load_state_dict(payload["actor"])  # in place: the loss holds the same tensors
     collector = make_collector(make_environment(cfg, factory), actor, cfg.frames_per_batch, frames)
-    bar = tqdm(total=frames + updates, unit="step", desc=f"critics {net}", disable=not progress)
+    bar = tqdm(total=frames + updates, unit="step", desc=f"critics {net}", disable=bar_disable(progress))
     try:
         for batch in collector:
             rb.extend(batch.reshape(-1).select(*SAC_KEYS))

@@ -31,6 +31,7 @@ from drarl_sumo.durable import write_text_atomic
 from drarl_sumo.envs.common import outcome_rates
 from drarl_sumo.errors import ConfigError, SimError
 from drarl_sumo.mcap_io import write_case
+from drarl_sumo.progress import bar_disable
 from drarl_sumo.scenarios.labels import LABELS_FILE, CaseLabel, write_labels
 from drarl_sumo.scenarios.runner import ScenarioEnv, accept, case_of, run_scenario, with_file
 from drarl_sumo.scenarios.spec import ScenarioSpec, load_family
@@ -148,7 +149,7 @@ def generate(
     report = GenerateReport(fam.name, n, seed, policy, driver=reaction)
     labels: list[CaseLabel] = []
     envs: dict[tuple[str, str], ScenarioEnv] = {}
-    bar = tqdm(total=n, desc=f"generate {fam.name}", unit="case", disable=not progress)
+    bar = tqdm(total=n, desc=f"generate {fam.name}", unit="case", disable=bar_disable(progress))
     try:
         while len(labels) < n:
             if report.attempts >= max_attempts_per_case * n:
@@ -253,7 +254,9 @@ def evaluate_suite(
     env: ScenarioEnv | None = None
     key: tuple[str, str] | None = None
     try:
-        for spec in tqdm(specs, desc=f"suite {Path(folder).name}", unit="case", disable=not progress):
+        for spec in tqdm(
+            specs, desc=f"suite {Path(folder).name}", unit="case", disable=bar_disable(progress)
+        ):
             pol = get_policy(spec.net)
             if key != (spec.net, spec.ego_route):
                 if env is not None:

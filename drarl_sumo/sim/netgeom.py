@@ -372,13 +372,19 @@ def _ped_graph(name: str) -> _PedGraph:
 
 
 def _inside(poly: FloatArray, x: FloatArray, y: FloatArray) -> np.ndarray:
-    """Point-in-polygon (even-odd rule) for ``(M,)`` points -> ``(M,)`` bool."""
-    xs, ys = poly[:, 0][None, :], poly[:, 1][None, :]
-    x2, y2 = np.roll(xs, -1, axis=1), np.roll(ys, -1, axis=1)
-    px, py = x[:, None], y[:, None]
-    dy = np.where(y2 != ys, y2 - ys, 1e-12)
-    crosses = ((ys > py) != (y2 > py)) & (px < (x2 - xs) * (py - ys) / dy + xs)
-    return np.count_nonzero(crosses, axis=1) % 2 == 1
+    """Point-in-polygon for ``(M,)`` points -> ``(M,)`` bool: matplotlib's crossing test (the
+    even-odd rule), ~6x faster than the numpy version it replaced.
+
+    Pitfall: a point exactly on an edge is where two crossing tests may part (matplotlib's
+    cross product against the old code's division), and the map raster's cell centres fall on
+    edges of the junctions and walking areas (236 cells of the intersection's raster did). Each
+    query is moved one float step to the left, off such an edge, which gives the previous
+    raster bit for bit (the shipped predictor was trained on it): ``tests/test_netgeom.py``.
+    """
+    from matplotlib.path import Path as MplPath  # the path module only: no pyplot, no backend
+
+    x = np.nextafter(np.asarray(x, dtype=np.float64), -np.inf)
+    return MplPath(np.asarray(poly, dtype=np.float64)).contains_points(np.column_stack([x, y]))
 
 
 def _seg_distance(points: FloatArray, x: FloatArray, y: FloatArray) -> FloatArray:
@@ -585,15 +591,14 @@ def _paint_polygon(layer: np.ndarray, gx: FloatArray, gy: FloatArray, poly: Floa
 
 
 def _box_average(layer: np.ndarray, k: int) -> np.ndarray:
-    """Mean over a ``k x k`` box centred on each cell (zero padding), by an integral image."""
+    """Mean over a ``k x k`` box on each cell (zero padding; for an even ``k`` the box reaches
+    one cell further towards higher indices): ``scipy.ndimage.uniform_filter``."""
+    from scipy.ndimage import uniform_filter
+
     if k <= 1:
         return layer
-    lo, hi = (k - 1) // 2, k // 2
-    padded = np.pad(layer, ((lo + 1, hi), (lo + 1, hi)))
-    ii = padded.cumsum(0).cumsum(1)
-    H, W = layer.shape
-    total = ii[k:, k:] - ii[:-k, k:] - ii[k:, :-k] + ii[:-k, :-k]
-    return (total[:H, :W] / (k * k)).astype(np.float32)
+    origin = -1 if k % 2 == 0 else 0  # scipy centres an even box one cell lower
+    return uniform_filter(layer.astype(np.float32), size=k, mode="constant", cval=0.0, origin=origin)
 
 
 @cache
