@@ -270,3 +270,70 @@ def plot_gallery(
     for ax in flat[len(entries) :]:
         ax.set_axis_off()
     return _save_png(fig, out, dpi=GALLERY_DPI)
+
+
+class BirdsEyeRenderer:
+    """Frames of a live simulation as ``(H, W, 3)`` uint8 arrays (an env's ``render()``).
+
+    The net is drawn once; each frame moves the object boxes and the view (``view_m`` wide,
+    centred on the ego, north up). Objects the policy does not perceive are drawn hollow.
+
+    Args:
+        net: the shipped net.
+        size_px: frame side [px] (square).
+        view_m: side of the area shown [m].
+    """
+
+    def __init__(self, net: str, *, size_px: int = 480, view_m: float = FRAME_MIN_M) -> None:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.collections import PolyCollection
+        from matplotlib.figure import Figure
+
+        if size_px < 64 or not view_m > 0:
+            raise ValueError(f"size_px >= 64 and view_m > 0 needed, got {size_px!r}, {view_m!r}")
+        self.view_m = float(view_m)
+        dpi = 100
+        self._fig = Figure(figsize=(size_px / dpi, size_px / dpi), dpi=dpi)  # no pyplot: no global state
+        self._canvas = FigureCanvasAgg(self._fig)
+        self._ax = self._fig.add_axes((0.0, 0.0, 1.0, 0.94))
+        self._ax.set_axis_off()
+        draw_net(self._ax, net)
+        self._ax.set_aspect("equal", adjustable="box")
+        self._objects = PolyCollection([], linewidths=0.6, edgecolors="black", zorder=4)
+        self._ego = PolyCollection([], facecolors="red", edgecolors="black", linewidths=0.8, zorder=6)
+        self._ax.add_collection(self._objects)
+        self._ax.add_collection(self._ego)
+        self._title = self._fig.text(0.5, 0.97, "", ha="center", va="center", fontsize=9)
+
+    def draw(
+        self,
+        ego: tuple[float, float, float, float, float],
+        snap,
+        *,
+        hidden: frozenset[str] | set[str] = frozenset(),
+        title: str = "",
+    ) -> np.ndarray:
+        """One frame: ``ego`` = ``(x, y, yaw, length, width)``; ``snap`` a
+        :class:`~drarl_sumo.sim.session.Snapshot` (ids, kinds, x, y, yaw, length, width)."""
+        x, y, yaw, length, width = ego
+        self._ego.set_verts([box_corners(x, y, yaw, length, width)])
+        if len(snap.ids):
+            corners = box_corners(snap.x, snap.y, snap.yaw, snap.length, snap.width)
+            faces = [
+                "none" if oid in hidden else KIND_COLOURS.get(kind, "black")
+                for oid, kind in zip(snap.ids, snap.kinds, strict=True)
+            ]
+            self._objects.set_verts(list(corners))
+            self._objects.set_facecolors(faces)
+        else:
+            self._objects.set_verts([])
+        half = 0.5 * self.view_m
+        self._ax.set_xlim(x - half, x + half)
+        self._ax.set_ylim(y - half, y + half)
+        self._title.set_text(title)
+        self._canvas.draw()
+        return np.asarray(self._canvas.buffer_rgba())[..., :3].copy()
+
+    def close(self) -> None:
+        """Release the figure."""
+        self._fig.clear()

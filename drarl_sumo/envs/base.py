@@ -18,6 +18,12 @@ Decision period: ``decision_steps`` SUMO steps of 0.1 s. Episodes end with ``inf
 
 SUMO is started on the first ``reset`` (never in ``__init__``) and reloaded in place for every
 later episode; one env per process (libsumo), so parallel envs run in worker processes.
+
+``reset(options=...)`` checks its options before SUMO is touched (:meth:`DrivingEnv._option_checks`):
+a bad option raises ``ConfigError`` and leaves the env as it was (the episode under way goes on).
+A reset that fails later (SUMO could not place the ego) leaves no episode: ``step()`` says so
+until a reset succeeds. ``render_mode="rgb_array"``: :meth:`DrivingEnv.render` returns the
+bird's-eye view around the ego (:class:`drarl_sumo.viz.BirdsEyeRenderer`).
 """
 
 from __future__ import annotations
@@ -44,7 +50,7 @@ from drarl_sumo.envs.common import (
     reward_terms,
     road_is_free_rel,
 )
-from drarl_sumo.errors import SimError
+from drarl_sumo.errors import ConfigError, SimError
 from drarl_sumo.sim.ego import Ego, EgoLimits, ReferenceLine
 from drarl_sumo.sim.geometry import boxes_overlap
 from drarl_sumo.sim.record import TrackRecorder
@@ -102,14 +108,25 @@ class DrivingEnv(gym.Env, abc.ABC):
     Args:
         on_episode_end: called with an :class:`EpisodeRecord` after every finished episode
             (e.g. to write the history); None records nothing.
+        render_mode: None or ``"rgb_array"`` (:meth:`render`).
     """
 
-    metadata = {"render_modes": []}  # noqa: RUF012 - gymnasium's convention
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}  # noqa: RUF012 - gymnasium's convention
 
     config: Any
 
-    def __init__(self, on_episode_end: Callable[[EpisodeRecord], None] | None = None) -> None:
+    def __init__(
+        self, on_episode_end: Callable[[EpisodeRecord], None] | None = None, render_mode: str | None = None
+    ) -> None:
         super().__init__()
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ConfigError(
+                f"render_mode = {render_mode!r} (must be None or one of {self.metadata['render_modes']})"
+            )
+        self.render_mode = render_mode
+        # one frame per decision: decision_steps SUMO steps of 0.1 s
+        self.metadata = {**self.metadata, "render_fps": 1.0 / (0.1 * self.config.decision_steps)}
+        self._renderer: Any = None
         n_obs = observation_size(self.config.observation)
         self.observation_space = gym.spaces.Box(-10.0, 10.0, shape=(n_obs,), dtype=np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
@@ -141,12 +158,34 @@ class DrivingEnv(gym.Env, abc.ABC):
         """Extra ``info`` entries of a step (the same keys every step)."""
         return {}
 
+    def _option_checks(self) -> dict[str, Callable[[Any], None]]:
+        """The ``reset`` options this env takes: name -> a check that raises ``ConfigError``."""
+        return {}
+
+    def _checked_options(self, options: Any) -> dict[str, Any]:
+        """``options`` as a dict, every key known and every value checked (SUMO untouched)."""
+        if options is None:
+            return {}
+        if not isinstance(options, dict):
+            raise ConfigError(f"reset options must be a dict or None, got {type(options).__name__}")
+        checks = self._option_checks()
+        unknown = sorted(set(options) - set(checks))
+        if unknown:
+            known = ", ".join(sorted(checks)) or "none"
+            raise ConfigError(f"unknown reset option(s) {unknown} for {type(self).__name__} (known: {known})")
+        for name, value in options.items():
+            if value is not None:  # None: the option's default
+                checks[name](value)
+        return dict(options)
+
     # ------------------------------------------------------------------ gym API
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
+        options = self._checked_options(options)  # before anything changes: a bad option costs nothing
         super().reset(seed=seed)
         cfg = self.config
+        self._ego = None  # no episode until this reset has succeeded (step() says so)
         self._episode_seed = int(self.np_random.integers(0, 2**31 - 1))
         rng = np.random.default_rng(self._episode_seed)
         if self._sim is None:
@@ -157,7 +196,7 @@ class DrivingEnv(gym.Env, abc.ABC):
         sim = self._sim
         self._hidden = frozenset()
         self.last_hits = ()
-        start = self._populate(sim, rng, options or {})
+        start = self._populate(sim, rng, options)
         self._ego = start.ego
         self._route = start.route
         self._reference = start.reference
@@ -176,7 +215,7 @@ class DrivingEnv(gym.Env, abc.ABC):
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._sim is None or self._ego is None:
-            raise SimError("step() before reset()")
+            raise SimError("step() without an episode: call reset() (first, or again after a failed reset)")
         cfg, sim, ego = self.config, self._sim, self._ego
         clipped = clip_action(action)
         a_lon, a_lat = accelerations(clipped, cfg.action)
@@ -265,7 +304,31 @@ class DrivingEnv(gym.Env, abc.ABC):
             dist=rel.dist[keep],
         )
 
+    def render(self) -> np.ndarray | None:
+        """The bird's-eye view around the ego, ``(H, W, 3)`` uint8 (``render_mode="rgb_array"``);
+        None without a render mode (gymnasium's convention)."""
+        if self.render_mode is None:
+            return None
+        if self._sim is None or self._ego is None:
+            raise SimError("render() without an episode: call reset() first")
+        if self._renderer is None:
+            from drarl_sumo.viz import BirdsEyeRenderer  # matplotlib only when rendering
+
+            self._renderer = BirdsEyeRenderer(self.config.net)
+        ego = self._ego
+        x, y, yaw = ego.pose()
+        snap = self._sim.snapshot()
+        return self._renderer.draw(
+            (x, y, yaw, ego.length_m, ego.width_m),
+            snap,
+            hidden=self._hidden,
+            title=f"t = {snap.time_s - self._t_start:.1f} s, v = {ego.state.v_s:.1f} m/s",
+        )
+
     def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
         if self._sim is not None:
             self._sim.close()
             self._sim = None

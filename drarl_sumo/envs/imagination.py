@@ -232,6 +232,7 @@ class ImaginationEnv(DrivingEnv):
         config: ImaginationEnvConfig,
         cases: Sequence[TrainingCase],
         on_episode_end: Callable[[EpisodeRecord], None] | None = None,
+        render_mode: str | None = None,
     ) -> None:
         if not cases:
             raise ConfigError("the imagination env needs at least one training case")
@@ -239,7 +240,7 @@ class ImaginationEnv(DrivingEnv):
             if c.case.net != config.net:
                 raise ConfigError(f"case {c.case.case_id} is on net {c.case.net!r}, not {config.net!r}")
         self.config = config
-        super().__init__(on_episode_end)
+        super().__init__(on_episode_end, render_mode)
         self.cases = tuple(cases)
         # per case: object speeds (N, T) and the rows of vehicles and cyclists (follower checks)
         self._inferred: list[dict[str, Any]] = [{} for _ in self.cases]  # LogReplay's per case
@@ -255,6 +256,25 @@ class ImaginationEnv(DrivingEnv):
         self._replay: LogReplay | None = None
         self._holds: dict[str, _Hold] = {}
         self.episode: dict[str, Any] = {}
+
+    def _option_checks(self) -> dict[str, Any]:
+        """``case``: the index of the training case (default: one drawn per episode); ``mode``: a
+        switch (:func:`parse_switch`) for this episode instead of the config's."""
+
+        def case(value: Any) -> None:
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise ConfigError(f"reset option case = {value!r}: expected a case index")
+            if not 0 <= int(value) < len(self.cases):
+                raise ConfigError(
+                    f"reset option case = {value!r}: there are {len(self.cases)} training cases"
+                )
+
+        def mode(value: Any) -> None:
+            if not isinstance(value, str):
+                raise ConfigError(f"reset option mode = {value!r}: expected a switch such as 'b' or 'd'")
+            parse_switch(value)
+
+        return {"case": case, "mode": mode}
 
     # ------------------------------------------------------------------ the world
     def _populate(self, sim: SumoSim, rng: np.random.Generator, options: dict[str, Any]) -> EpisodeStart:

@@ -102,16 +102,38 @@ class TrafficEnv(DrivingEnv):
         config: the environment.
         on_episode_end: called with an :class:`EpisodeRecord` after every finished episode
             (e.g. to write the history); None records nothing.
+        render_mode: None or ``"rgb_array"``.
+
+    Reset options: ``route`` (one of :attr:`routes`; default a random one per episode).
     """
 
     def __init__(
-        self, config: TrafficEnvConfig, on_episode_end: Callable[[EpisodeRecord], None] | None = None
+        self,
+        config: TrafficEnvConfig,
+        on_episode_end: Callable[[EpisodeRecord], None] | None = None,
+        render_mode: str | None = None,
     ) -> None:
         self.config = config
-        super().__init__(on_episode_end)
+        super().__init__(on_episode_end, render_mode)
         self.layout = get_layout(config.net)
         names = config.ego_routes or tuple(self.layout.ego_routes)
+        unknown = [n for n in names if n not in self.layout.ego_routes]
+        if unknown:
+            raise ConfigError(
+                f"unknown ego route(s) {unknown} for net {config.net!r} "
+                f"(known: {', '.join(self.layout.ego_routes)})"
+            )
         self.routes = {n: self.layout.ego_route(n) for n in names}
+
+    def _option_checks(self) -> dict[str, Any]:
+        def route(value: Any) -> None:
+            if value not in self.routes:
+                raise ConfigError(
+                    f"reset option route = {value!r}: not an ego route of this env "
+                    f"(net {self.config.net!r}: {', '.join(self.routes)})"
+                )
+
+        return {"route": route}
 
     # ------------------------------------------------------------------ the world
     def _populate(self, sim: SumoSim, rng: np.random.Generator, options: dict[str, Any]) -> EpisodeStart:
