@@ -26,6 +26,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import operator
 import os
 import struct
 import zlib
@@ -33,8 +34,9 @@ from array import array
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
+import msgspec
 import numpy as np
 import zstandard
 from mcap.data_stream import ReadDataStream
@@ -492,14 +494,14 @@ class _Scan:
     :func:`case_metadata`'s cheap look at the metadata.
     """
 
-    def __init__(self, limits: CaseLimits, *, messages: bool = True) -> None:
+    def __init__(self, limits: CaseLimits, *, messages: bool = True, fast: bool = False) -> None:
         self.limits = limits
         self.messages = messages
         self.metadata: list[Metadata] = []
         self.schemas: dict[int, Schema] = {}
         self.channels: dict[int, Channel] = {}
-        self.ego = _EgoTable(limits)
-        self.objects = _ObjectTable(limits)
+        self.ego = _EgoTable(limits, fast=fast)
+        self.objects = _ObjectTable(limits, fast=fast)
         self.disengagements: list[float] = []
         self.decoded = 0  # decompressed chunk bytes and message bytes outside chunks
         self.definitions = 0  # Schema and Channel bytes
@@ -762,11 +764,69 @@ def _frame_time(topic: str, k: int, body: dict[str, Any]) -> float:
     return _number(body, "t", f"{topic} message {k}")
 
 
+# ------------------------------------------------------------------ the fast decoder
+# A valid upload's time went to its ~40 000 object states (1 MB compressed, 5.9 MB of JSON),
+# decoded by ``json`` into dicts and checked field by field in Python. The fast path decodes
+# each message with msgspec straight into typed structs (the types, a non-empty id and a known
+# kind are checked in C), copies the numbers into compact arrays at once, and runs the other
+# checks over the whole case with numpy (finite numbers, one kind and one size per object, no
+# id twice in a frame, the object limits; /ego: times increasing, one box size). It only ever
+# *accepts*: on any doubt it gives up (``_FallbackError``) and the case is read again by the
+# field-by-field path, which alone decides what is an error and words it. So every check runs
+# on every case, and an invalid case gets the very same message (tests/test_mcap_fast.py).
+# Pitfall: msgspec, like ``json``, keeps the last of two equal keys (tested too).
+
+
+class _FallbackError(Exception):
+    """The fast path cannot accept the case: read it again the field-by-field way."""
+
+
+_KIND = Literal[tuple(OBJECT_KINDS)]  # type: ignore[valid-type]  # the format's kinds, checked by msgspec
+
+
+class _FastObject(msgspec.Struct, gc=False):
+    id: Annotated[str, msgspec.Meta(min_length=1)]
+    kind: _KIND
+    x: float
+    y: float
+    yaw: float
+    vx: float
+    vy: float
+    length: float
+    width: float
+
+
+class _FastObjects(msgspec.Struct, gc=False):
+    t: float
+    objects: list[_FastObject]
+
+
+class _FastEgo(msgspec.Struct, gc=False):
+    t: float
+    x: float
+    y: float
+    yaw: float
+    vx: float
+    vy: float
+    length: float
+    width: float
+
+
+_FAST_DECODER = msgspec.json.Decoder(_FastObjects)
+_FAST_EGO_DECODER = msgspec.json.Decoder(_FastEgo)
+_FAST_EGO = operator.attrgetter("t", *_STATE, *_BOX)
+_FAST_VALUES = operator.attrgetter(*_STATE, *_BOX)
+_FAST_ID = operator.attrgetter("id")
+_FAST_KIND = operator.attrgetter("kind")
+_KIND_CODE = {kind: code for code, kind in enumerate(OBJECT_KINDS)}
+
+
 class _EgoTable:
     """``/ego`` frames as they are read: rows ``(t, x, y, yaw, vx, vy, length, width)``."""
 
-    def __init__(self, limits: CaseLimits) -> None:
+    def __init__(self, limits: CaseLimits, *, fast: bool = False) -> None:
         self.limits = limits
+        self.fast = fast
         self.rows = array("d")
         self.count = 0
 
@@ -776,6 +836,13 @@ class _EgoTable:
             raise CaseFormatError(
                 f"too many frames: more than max_frames = {self.limits.max_frames} {TOPIC_EGO} messages"
             )
+        if self.fast:  # checked in finish()
+            try:
+                self.rows.extend(_FAST_EGO(_FAST_EGO_DECODER.decode(message.data)))
+            except msgspec.MsgspecError:
+                raise _FallbackError from None
+            self.count += 1
+            return
         body = _load(TOPIC_EGO, k, message)
         t = _frame_time(TOPIC_EGO, k, body)
         if k and t <= self.rows[8 * (k - 1)]:
@@ -792,6 +859,19 @@ class _EgoTable:
             )
         self.rows.extend(row)
         self.count += 1
+
+    def finish(self) -> None:
+        """The fast path's checks: finite numbers, times increasing, one box size."""
+        if not self.fast:
+            return
+        rows = np.frombuffer(self.rows, dtype=np.float64).reshape(-1, 8)
+        if (
+            not np.isfinite(rows).all()
+            or (np.diff(rows[:, 0]) <= 0).any()
+            or (rows[1:, 6:] != rows[:1, 6:]).any()
+        ):
+            raise _FallbackError
+        self.fast = False
 
     def frames(self) -> tuple[np.ndarray, EgoTrack]:
         """(frame times (T,), the ego track)."""
@@ -810,15 +890,72 @@ class _ObjectTable:
     per object); a frame that lists another size is refused, not silently dropped.
     """
 
-    def __init__(self, limits: CaseLimits) -> None:
+    def __init__(self, limits: CaseLimits, *, fast: bool = False) -> None:
         self.limits = limits
+        self.fast = fast
         self.index: dict[str, int] = {}
         self.kinds: list[str] = []
         self.sizes: list[tuple[float, float]] = []
         self.times = array("d")  # the t of each /objects message, checked against /ego at the end
         self.rows = array("i")
         self.frames = array("i")
-        self.values = array("d")
+        self.values = array("d")  # 5 numbers a state
+        self._boxes = array("d")  # the fast path: each state's (length, width), checked in finish()
+        self._codes = array("b")  # ... and its kind code
+        self._counts: list[int] = []  # ... and the states of each frame
+
+    def _add_fast(self, k: int, message: Message) -> None:
+        """One /objects message the fast way (see the section comment): decoded, copied, unchecked."""
+        try:
+            decoded = _FAST_DECODER.decode(message.data)
+        except msgspec.MsgspecError:
+            raise _FallbackError from None
+        listed = decoded.objects
+        n = len(listed)
+        if n > self.limits.max_objects:
+            raise _FallbackError
+        ids = list(map(_FAST_ID, listed))
+        if len(set(ids)) != n:
+            raise _FallbackError  # an id twice in the frame
+        index = self.index
+        rows = list(map(index.get, ids))
+        if None in rows:  # objects seen for the first time (a few frames of a case)
+            for j, oid in enumerate(ids):
+                if rows[j] is None:
+                    rows[j] = index[oid] = len(index)
+            if len(index) > self.limits.max_objects:
+                raise _FallbackError
+        values = np.array(list(map(_FAST_VALUES, listed)), dtype=np.float64).reshape(n, 7)
+        self.rows.extend(rows)  # compact as they come (a hostile but valid case: 1.5 M states)
+        self.values.frombytes(np.ascontiguousarray(values[:, :5]).tobytes())
+        self._boxes.frombytes(np.ascontiguousarray(values[:, 5:]).tobytes())
+        self._codes.extend(map(_KIND_CODE.__getitem__, map(_FAST_KIND, listed)))
+        self._counts.append(n)
+        self.times.append(decoded.t)
+
+    def finish(self) -> None:
+        """The fast path's checks over the whole case; then the tables are the slow path's."""
+        if not self.fast:
+            return
+        times = np.frombuffer(self.times, dtype=np.float64)
+        values = np.frombuffer(self.values, dtype=np.float64)
+        boxes = np.frombuffer(self._boxes, dtype=np.float64).reshape(-1, 2)
+        if not (np.isfinite(times).all() and np.isfinite(values).all() and np.isfinite(boxes).all()):
+            raise _FallbackError
+        n = len(self.index)
+        if self.limits.max_object_frames < n * len(times):
+            raise _FallbackError
+        rows = np.frombuffer(self.rows, dtype=np.int32)
+        first = np.empty(n, dtype=np.int64)  # each object's first state
+        first[rows[::-1]] = np.arange(len(rows) - 1, -1, -1)
+        codes = np.frombuffer(self._codes, dtype=np.int8)
+        if (codes != codes[first][rows]).any() or (boxes != boxes[first][rows]).any():
+            raise _FallbackError  # an object whose kind or size changes
+        self.kinds = [OBJECT_KINDS[c] for c in codes[first].tolist()]
+        self.sizes = [(a, b) for a, b in boxes[first].tolist()]
+        self.frames = array("i", np.repeat(np.arange(len(times), dtype=np.int32), self._counts).tobytes())
+        self._boxes, self._codes, self._counts = array("d"), array("b"), []
+        self.fast = False
 
     def add_frame(self, message: Message) -> None:
         k = len(self.times)
@@ -826,6 +963,9 @@ class _ObjectTable:
             raise CaseFormatError(
                 f"too many frames: more than max_frames = {self.limits.max_frames} {TOPIC_OBJECTS} messages"
             )
+        if self.fast:
+            self._add_fast(k, message)
+            return
         body = _load(TOPIC_OBJECTS, k, message)
         t = _frame_time(TOPIC_OBJECTS, k, body)
         listed = body.get("objects")
@@ -980,6 +1120,18 @@ def case_metadata(
     return dict(_metadata(_Scan(limits, messages=False).run(data, crc_checked=crc_checked)))
 
 
+def _scan_messages(data: bytes, limits: CaseLimits, crc_checked: bool) -> _Scan:
+    """The fast scan; where it cannot accept (or anything in the file is wrong) the
+    field-by-field scan, which raises the error (see "the fast /objects decoder")."""
+    try:
+        found = _Scan(limits, fast=True).run(data, crc_checked=crc_checked)
+        found.ego.finish()
+        found.objects.finish()
+        return found
+    except (_FallbackError, CaseFormatError):
+        return _Scan(limits).run(data, crc_checked=crc_checked)
+
+
 def case_from_bytes(
     data: bytes | bytearray | memoryview, *, limits: CaseLimits = DEFAULT_LIMITS, check_net: bool = True
 ) -> Case:
@@ -999,7 +1151,7 @@ def case_from_bytes(
     """
     data = bytes(data)
     crc_checked = _check_envelope(data, limits)
-    found = _Scan(limits).run(data, crc_checked=crc_checked)
+    found = _scan_messages(data, limits, crc_checked)
     meta = _metadata(found)
     dt = _metadata_float(meta, "dt")
     metadata_d = _metadata_float(meta, "disengagement_time")
