@@ -784,9 +784,9 @@ class _FallbackError(Exception):
 _KIND = Literal[tuple(OBJECT_KINDS)]  # type: ignore[valid-type]  # the format's kinds, checked by msgspec
 
 
-class _FastObject(msgspec.Struct, gc=False):
-    id: Annotated[str, msgspec.Meta(min_length=1)]
-    kind: _KIND
+class _FastBox(msgspec.Struct, gc=False):
+    """The numbers of a state (/ego and each /objects entry)."""
+
     x: float
     y: float
     yaw: float
@@ -794,6 +794,11 @@ class _FastObject(msgspec.Struct, gc=False):
     vy: float
     length: float
     width: float
+
+
+class _FastObject(_FastBox, gc=False):
+    id: Annotated[str, msgspec.Meta(min_length=1)]
+    kind: _KIND
 
 
 class _FastObjects(msgspec.Struct, gc=False):
@@ -801,15 +806,8 @@ class _FastObjects(msgspec.Struct, gc=False):
     objects: list[_FastObject]
 
 
-class _FastEgo(msgspec.Struct, gc=False):
+class _FastEgo(_FastBox, gc=False):
     t: float
-    x: float
-    y: float
-    yaw: float
-    vx: float
-    vy: float
-    length: float
-    width: float
 
 
 _FAST_DECODER = msgspec.json.Decoder(_FastObjects)
