@@ -253,12 +253,20 @@ def main() -> int:
         "--job-frames", type=int, default=15_000, help="frames of the job bench (the default job's)"
     )
     p.add_argument("--job-cases", type=int, default=6, help="generated cases of the job bench")
-    p.add_argument("--only", choices=("job",), default=None, help="just the job row")
+    p.add_argument(
+        "--only",
+        choices=("job", "upload"),
+        default=None,
+        help="just the job row, or just the upload rows (with queries during the uploads)",
+    )
     args = p.parse_args()
     from drarl_sumo.mcap_io import case_to_bytes
     from drarl_sumo.service import bus, client
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_service_"))
+    if args.only == "upload":
+        bench_upload_with_queries(args.uploads, _ingest_factory(tmp))
+        return 0
     if args.only == "job":
         bench_job(args.job_frames, args.job_cases, _ingest_factory(tmp), tmp)
         return 0
@@ -320,6 +328,66 @@ def main() -> int:
         bench_reasoning(n_workers, samples, args.cases, ingest, tmp)
     bench_job(args.job_frames, args.job_cases, ingest, tmp)
     return 0
+
+
+def bench_upload_with_queries(n_uploads: int, ingest, in_flight: int = 4) -> None:
+    """``service_upload_busy``: distinct 1 MB uploads, ``in_flight`` at a time, while another
+    client asks ``drarl/reasons/{vehicle}/{case}`` of a stored case as fast as it is answered."""
+    import threading
+
+    from drarl_sumo.mcap_io import case_to_bytes
+    from drarl_sumo.service import bus, client
+
+    big = big_case(_samples()[0])
+    uploads = [
+        (f"busy-{i:03d}", case_to_bytes(dataclasses.replace(big, case_id=f"busy-{i:03d}")))
+        for i in range(n_uploads + 1)
+    ]
+    port, proc = ingest("upload_busy")
+    session = bus.client([f"tcp/127.0.0.1:{port}"]).open()
+    asker = bus.client([f"tcp/127.0.0.1:{port}"]).open()
+    try:
+        first_id, first = uploads[0]
+        assert client.upload_bytes(session, first, first_id, big.vehicle_id).status == "stored"
+        lat: list[float] = []
+        done = threading.Event()
+
+        def ask() -> None:
+            while not done.is_set():
+                t = time.perf_counter()
+                client.reason(asker, first_id, big.vehicle_id)
+                lat.append((time.perf_counter() - t) * 1e3)
+
+        asking = threading.Thread(target=ask, daemon=True)
+        asking.start()
+        t0 = time.perf_counter()
+        with ThreadPoolExecutor(in_flight) as pool:
+            results = list(
+                pool.map(lambda c: client.upload_bytes(session, c[1], c[0], big.vehicle_id), uploads[1:])
+            )
+        dt = time.perf_counter() - t0
+        done.set()
+        asking.join(timeout=30)
+        assert all(r.status == "stored" for r in results), results[:3]
+        print(
+            json.dumps(
+                {
+                    "bench": "service_upload_busy",
+                    "uploads": n_uploads,
+                    "in_flight": in_flight,
+                    "mb_per_case": round(statistics.mean(len(b) for _, b in uploads) / 2**20, 2),
+                    "uploads_per_s": round(n_uploads / dt, 2),
+                    "queries": len(lat),
+                    "query_median_ms": round(statistics.median(lat), 3),
+                    "query_p99_ms": round(float(np.percentile(lat, 99)), 3),
+                }
+            ),
+            flush=True,
+        )
+    finally:
+        session.close()
+        asker.close()
+        _stop(proc)
 
 
 def _ingest_factory(tmp: Path):

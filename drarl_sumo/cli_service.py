@@ -27,7 +27,7 @@ ROLE_MODES = {
     "reasoner": "client",
     "trainer": "client",
 }
-_SERVE_KEYS = {"role", "data", "max_upload_mb", "lease_s", "allow_no_crc"}
+_SERVE_KEYS = {"role", "data", "max_upload_mb", "lease_s", "allow_no_crc", "validate_workers"}
 #: [reasoner] keys of the reasoning subprocess's limits -> WorkerLimits fields
 _WORKER_KEYS = {"worker_memory_mb": "memory_mb", "worker_timeout_s": "timeout_s"}
 _REASONER_KEYS = {"predictor", "reason", *_WORKER_KEYS}
@@ -54,12 +54,23 @@ def _flag(table: dict[str, Any], key: str, given: bool, where: str) -> bool:
     return value
 
 
+def _validate_workers(args: argparse.Namespace, serve: dict[str, Any], where: str) -> int:
+    from drarl_sumo.service.server import DEFAULT_VALIDATE_WORKERS
+
+    value = getattr(args, "validate_workers", None)
+    if value is None:
+        value = serve.get("validate_workers", DEFAULT_VALIDATE_WORKERS)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ConfigError(f"{where}: validate_workers = {value!r} (must be an integer >= 0)")
+    return value
+
+
 def serve_config(args: argparse.Namespace):
     """The :class:`~drarl_sumo.service.server.ServeConfig` of ``drarl serve``'s arguments.
 
     TOML layout (every key optional)::
 
-        [serve]     role, data, max_upload_mb, lease_s, allow_no_crc
+        [serve]     role, data, max_upload_mb, lease_s, allow_no_crc, validate_workers
         [zenoh]     config (a zenoh JSON5 file), mode, listen, connect, multicast_scouting,
                     fleet (the fleet registry; only the roles that are the router use it)
         [zenoh.ROLE]  the same keys, for one role (router, ingest, reasoner, all)
@@ -136,6 +147,7 @@ def serve_config(args: argparse.Namespace):
         reason=dict(reasoner.get("reason", {})),
         lease_s=float(serve.get("lease_s", DEFAULT_LEASE_S)),
         allow_no_crc=_flag(serve, "allow_no_crc", args.allow_no_crc, where),
+        validate_workers=_validate_workers(args, serve, where),
         worker=WorkerLimits(**{k: reasoner[key] for key, k in _WORKER_KEYS.items() if key in reasoner}),
         jobs=_jobs_config(_table(data, "jobs", _JOBS_KEYS, where), where),
         trainer_dir=Path(
@@ -396,6 +408,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-upload-mb", type=positive_int, default=None, help="upload size limit (default 64)")
     p.add_argument(
         "--allow-no-crc", action="store_true", help="accept uploads written without MCAP data/chunk CRCs"
+    )
+    p.add_argument(
+        "--validate-workers",
+        type=int,
+        default=None,
+        help="processes validating uploads (default 2; 0: in the ingest process)",
     )
     p.add_argument(
         "--fleet", default=None, help="fleet registry merged into the router's ACL (default: [zenoh] fleet)"

@@ -47,7 +47,7 @@ from pathlib import Path
 from typing import Any
 
 from drarl_sumo.cases import DEFAULT_LIMITS, CaseLimits
-from drarl_sumo.errors import ConfigError, DrarlError, ReasonFormatError
+from drarl_sumo.errors import CaseFormatError, ConfigError, DrarlError, ReasonFormatError
 from drarl_sumo.reasons import ReasonRecord
 from drarl_sumo.service import bus
 from drarl_sumo.service.store import STATUSES, CaseMeta, CaseStore, meta_from_bytes
@@ -115,6 +115,81 @@ def versions() -> dict[str, str]:
 
 
 # ====================================================================================== ingest
+#: Processes that validate uploads (decoding a case holds the GIL: in the ingest's own process
+#: it would take one core and delay the reason queries answered there).
+DEFAULT_VALIDATE_WORKERS = 2
+
+
+def _validator_start(parent: int) -> None:
+    """A validating process ends when the service does, however it ends (a kill -9 would leave
+    ProcessPoolExecutor workers on: each holds the others' queue pipe open, so none reads an end
+    of file). Pitfall: PR_SET_PDEATHSIG is bound to the *thread* that spawned the process (an
+    ingest thread here), so a thread also checks the parent every 0.5 s."""
+    from drarl_sumo.service.worker import die_with_parent
+
+    die_with_parent(parent)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+class Validators:
+    """Upload validation (:func:`~drarl_sumo.service.store.meta_from_bytes`, every check of
+    ``drarl case validate``) in ``workers`` spawned processes; 0: in the calling thread.
+
+    The pool starts with the first upload. A worker that dies (killed for memory, say) fails
+    its upload with an error reply, and the next upload gets a fresh pool.
+    """
+
+    def __init__(self, workers: int, limits: CaseLimits) -> None:
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+            raise ConfigError(f"validate_workers = {workers!r} (must be an integer >= 0)")
+        self.workers = workers
+        self.limits = limits
+        self._lock = threading.Lock()
+        self._pool: Any = None
+
+    def __call__(self, data: bytes) -> CaseMeta:
+        if self.workers == 0:
+            return meta_from_bytes(data, limits=self.limits)
+        from concurrent.futures.process import BrokenProcessPool
+
+        pool = self._get_pool()
+        try:
+            return pool.submit(meta_from_bytes, data, limits=self.limits).result()
+        except BrokenProcessPool:
+            with self._lock:
+                if self._pool is pool:
+                    self._pool = None
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise CaseFormatError(
+                "validation failed: the process validating this upload ended before it was done "
+                "(out of memory?); the case was not stored"
+            ) from None
+
+    def _get_pool(self):
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        with self._lock:
+            if self._pool is None:  # spawn: a fork of a process running zenoh's threads is unsafe
+                self._pool = ProcessPoolExecutor(
+                    self.workers,
+                    mp_context=multiprocessing.get_context("spawn"),
+                    initializer=_validator_start,
+                    initargs=(os.getpid(),),
+                )
+            return self._pool
+
+    def close(self) -> None:
+        with self._lock:
+            pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 @dataclass
@@ -129,6 +204,7 @@ class IngestRole:
         lease_s: reasoner claim lease.
         name: this process's name (liveliness token).
         max_backlog_bytes: payload bytes of the uploads in flight (validated or waiting).
+        validate_workers: processes validating uploads (0: the ingest's own threads).
     """
 
     session: Any
@@ -138,6 +214,7 @@ class IngestRole:
     lease_s: float = DEFAULT_LEASE_S
     name: str = field(default_factory=worker_name)
     max_backlog_bytes: int = MAX_BACKLOG_BYTES
+    validate_workers: int = DEFAULT_VALIDATE_WORKERS
     jobs_config: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -151,7 +228,11 @@ class IngestRole:
         self.reconciled = self.store.reconcile(
             lambda data: meta_from_bytes(data, limits=self.limits), alive_workers=alive
         )
-        self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="ingest")
+        self._validate = Validators(self.validate_workers, self.limits)
+        # threads that wait on the validators, store the file and reply (the backlog bounds them)
+        self._pool = ThreadPoolExecutor(
+            max_workers=max(2, 2 * self.validate_workers), thread_name_prefix="ingest"
+        )
         self._backlog_lock = threading.Lock()
         self._backlog = [0, 0]  # uploads in flight, their payload bytes
         self._stop = threading.Event()
@@ -203,6 +284,7 @@ class IngestRole:
         for handle in self._handles:
             handle.undeclare()
         self._pool.shutdown(wait=True)
+        self._validate.close()
         self.store.close()
 
     # ---------------------------------------------------------------------------- ingest
@@ -240,8 +322,6 @@ class IngestRole:
             self._release(size)
 
     def _ingest(self, query) -> None:
-        from drarl_sumo.mcap_io import case_from_bytes
-
         with query:
             key = str(query.key_expr)
             try:
@@ -254,17 +334,17 @@ class IngestRole:
                 data = b"" if query.payload is None else query.payload.to_bytes()
                 if not data:
                     raise ConfigError("empty upload: the payload must be the case's MCAP bytes")
-                case = case_from_bytes(data, limits=self.limits)
-                if case.case_id != case_id:
+                meta = self._validate(data)
+                if meta.case_id != case_id:
                     raise ConfigError(
-                        f"case_id in the key is {case_id!r} but the MCAP's metadata says {case.case_id!r}"
+                        f"case_id in the key is {case_id!r} but the MCAP's metadata says {meta.case_id!r}"
                     )
-                if case.vehicle_id != vehicle_id:
+                if meta.vehicle_id != vehicle_id:
                     raise ConfigError(
                         f"vehicle_id in the key is {vehicle_id!r} but the MCAP's metadata says "
-                        f"{case.vehicle_id!r}"
+                        f"{meta.vehicle_id!r}"
                     )
-                result = self.store.put(data, CaseMeta.from_case(case))
+                result = self.store.put(data, meta)
             except DrarlError as exc:
                 log.info("ingest refused %s: %s", key, exc)
                 _reply_error(query, str(exc), key=key)
@@ -648,6 +728,7 @@ class ServeConfig:
             (``gate``: a GateConfig, ``lease_s``, ``retrain_every``, ``auto_job``).
         trainer_dir: where the trainer unpacks and runs its jobs.
         trainer_in_all: whether role ``all`` runs a trainer (role ``trainer`` always does).
+        validate_workers: processes validating uploads (ingest; 0: in the ingest process).
     """
 
     role: str = "all"
@@ -662,6 +743,7 @@ class ServeConfig:
     jobs: dict[str, Any] = field(default_factory=dict)
     trainer_dir: Path = Path("data/trainer")
     trainer_in_all: bool = True
+    validate_workers: int = DEFAULT_VALIDATE_WORKERS
 
 
 SERVE_ROLES = ("all", "router", "ingest", "reasoner", "trainer")
@@ -713,6 +795,7 @@ def _start(config: ServeConfig, session, running: _Running) -> None:
             limits=limits,
             lease_s=config.lease_s,
             jobs_config=dict(config.jobs),
+            validate_workers=config.validate_workers,
         )
         log.info(
             "store %s: %s at start; %s",

@@ -554,9 +554,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--parent", type=int, default=os.getppid())
     parser.add_argument("--mild-cache", type=Path, required=True)
     args = parser.parse_args(argv)
-    from drarl_sumo.service.worker import _die_with_parent  # the reasoning worker's, the same need
+    from drarl_sumo.service.worker import die_with_parent  # the reasoning worker's, the same need
 
-    _die_with_parent(args.parent)
+    die_with_parent(args.parent)
     out = os.fdopen(os.dup(1), "wb")  # the events' own descriptor; library prints go to job.log
     os.dup2(2, 1)
     logging.basicConfig(level=logging.WARNING)

@@ -266,7 +266,7 @@ class ReasoningWorker:
 # ================================================================================ the child
 
 
-def _die_with_parent(parent: int) -> None:
+def die_with_parent(parent: int) -> None:
     """Ask Linux to SIGKILL this process when its parent (pid ``parent``) dies: no orphans after a
     kill -9. (The parent may be pid 1 itself, in a container: compare with its pid, not with 1.)"""
     import ctypes
@@ -287,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reason", default="{}", help="ReasonConfig fields as JSON")
     parser.add_argument("--parent", type=int, default=os.getppid(), help="the reasoner's pid")
     args = parser.parse_args(argv)
-    _die_with_parent(args.parent)
+    die_with_parent(args.parent)
     out = os.fdopen(os.dup(1), "wb")  # the protocol's own descriptor ...
     os.dup2(2, 1)  # ... and whatever else writes to stdout goes to stderr
     inp = sys.stdin.buffer
