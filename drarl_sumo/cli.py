@@ -143,6 +143,26 @@ def cmd_case_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_case_export(args: argparse.Namespace) -> int:
+    from drarl_sumo.foxglove import export_foxglove, read_export, render_export
+    from drarl_sumo.mcap_io import read_case
+    from drarl_sumo.reasons import read_reasons
+
+    case = read_case(args.file, limits=_limits(args))
+    reason = None
+    if args.reasons is not None:
+        reason = read_reasons(args.reasons).get(case.case_id)
+        if reason is None:
+            raise ConfigError(f"--reasons {args.reasons}: no reason for case {case.case_id}")
+    out = export_foxglove(case, args.foxglove, reason)
+    counts = read_export(out)["counts"]
+    what = ", ".join(f"{topic} {n}" for topic, n in counts.items())
+    print(f"wrote {out}: {what}")
+    if args.png is not None:
+        print(f"drew {render_export(out, args.png)} from the exported messages")
+    return 0
+
+
 def cmd_case_validate(args: argparse.Namespace) -> int:
     from drarl_sumo.errors import CaseFormatError
     from drarl_sumo.mcap_io import read_case
@@ -518,6 +538,26 @@ def _add_case_parsers(sub: argparse._SubParsersAction) -> argparse._SubParsersAc
     )
     _add_limit_args(p)
     p.set_defaults(func=cmd_case_plot)
+    p = case.add_parser("export", help="a copy of a case for other tools (Foxglove: a 3D scene)")
+    p.add_argument("file", type=_existing_file)
+    p.add_argument(
+        "--foxglove",
+        required=True,
+        type=output_file,
+        metavar="OUT.mcap",
+        help="the case with foxglove.SceneUpdate / FrameTransform topics, on its real clock",
+    )
+    p.add_argument(
+        "--reasons",
+        type=_existing_file,
+        default=None,
+        help="`drarl reason --json` output: highlight the reason",
+    )
+    p.add_argument(
+        "--png", type=output_file, default=None, help="also draw the export's scene at the takeover"
+    )
+    _add_limit_args(p)
+    p.set_defaults(func=cmd_case_export)
     return case
 
 

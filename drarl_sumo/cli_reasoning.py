@@ -191,6 +191,11 @@ def cmd_reason(args: argparse.Namespace) -> int:
             from drarl_sumo.reasoning.plot import plot_reason
 
             plot_reason(case, result, _plot_path(Path(args.plot), case.case_id, many))
+        if args.foxglove is not None:
+            from drarl_sumo.foxglove import export_foxglove
+
+            Path(args.foxglove).mkdir(parents=True, exist_ok=True)
+            export_foxglove(case, Path(args.foxglove) / f"{case.case_id}.foxglove.mcap", result)
         if args.json:
             print(json.dumps(result.to_json()), flush=True)
             continue
@@ -484,6 +489,13 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         default=None,
         type=output_file,
         help="PNG of the reason (with many files: one per case, suffixed)",
+    )
+    p.add_argument(
+        "--foxglove",
+        default=None,
+        type=output_dir,
+        metavar="DIR",
+        help="also write each case as a Foxglove scene with its reason: DIR/<case_id>.foxglove.mcap",
     )
     _add_limit_args(p)
     p.set_defaults(func=cmd_reason)

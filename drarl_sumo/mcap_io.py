@@ -31,7 +31,7 @@ import os
 import struct
 import zlib
 from array import array
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -202,7 +202,38 @@ def _frame_messages(case: Case) -> Iterator[tuple[int, dict[str, Any], dict[str,
         yield k, ego_msg, {"t": t, "objects": listed}
 
 
-def _write_mcap(case: Case, stream: io.BytesIO) -> None:
+@dataclass(frozen=True)
+class ExtraChannel:
+    """A channel written beside a case's own (e.g. Foxglove's scene, :mod:`drarl_sumo.foxglove`).
+
+    Attributes:
+        topic: its topic (not one of the case's).
+        schema_name: e.g. ``foxglove.SceneUpdate``.
+        schema_encoding: ``protobuf``, ``jsonschema``, ...
+        schema_data: the schema (for protobuf a serialised ``FileDescriptorSet``).
+        message_encoding: ``protobuf``, ``json``, ...
+    """
+
+    topic: str
+    schema_name: str
+    schema_encoding: str
+    schema_data: bytes
+    message_encoding: str
+
+
+#: extra messages of one frame: ``(topic, payload)``, written at the frame's log time
+ExtraMessages = Callable[[int], Iterable[tuple[str, bytes]]]
+
+
+def _write_mcap(
+    case: Case,
+    stream: io.BytesIO,
+    *,
+    clock_s: float = 0.0,
+    extra: Sequence[ExtraChannel] = (),
+    extra_messages: ExtraMessages | None = None,
+) -> None:
+    """Write ``case`` (log time = ``clock_s`` + t); ``extra_messages(k)`` is written with frame k."""
     writer = Writer(stream, compression=CompressionType.ZSTD, enable_data_crcs=True)
     writer.start(profile=PROFILE, library=LIBRARY)
     channel = {}
@@ -213,24 +244,35 @@ def _write_mcap(case: Case, stream: io.BytesIO) -> None:
         channel[topic] = writer.register_channel(
             topic=topic, message_encoding=MessageEncoding.JSON, schema_id=schema_id
         )
+    for ch in extra:
+        if ch.topic in channel:
+            raise ConfigError(f"extra channel {ch.topic!r} is one of the case's own topics")
+        schema_id = writer.register_schema(
+            name=ch.schema_name, encoding=ch.schema_encoding, data=ch.schema_data
+        )
+        channel[ch.topic] = writer.register_channel(
+            topic=ch.topic, message_encoding=ch.message_encoding, schema_id=schema_id
+        )
     writer.add_metadata(METADATA_NAME, _metadata_of(case))
 
     d = case.disengagement_time
     d_written = False
 
     def write_disengagement() -> None:
-        ns = _log_time(d)
+        ns = _log_time(clock_s + d)
         writer.add_message(channel[TOPIC_DISENGAGEMENT], log_time=ns, data=_json({"t": d}), publish_time=ns)
 
     for k, ego_msg, objects_msg in _frame_messages(case):
         if not d_written and ego_msg["t"] > d:  # keep the file in log-time order
             write_disengagement()
             d_written = True
-        ns = _log_time(ego_msg["t"])
+        ns = _log_time(clock_s + ego_msg["t"])
         writer.add_message(channel[TOPIC_EGO], log_time=ns, data=_json(ego_msg), publish_time=ns, sequence=k)
         writer.add_message(
             channel[TOPIC_OBJECTS], log_time=ns, data=_json(objects_msg), publish_time=ns, sequence=k
         )
+        for topic, payload in extra_messages(k) if extra_messages is not None else ():
+            writer.add_message(channel[topic], log_time=ns, data=payload, publish_time=ns, sequence=k)
     if not d_written:
         write_disengagement()
     writer.finish()
@@ -255,6 +297,36 @@ def case_to_bytes(case: Case, *, limits: CaseLimits | None = None) -> bytes:
     if len(data) > limits.max_bytes:
         raise CaseFormatError(f"too many bytes: case is {len(data)} bytes > max_bytes = {limits.max_bytes}")
     return data
+
+
+def write_case_with(
+    case: Case,
+    path: str | os.PathLike[str],
+    *,
+    clock_s: float,
+    extra: Sequence[ExtraChannel],
+    extra_messages: ExtraMessages,
+) -> Path:
+    """Write ``case`` with ``extra`` channels beside its own, atomically: still a valid case
+    file (readers skip channels that are not the case's), on a clock ``clock_s`` [s since the
+    epoch] + t (e.g. ``created_at``: Foxglove shows the date of the drive, not 1970)."""
+    case.validate(DEFAULT_LIMITS)
+    buffer = io.BytesIO()
+    _write_mcap(case, buffer, clock_s=clock_s, extra=extra, extra_messages=extra_messages)
+    return write_bytes_atomic(Path(path), buffer.getvalue())
+
+
+def read_channels(data: bytes, topics: Sequence[str] | None = None) -> Iterator[tuple[str, str, int, bytes]]:
+    """Every message of an MCAP file as ``(topic, schema name, log time [ns], payload)``, in log
+    order (``topics``: only these). For reading exports back; cases are read by :func:`read_case`."""
+    from mcap.reader import make_reader
+
+    try:
+        reader = make_reader(io.BytesIO(data))
+        for schema, channel, message in reader.iter_messages(topics=list(topics) if topics else None):
+            yield channel.topic, schema.name if schema is not None else "", message.log_time, message.data
+    except McapError as exc:
+        raise CaseFormatError(f"not a readable MCAP: {exc}") from None
 
 
 def write_case(case: Case, path: str | os.PathLike[str], *, limits: CaseLimits | None = None) -> Path:
