@@ -254,6 +254,9 @@ def main() -> int:
     )
     p.add_argument("--job-cases", type=int, default=6, help="generated cases of the job bench")
     p.add_argument(
+        "--validate-workers", type=int, default=None, help="the ingest's validating processes (upload rows)"
+    )
+    p.add_argument(
         "--only",
         choices=("job", "upload"),
         default=None,
@@ -265,7 +268,8 @@ def main() -> int:
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_service_"))
     if args.only == "upload":
-        bench_upload_with_queries(args.uploads, _ingest_factory(tmp))
+        extra = [] if args.validate_workers is None else ["--validate-workers", str(args.validate_workers)]
+        bench_upload_with_queries(args.uploads, _ingest_factory(tmp, extra))
         return 0
     if args.only == "job":
         bench_job(args.job_frames, args.job_cases, _ingest_factory(tmp), tmp)
@@ -390,8 +394,9 @@ def bench_upload_with_queries(n_uploads: int, ingest, in_flight: int = 4) -> Non
         _stop(proc)
 
 
-def _ingest_factory(tmp: Path):
-    """``ingest(name) -> (port, process)``: an ingest role that is its own router, store tmp/name."""
+def _ingest_factory(tmp: Path, extra: list[str] | None = None):
+    """``ingest(name) -> (port, process)``: an ingest role that is its own router, store tmp/name
+    (``extra``: more ``drarl serve`` arguments)."""
 
     def ingest(name: str):
         port = _port()
@@ -405,6 +410,7 @@ def _ingest_factory(tmp: Path):
                 f"tcp/127.0.0.1:{port}",
                 "--data",
                 str(tmp / name),
+                *(extra or []),
             ],
             tmp / f"{name}.log",
         )
