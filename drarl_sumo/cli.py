@@ -163,6 +163,50 @@ def cmd_case_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_import_tracks(args: argparse.Namespace) -> int:
+    from drarl_sumo.fleetlogs.tracks_csv import import_tracks_csv
+    from drarl_sumo.mcap_io import write_case
+
+    case = import_tracks_csv(
+        args.file,
+        net=args.net,
+        takeover_s=args.takeover,
+        vehicle_id=args.vehicle,
+        case_id=args.case_id,
+        created_at=args.created_at,
+    )
+    out = write_case(case, args.out)
+    s = case.summary()
+    print(
+        f"imported {out}: case {case.case_id} on {case.net}, {s['frames']} frames, {s['objects']} objects "
+        f"({', '.join(f'{n} {k}' for k, n in s['objects_per_kind'].items() if n)}), takeover at "
+        f"t = {case.disengagement_time:.1f} s, ego route {' '.join(case.ego_route)}"
+    )
+    return 0
+
+
+def _add_import_parsers(sub: argparse._SubParsersAction, nets: Sequence[str]) -> None:
+    helps = {
+        "import": "bring logs this project did not generate in as cases",
+        "tracks": "a CSV of tracks (t,id,kind,x,y,yaw,vx,vy,length,width; the ego's rows id 'ego')",
+        "net": "the shipped net whose coordinates the CSV uses",
+        "takeover": "the takeover time, on the CSV's clock [s]",
+        "created_at": "ISO-8601 UTC (default: the first time if Unix seconds, else now)",
+    }
+    imp = sub.add_parser("import", help=helps["import"]).add_subparsers(
+        dest="import_command", required=True, parser_class=_Parser
+    )
+    p = imp.add_parser("tracks", help=helps["tracks"])
+    p.add_argument("file", type=_existing_file)
+    p.add_argument("--net", required=True, choices=nets, help=helps["net"])
+    p.add_argument("--takeover", required=True, type=float, help=helps["takeover"])
+    p.add_argument("--out", required=True, type=output_file, help="output .mcap case")
+    p.add_argument("--vehicle", default="imported", help="the case's vehicle id (default: imported)")
+    p.add_argument("--case-id", default=None, help="default: imp-<sha256 of the file>")
+    p.add_argument("--created-at", default=None, help=helps["created_at"])
+    p.set_defaults(func=cmd_import_tracks)
+
+
 def cmd_case_validate(args: argparse.Namespace) -> int:
     from drarl_sumo.errors import CaseFormatError
     from drarl_sumo.mcap_io import read_case
@@ -601,6 +645,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_sim_replay)
 
     _add_policy_parsers(sub, nets)
+    _add_import_parsers(sub, nets)
     from drarl_sumo import cli_jobs, cli_reasoning, cli_retrain, cli_service
 
     for module in (cli_reasoning, cli_service, cli_retrain, cli_jobs):
