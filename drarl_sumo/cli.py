@@ -90,6 +90,13 @@ def _print_json(obj: object) -> None:
 
 
 # ----------------------------------------------------------------------------- commands
+def _contents(case) -> str:
+    """``"184 frames, 23 objects (12 vehicle, 9 pedestrian, ...)"``."""
+    s = case.summary()
+    kinds = ", ".join(f"{n} {k}" for k, n in s["objects_per_kind"].items() if n)
+    return f"{s['frames']} frames, {s['objects']} objects ({kinds})"
+
+
 def cmd_record(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -112,12 +119,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 
         case = record_random_traffic(cfg, progress=progress)
     out = write_case(case, args.out)
-    s = case.summary()
-    print(
-        f"recorded {out}: {s['frames']} frames, {s['objects']} objects "
-        f"({', '.join(f'{n} {k}' for k, n in s['objects_per_kind'].items() if n)}), "
-        f"disengagement at t={case.disengagement_time:.1f}s"
-    )
+    print(f"recorded {out}: {_contents(case)}, disengagement at t={case.disengagement_time:.1f}s")
     return 0
 
 
@@ -176,10 +178,8 @@ def cmd_import_tracks(args: argparse.Namespace) -> int:
         created_at=args.created_at,
     )
     out = write_case(case, args.out)
-    s = case.summary()
     print(
-        f"imported {out}: case {case.case_id} on {case.net}, {s['frames']} frames, {s['objects']} objects "
-        f"({', '.join(f'{n} {k}' for k, n in s['objects_per_kind'].items() if n)}), takeover at "
+        f"imported {out}: case {case.case_id} on {case.net}, {_contents(case)}, takeover at "
         f"t = {case.disengagement_time:.1f} s, ego route {' '.join(case.ego_route)}"
     )
     return 0
