@@ -185,6 +185,21 @@ def cmd_import_tracks(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_import_dcarl(args: argparse.Namespace) -> int:
+    from drarl_sumo.fleetlogs.dcarl import import_dcarl
+    from drarl_sumo.mcap_io import write_case
+    from drarl_sumo.nets import get_net
+
+    case = import_dcarl(args.dir, vehicle_id=args.vehicle, case_id=args.case_id)
+    out = write_case(case, args.out)
+    print(
+        f"imported {out}: case {case.case_id}, {_contents(case)}, takeover at t = "
+        f"{case.disengagement_time:.1f} s; net {case.net} synthesised along the ego's path in "
+        f"{get_net(case.net).folder} (reason it with --predictor nomap)"
+    )
+    return 0
+
+
 def _add_import_parsers(sub: argparse._SubParsersAction, nets: Sequence[str]) -> None:
     helps = {
         "import": "bring logs this project did not generate in as cases",
@@ -205,6 +220,14 @@ def _add_import_parsers(sub: argparse._SubParsersAction, nets: Sequence[str]) ->
     p.add_argument("--case-id", default=None, help="default: imp-<sha256 of the file>")
     p.add_argument("--created-at", default=None, help=helps["created_at"])
     p.set_defaults(func=cmd_import_tracks)
+    p = imp.add_parser(
+        "dcarl", help="a DCARL field-test folder (automode.txt, traffic.txt, surrounding_obj.txt)"
+    )
+    p.add_argument("dir", type=_existing_dir)
+    p.add_argument("--out", required=True, type=output_file, help="output .mcap case")
+    p.add_argument("--vehicle", default="dcarl", help="the case's vehicle id (default: dcarl)")
+    p.add_argument("--case-id", default=None, help="default: dcarl-<folder>-<takeover second>")
+    p.set_defaults(func=cmd_import_dcarl)
 
 
 def cmd_case_validate(args: argparse.Namespace) -> int:

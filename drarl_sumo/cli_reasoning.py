@@ -354,7 +354,11 @@ def cmd_predictor_calibrate(args: argparse.Namespace) -> int:
 def _add_reason_args(p: argparse.ArgumentParser, nonneg_int, positive_int) -> None:
     from drarl_sumo.reasoning.ood import REASON_E_O  # numpy only
 
-    p.add_argument("--predictor", default=None, help="predictor.pt or its folder (default: the shipped one)")
+    p.add_argument(
+        "--predictor",
+        default=None,
+        help="original (the shipped one, default), nomap, or a predictor.pt or its folder",
+    )
     p.add_argument("--samples", type=positive_int, default=1000, help="predicted positions per pair")
     p.add_argument(
         "--e-o",
@@ -433,7 +437,11 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--history", action="append", required=True, type=existing_dir, help="history (repeatable)"
     )
-    p.add_argument("--predictor", default=None, help="predictor.pt or its folder (default: the shipped one)")
+    p.add_argument(
+        "--predictor",
+        default=None,
+        help="original (the shipped one, default), nomap, or a predictor.pt or its folder",
+    )
     p.add_argument("--samples", type=positive_int, default=1000)
     p.add_argument(
         "--max-pairs",

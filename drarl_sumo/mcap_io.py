@@ -1163,12 +1163,12 @@ def _disengagement(found: _Scan, metadata_d: float) -> float:
 
 def _check_net(case: Case) -> None:
     known = nets.known_nets()
-    if case.net not in known:
+    if case.net not in known and not case.net.startswith(nets.SYNTH_PREFIX):
         raise CaseFormatError(f"unknown net: {case.net!r} (known nets: {', '.join(known) or '(none)'})")
     try:
         shipped = nets.get_net(case.net).sha256
     except (ConfigError, OSError) as exc:
-        raise CaseFormatError(f"unknown net: {case.net!r} cannot be hashed ({exc})") from None
+        raise CaseFormatError(f"unknown net: {case.net!r} cannot be read ({exc})") from None
     if shipped != case.net_sha256:
         raise CaseFormatError(
             f"net hash mismatch: case net {case.net!r} has net_sha256 = {case.net_sha256!r} "

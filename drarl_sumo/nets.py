@@ -10,6 +10,7 @@ SUMO version gives the same hash.
 from __future__ import annotations
 
 import hashlib
+import os
 import re
 from dataclasses import dataclass
 from functools import cache
@@ -19,6 +20,18 @@ from drarl_sumo.errors import ConfigError
 
 #: Root folder of the shipped networks (top level of the repository).
 NETS_DIR = Path(__file__).resolve().parent.parent / "sumo_nets"
+
+#: Name prefix of the nets synthesised for imported cases (``drarl import dcarl``): folders
+#: ``<synth nets dir>/synth-<hash of their sources>``, found by :func:`get_net` like a shipped one.
+SYNTH_PREFIX = "synth-"
+#: Environment variable naming the folder of the synthesised nets (default ``data/nets``).
+SYNTH_NETS_ENV = "DRARL_SYNTH_NETS"
+
+
+def synth_nets_dir() -> Path:
+    """The folder of the synthesised nets (``$DRARL_SYNTH_NETS``, default ``data/nets``)."""
+    return Path(os.environ.get(SYNTH_NETS_ENV) or "data/nets")
+
 
 _HEADER_COMMENT = re.compile(rb"\A(<\?xml[^>]*\?>\s*)?<!--.*?-->\s*", re.DOTALL)
 
@@ -85,6 +98,14 @@ def get_net(name: str) -> NetInfo:
     Raises:
         ConfigError: ``name`` is not a shipped network, or its ``.net.xml`` was never built.
     """
+    if name.startswith(SYNTH_PREFIX) and "/" not in name and name not in (".", ".."):
+        info = NetInfo(name=name, folder=synth_nets_dir() / name)
+        if not info.net_file.is_file():
+            raise ConfigError(
+                f"synthesised net {name!r} not found: {info.net_file} is missing (the net is made by "
+                f"`drarl import`; point {SYNTH_NETS_ENV} at the folder that holds it)"
+            )
+        return info
     names = known_nets()
     if name not in names:
         raise ConfigError(f"unknown net {name!r}; known nets: {', '.join(names) or '(none)'}")

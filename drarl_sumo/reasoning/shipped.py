@@ -17,11 +17,17 @@ SHIPPED_PREDICTOR_COMMAND = (
 
 
 def resolve_predictor(spec: str | Path | None) -> Path:
-    """``None`` / ``"original"`` → the shipped predictor; a folder → its ``predictor.pt``; else the file.
+    """``None`` / ``"original"`` → the shipped predictor; ``"nomap"`` → the map-less one (for cases
+    on a synthesised net); a folder → its ``predictor.pt``; else the file.
 
     Raises:
         ConfigError: the path does not exist (named).
     """
+    if str(spec) == "nomap":
+        path = ASSETS_PREDICTOR.parent / "predictor_nomap" / "predictor.pt"
+        if not path.is_file():
+            raise ConfigError(f"the map-less predictor {path} is missing (its README says how it was made)")
+        return path
     if spec is None or str(spec) == "original":
         path = ASSETS_PREDICTOR / "predictor.pt"
         if not path.is_file():

@@ -40,7 +40,7 @@ from typing import Any
 import sumolib
 
 from drarl_sumo.errors import ConfigError, SimError
-from drarl_sumo.nets import NETS_DIR, NetInfo, known_nets, normalized_net_bytes
+from drarl_sumo.nets import NETS_DIR, SYNTH_PREFIX, NetInfo, get_net, known_nets, normalized_net_bytes
 from drarl_sumo.sim.tools import sumo_tool
 
 __all__ = [
@@ -99,7 +99,12 @@ def build_net(name: str, out_dir: Path | None = None) -> Path:
         SimError: netconvert is missing, fails or times out (the message ends with the tail
             of its stderr).
     """
-    info = _net_info(name)
+    return build_net_at(_net_info(name), out_dir)
+
+
+def build_net_at(info: NetInfo, out_dir: Path | None = None) -> Path:
+    """:func:`build_net` of a net folder that need not be shipped (a synthesised one)."""
+    name = info.name
     binary, home = sumo_tool("netconvert")
     target_dir = info.folder if out_dir is None else Path(out_dir)
     target_dir.mkdir(parents=True, exist_ok=True)
@@ -168,7 +173,8 @@ def load_net_toml(name: str) -> dict[str, Any]:
     Raises:
         ConfigError: unknown net, missing file or invalid TOML.
     """
-    path = _net_info(name).folder / LAYOUT_FILE
+    folder = get_net(name).folder if name.startswith(SYNTH_PREFIX) else _net_info(name).folder
+    path = folder / LAYOUT_FILE
     try:
         with path.open("rb") as fh:
             return tomllib.load(fh)
