@@ -168,13 +168,24 @@ def _plot_path(base: Path, case_id: str, many: bool) -> Path:
     return base.with_name(f"{base.stem}-{case_id}{base.suffix or '.png'}") if many else base
 
 
+def _check_calibrated(calibrated: bool, model, path: Path) -> None:
+    """``--calibration`` with a predictor that has none is an error (not raw scores in silence)."""
+    if calibrated and getattr(model, "calibration", None) is None:
+        raise ConfigError(
+            f"--calibration: the predictor {path} has no tail calibration (calibration.json next to "
+            "it; `drarl predictor calibrate --fit` makes one)"
+        )
+
+
 def cmd_reason(args: argparse.Namespace) -> int:
     from drarl_sumo.cli import _limits
     from drarl_sumo.reasoning.cvae import load_predictor
     from drarl_sumo.reasoning.reason import reason_files
 
-    model = load_predictor(resolve_predictor(args.predictor))
+    path = resolve_predictor(args.predictor)
+    model = load_predictor(path)
     config = _reason_config(args, args.radius)
+    _check_calibrated(config.calibrated, model, path)
     failed = 0
     many = len(args.files) > 1
     for path, result, case in reason_files(
@@ -224,6 +235,7 @@ def cmd_eval_reasoning(args: argparse.Namespace) -> int:
             raise ConfigError(f"eval-reasoning --out: {err}") from None
     path = resolve_predictor(args.predictor)
     model = load_predictor(path)
+    _check_calibrated(args.calibration, model, path)
     radii = [None] + [r for r in args.radius if r is not None]
     sweep = _sweep_points(args) if args.sweep else ()
     results = []

@@ -198,3 +198,12 @@ def test_a_closed_pipe_ends_the_command_quietly():
     assert proc.returncode in (0, 141), err
     assert b"error" not in err
     assert b"Traceback" not in err
+
+
+def test_calibration_with_a_predictor_that_has_none_is_refused(capsys):
+    """Not raw scores in silence: the user asked for calibrated ones."""
+    sample = next(Path("scenarios/samples/casual/cases").glob("*.mcap"))
+    for command in (["reason", str(sample)], ["eval-reasoning", "scenarios/samples/casual"]):
+        assert main([*command, "--predictor", "nomap", "--calibration"]) == 2
+        line = _one_error_line(capsys.readouterr().err)
+        assert "has no tail calibration" in line

@@ -302,8 +302,12 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     model = load_predictor(Path(args.predictor))
     config = ReasonConfig(**json.loads(args.reason))
-    if config.calibrated and model.calibration is not None:
-        try:  # settings the predictor's tail calibration was not fitted with: say so, before any case
+    if config.calibrated:
+        try:  # no calibration, or one fitted with other settings: say so, before any case
+            if model.calibration is None:
+                raise ConfigError(
+                    f"calibrated = true but the predictor {args.predictor} has no calibration.json"
+                )
             model.calibration.check_settings(config.test_settings())
         except ConfigError as exc:
             _write_frame(out, json.dumps({"ready": False, "error": str(exc)}).encode())
