@@ -846,7 +846,10 @@ def _frame_time(topic: str, k: int, body: dict[str, Any]) -> float:
 # *accepts*: on any doubt it gives up (``_FallbackError``) and the case is read again by the
 # field-by-field path, which alone decides what is an error and words it. So every check runs
 # on every case, and an invalid case gets the very same message (tests/test_mcap_fast.py).
-# Pitfall: msgspec, like ``json``, keeps the last of two equal keys (tested too).
+# Pitfalls: msgspec, like ``json``, keeps the last of two equal keys (tested too); it would skip
+# an unknown field without reading it, where ``json`` checks it (invalid UTF-8, an integer of
+# over 4300 digits, deep nesting): the structs forbid unknown fields, so such a message falls
+# back (our writer writes none), and a RecursionError falls back too.
 
 
 class _FallbackError(Exception):
@@ -856,7 +859,7 @@ class _FallbackError(Exception):
 _KIND = Literal[tuple(OBJECT_KINDS)]  # type: ignore[valid-type]  # the format's kinds, checked by msgspec
 
 
-class _FastBox(msgspec.Struct, gc=False):
+class _FastBox(msgspec.Struct, gc=False, forbid_unknown_fields=True):
     """The numbers of a state (/ego and each /objects entry)."""
 
     x: float
@@ -868,17 +871,17 @@ class _FastBox(msgspec.Struct, gc=False):
     width: float
 
 
-class _FastObject(_FastBox, gc=False):
+class _FastObject(_FastBox, gc=False, forbid_unknown_fields=True):
     id: Annotated[str, msgspec.Meta(min_length=1)]
     kind: _KIND
 
 
-class _FastObjects(msgspec.Struct, gc=False):
+class _FastObjects(msgspec.Struct, gc=False, forbid_unknown_fields=True):
     t: float
     objects: list[_FastObject]
 
 
-class _FastEgo(_FastBox, gc=False):
+class _FastEgo(_FastBox, gc=False, forbid_unknown_fields=True):
     t: float
 
 
@@ -909,7 +912,7 @@ class _EgoTable:
         if self.fast:  # checked in finish()
             try:
                 self.rows.extend(_FAST_EGO(_FAST_EGO_DECODER.decode(message.data)))
-            except msgspec.MsgspecError:
+            except (msgspec.MsgspecError, RecursionError):
                 raise _FallbackError from None
             self.count += 1
             return
@@ -978,7 +981,7 @@ class _ObjectTable:
         """One /objects message the fast way (see the section comment): decoded, copied, unchecked."""
         try:
             decoded = _FAST_DECODER.decode(message.data)
-        except msgspec.MsgspecError:
+        except (msgspec.MsgspecError, RecursionError):
             raise _FallbackError from None
         listed = decoded.objects
         n = len(listed)

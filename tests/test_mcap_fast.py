@@ -115,6 +115,14 @@ def _mutations() -> dict[str, Callable[[object], None]]:
 
         return mutate
 
+    def with_extra(field: bytes, topic: str = "/objects") -> Callable[[object], None]:
+        def mutate(raw) -> None:
+            ns, body = raw.messages[topic][3]
+            text = json.dumps(body).encode()
+            raw.messages[topic][3] = (ns, text[:-1] + b", " + field + b"}")
+
+        return mutate
+
     return {
         "an id twice in a frame": twice,
         "an empty id": set_field(2, 0, "id", ""),
@@ -140,6 +148,12 @@ def _mutations() -> dict[str, Callable[[object], None]]:
         "ego box that changes": ego("width", 2.5),
         "ego NaN": ego("vx", float("nan")),
         "an ego bool": ego("x", False),
+        "invalid UTF-8 in an unknown field": with_extra(b'"note": "\xff"'),
+        "an invalid UTF-8 key": with_extra(b'"\xfe": 0'),
+        "an unknown field of 4301 digits": with_extra(b'"n": ' + b"7" * 4301),
+        "deep nesting in an unknown field": with_extra(b'"z": ' + b"[" * 1500 + b"]" * 1500),
+        "invalid UTF-8 in an unknown ego field": with_extra(b'"note": "\xff"', topic="/ego"),
+        "an unknown field": with_extra(b'"note": "fine"'),
     }
 
 
@@ -150,7 +164,7 @@ def test_a_mutation_is_judged_as_the_slow_path_judges_it(name):
     data = raw_mcap_bytes(raw)
     fast = _outcome(lambda: case_from_bytes(data, check_net=False))
     assert fast == _outcome(lambda: _slow(data))
-    if name != "a lone surrogate id":  # json accepts it: a valid (if odd) id
+    if name not in ("a lone surrogate id", "an unknown field"):  # json accepts these
         assert fast.startswith("error: "), fast
 
 

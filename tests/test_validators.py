@@ -37,28 +37,49 @@ def test_a_worker_gives_the_in_process_verdicts(pool):
     assert str(there.value) == str(here.value)
 
 
-def test_a_dead_worker_fails_its_upload_and_the_next_one_gets_a_fresh_pool(pool):
+def test_a_dead_worker_costs_no_upload_in_flight():
+    """One worker killed under 4 threads of uploads: the pool breaks for all of them (the
+    executor's way), and each is validated again on a fresh pool."""
     data = SAMPLE.read_bytes()
-    pool(data)  # the worker is up
-    # a case takes ~10 ms: the worker is killed while it validates a stream of them
-    errors: list[BaseException] = []
+    validators = Validators(2, DEFAULT_LIMITS)
+    try:
+        validators(data)  # the pool is up
+        errors: list[BaseException] = []
+        done = []
 
-    def validate_many() -> None:
-        try:
-            for _ in range(200):
-                pool(data)
-        except CaseFormatError as err:
-            errors.append(err)
+        def validate_many() -> None:
+            try:
+                for _ in range(40):
+                    done.append(validators(data).case_id)
+            except CaseFormatError as err:
+                errors.append(err)
 
-    runner = threading.Thread(target=validate_many)
-    runner.start()
-    time.sleep(0.3)
-    for proc in list(pool._pool._processes.values()):
-        proc.kill()
-    runner.join(timeout=60)
-    assert len(errors) == 1
-    assert "ended before it was done" in str(errors[0])
-    assert pool(data).case_id == meta_from_bytes(data).case_id  # a fresh pool
+        runners = [threading.Thread(target=validate_many) for _ in range(4)]
+        for r in runners:
+            r.start()
+        time.sleep(0.5)
+        killed = list(validators._pool._processes.values())[:1]
+        for proc in killed:
+            proc.kill()
+        for r in runners:
+            r.join(timeout=120)
+        assert killed
+        assert errors == []
+        assert len(done) == 160
+        assert validators._pool is not None
+        assert all(p.pid != killed[0].pid for p in validators._pool._processes.values())
+    finally:
+        validators.close()
+
+
+def test_a_validation_over_its_time_ends_the_pool(pool):
+    slow = Validators(1, DEFAULT_LIMITS, timeout_s=0.001)
+    try:
+        with pytest.raises(CaseFormatError, match=r"took longer than 0\.001 s"):
+            slow(SAMPLE.read_bytes())
+        assert slow._pool is None
+    finally:
+        slow.close()
 
 
 def test_a_bad_worker_count_is_refused():

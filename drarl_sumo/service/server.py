@@ -123,11 +123,12 @@ DEFAULT_VALIDATE_WORKERS = 2
 def _validator_start(parent: int) -> None:
     """A validating process ends when the service does, however it ends (a kill -9 would leave
     ProcessPoolExecutor workers on: each holds the others' queue pipe open, so none reads an end
-    of file). Pitfall: PR_SET_PDEATHSIG is bound to the *thread* that spawned the process (an
-    ingest thread here), so a thread also checks the parent every 0.5 s."""
-    from drarl_sumo.service.worker import die_with_parent
-
-    die_with_parent(parent)
+    of file). A thread checks the parent every 0.5 s. Pitfall: not PR_SET_PDEATHSIG, which the
+    reasoning worker uses: it fires when the *thread* that spawned the process ends, and the
+    pool spawns its workers from whichever thread submits (measured: a worker killed when an
+    uploading thread finished, failing the uploads of the others)."""
+    if os.getppid() != parent:  # the service died before this process got going
+        os._exit(0)
 
     def watch() -> None:
         while os.getppid() == parent:
@@ -137,39 +138,62 @@ def _validator_start(parent: int) -> None:
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
+#: Longest a validation may take [s] (the limits bound a case's work to a few seconds).
+VALIDATE_TIMEOUT_S = 120.0
+
+
 class Validators:
     """Upload validation (:func:`~drarl_sumo.service.store.meta_from_bytes`, every check of
     ``drarl case validate``) in ``workers`` spawned processes; 0: in the calling thread.
 
-    The pool starts with the first upload. A worker that dies (killed for memory, say) fails
-    its upload with an error reply, and the next upload gets a fresh pool.
+    The pool starts with the first upload. Pitfall: when one worker dies (killed for memory, say)
+    ``ProcessPoolExecutor`` breaks the whole pool and fails every upload in flight, not only
+    the one that worker held. Validation has no side effects, so each of them is tried once more
+    on a fresh pool: a case that kills its worker again gets an error reply, the others go on.
+    A validation that takes longer than ``timeout_s`` ends the pool's processes (an error reply).
     """
 
-    def __init__(self, workers: int, limits: CaseLimits) -> None:
+    def __init__(self, workers: int, limits: CaseLimits, timeout_s: float = VALIDATE_TIMEOUT_S) -> None:
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
             raise ConfigError(f"validate_workers = {workers!r} (must be an integer >= 0)")
         self.workers = workers
         self.limits = limits
+        self.timeout_s = timeout_s
         self._lock = threading.Lock()
         self._pool: Any = None
 
     def __call__(self, data: bytes) -> CaseMeta:
         if self.workers == 0:
             return meta_from_bytes(data, limits=self.limits)
+        from concurrent.futures import TimeoutError as FutureTimeout
         from concurrent.futures.process import BrokenProcessPool
 
-        pool = self._get_pool()
-        try:
-            return pool.submit(meta_from_bytes, data, limits=self.limits).result()
-        except BrokenProcessPool:
-            with self._lock:
-                if self._pool is pool:
-                    self._pool = None
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise CaseFormatError(
-                "validation failed: the process validating this upload ended before it was done "
-                "(out of memory?); the case was not stored"
-            ) from None
+        for attempt in range(2):
+            pool = self._get_pool()
+            try:
+                return pool.submit(meta_from_bytes, data, limits=self.limits).result(timeout=self.timeout_s)
+            except BrokenProcessPool:
+                self._drop(pool, kill=False)
+                if attempt:
+                    raise CaseFormatError(
+                        "validation failed: the process validating this upload ended before it was "
+                        "done, twice (out of memory?); the case was not stored"
+                    ) from None
+            except FutureTimeout:
+                self._drop(pool, kill=True)
+                raise CaseFormatError(
+                    f"validation failed: it took longer than {self.timeout_s:g} s; the case was not stored"
+                ) from None
+        raise AssertionError("unreachable")
+
+    def _drop(self, pool, *, kill: bool) -> None:
+        with self._lock:
+            if self._pool is pool:
+                self._pool = None
+        if kill:
+            for proc in list(getattr(pool, "_processes", {}).values()):
+                proc.kill()
+        pool.shutdown(wait=False, cancel_futures=True)
 
     def _get_pool(self):
         import multiprocessing
