@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from drarl_sumo.cases import Case
+from drarl_sumo.cases import DEFAULT_LIMITS, Case, CaseLimits
 from drarl_sumo.mcap_io import ExtraChannel, read_channels, write_case_with
 from drarl_sumo.reasons import ReasonRecord
 
@@ -197,7 +197,9 @@ def _frame_messages(case: Case, reason: ReasonRecord | None, clock_s: float):
     return messages
 
 
-def export_foxglove(case: Case, out: str | Path, reason: ReasonRecord | None = None) -> Path:
+def export_foxglove(
+    case: Case, out: str | Path, reason: ReasonRecord | None = None, *, limits: CaseLimits | None = None
+) -> Path:
     """Write ``case`` as a Foxglove scene to ``out`` (see the module docstring).
 
     Args:
@@ -205,9 +207,11 @@ def export_foxglove(case: Case, out: str | Path, reason: ReasonRecord | None = N
         out: the ``.mcap`` to write (atomically).
         reason: its reason (``drarl reason --json``): the reason objects are highlighted from
             their onset on; None: no highlight.
+        limits: the limits the export must still be a case under (default: the defaults; the
+            Foxglove channels count against ``max_decoded_bytes`` too).
 
     Raises:
-        ConfigError: a reason of another case.
+        ConfigError: a reason of another case, or an export that would not be a valid case.
     """
     from drarl_sumo.errors import ConfigError
 
@@ -215,7 +219,12 @@ def export_foxglove(case: Case, out: str | Path, reason: ReasonRecord | None = N
         raise ConfigError(f"the reason is for case {reason.case_id!r}, not {case.case_id!r}")
     clock_s = clock_of(case)
     return write_case_with(
-        case, out, clock_s=clock_s, extra=_channels(), extra_messages=_frame_messages(case, reason, clock_s)
+        case,
+        out,
+        clock_s=clock_s,
+        extra=_channels(),
+        extra_messages=_frame_messages(case, reason, clock_s),
+        limits=limits or DEFAULT_LIMITS,
     )
 
 

@@ -306,14 +306,20 @@ def write_case_with(
     clock_s: float,
     extra: Sequence[ExtraChannel],
     extra_messages: ExtraMessages,
+    limits: CaseLimits = DEFAULT_LIMITS,
 ) -> Path:
     """Write ``case`` with ``extra`` channels beside its own, atomically: still a valid case
     file (readers skip channels that are not the case's), on a clock ``clock_s`` [s since the
     epoch] + t (e.g. ``created_at``: Foxglove shows the date of the drive, not 1970)."""
-    case.validate(DEFAULT_LIMITS)
+    case.validate(limits)
     buffer = io.BytesIO()
     _write_mcap(case, buffer, clock_s=clock_s, extra=extra, extra_messages=extra_messages)
-    return write_bytes_atomic(Path(path), buffer.getvalue())
+    data = buffer.getvalue()
+    try:  # the promise: still a case (the extra channels count against the limits too)
+        case_from_bytes(data, limits=limits, check_net=False)
+    except CaseFormatError as exc:
+        raise ConfigError(f"the export of case {case.case_id} would not be a valid case: {exc}") from None
+    return write_bytes_atomic(Path(path), data)
 
 
 def read_channels(data: bytes, topics: Sequence[str] | None = None) -> Iterator[tuple[str, str, int, bytes]]:

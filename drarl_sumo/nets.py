@@ -24,6 +24,8 @@ NETS_DIR = Path(__file__).resolve().parent.parent / "sumo_nets"
 #: Name prefix of the nets synthesised for imported cases (``drarl import dcarl``): folders
 #: ``<synth nets dir>/synth-<hash of their sources>``, found by :func:`get_net` like a shipped one.
 SYNTH_PREFIX = "synth-"
+#: The whole name of a synthesised net: the prefix and 12 hex digits of its sources' hash.
+SYNTH_NAME = re.compile(r"synth-[0-9a-f]{12}\Z")
 #: Environment variable naming the folder of the synthesised nets (default ``data/nets``).
 SYNTH_NETS_ENV = "DRARL_SYNTH_NETS"
 
@@ -98,7 +100,9 @@ def get_net(name: str) -> NetInfo:
     Raises:
         ConfigError: ``name`` is not a shipped network, or its ``.net.xml`` was never built.
     """
-    if name.startswith(SYNTH_PREFIX) and "/" not in name and name not in (".", ".."):
+    if name.startswith(SYNTH_PREFIX):
+        if not SYNTH_NAME.match(name):
+            raise ConfigError(f"{name[:40]!r} is not a synthesised net's name (synth- and 12 hex digits)")
         info = NetInfo(name=name, folder=synth_nets_dir() / name)
         if not info.net_file.is_file():
             raise ConfigError(

@@ -141,3 +141,17 @@ def test_reason_writes_the_scene_with_its_overlay(tmp_path, capsys):
     for obj in found["objects"]:  # each reason the command found is marked in the scene
         assert labels[obj["id"]] == f"{obj['id']} (reason)"
     assert found["objects"]
+
+
+def test_an_export_too_large_to_be_a_case_is_refused(case, tmp_path):
+    """The Foxglove channels hold more bytes than the case's own: under limits the case fits
+    but its export does not, the export says so instead of writing a file no reader takes."""
+    import dataclasses
+
+    from drarl_sumo.cases import DEFAULT_LIMITS
+    # the sample's chunks hold 0.78 MB of JSON; its scene another 1.3 MB
+    tight = dataclasses.replace(DEFAULT_LIMITS, max_decoded_bytes=1_100_000)
+    read_case(SAMPLE, limits=tight)  # the case itself fits
+    with pytest.raises(ConfigError, match="would not be a valid case"):
+        export_foxglove(case, tmp_path / "big.mcap", limits=tight)
+    assert not (tmp_path / "big.mcap").exists()

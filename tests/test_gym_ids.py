@@ -76,6 +76,36 @@ def _traffic_child() -> dict[str, Any]:
     return out
 
 
+def _failed_start_child() -> list[str]:
+    """SUMO that will not start the first time: the next reset starts it."""
+    import numpy as np
+
+    from drarl_sumo.envs import base
+    from drarl_sumo.errors import SimError
+
+    real = base.SumoSim
+    calls = []
+
+    class Flaky(real):
+        def start(self):
+            calls.append("start")
+            if len(calls) == 1:
+                raise SimError("SUMO would not start")
+            return super().start()
+
+    base.SumoSim = Flaky
+    env = gym.make("drarl/Traffic-v0")
+    out = []
+    try:
+        env.reset(seed=1)
+    except SimError as err:
+        out.append(str(err))
+    out.append(str(env.reset(seed=2)[0].shape))
+    env.step(np.zeros(2, np.float32))
+    env.close()
+    return out + calls
+
+
 def _torchrl_child() -> dict[str, Any]:
     from torchrl.envs import GymEnv
     from torchrl.envs.utils import check_env_specs
@@ -199,3 +229,7 @@ def test_the_imagination_id_over_sample_cases(tmp_path):
     assert "unknown switch 'sometimes'" in out["errors"][2]
     assert out["sumo_started"] is False
     assert out["mode"] == "d"
+
+
+def test_a_failed_sumo_start_is_tried_again_at_the_next_reset():
+    assert run_isolated(_failed_start_child) == ["SUMO would not start", "(81,)", "start", "start"]

@@ -3,6 +3,7 @@ the takeover, the tracks and their kinds, the synthesised net, and a replay in S
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -15,7 +16,7 @@ import pytest
 from drarl_sumo.cli import main
 from drarl_sumo.errors import ConfigError
 from drarl_sumo.fleetlogs.dcarl import import_dcarl, read_dcarl
-from drarl_sumo.mcap_io import read_case
+from drarl_sumo.mcap_io import read_case, write_case
 from drarl_sumo.nets import SYNTH_NETS_ENV, get_net
 
 T0 = 1_592_113_644.0
@@ -98,11 +99,19 @@ def test_a_case_with_kinds_a_synthesised_net_and_a_replay(tmp_path, synth_nets):
     assert result["ego_max_position_error_m"] < 0.05
 
 
-def test_a_case_names_a_missing_synthesised_net_plainly(tmp_path, synth_nets, monkeypatch):
+def test_a_case_names_a_missing_synthesised_net_plainly(tmp_path, synth_nets, monkeypatch, capsys):
     out = tmp_path / "case.mcap"
     assert main(["import", "dcarl", str(_write_folder(tmp_path / "Scenario")), "--out", str(out)]) == 0
     monkeypatch.setenv(SYNTH_NETS_ENV, str(tmp_path / "elsewhere"))
     assert main(["case", "validate", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "synthesised net" in err
+    assert SYNTH_NETS_ENV in err  # what to do about it
+    forged = tmp_path / "forged.mcap"
+    case = read_case(out, check_net=False)
+    write_case(dataclasses.replace(case, net="synth-../../etc"), forged)
+    assert main(["case", "validate", str(forged)]) == 2
+    assert "not a synthesised net's name" in capsys.readouterr().err
 
 
 def test_a_folder_without_a_takeover_is_refused(tmp_path):
@@ -112,5 +121,5 @@ def test_a_folder_without_a_takeover_is_refused(tmp_path):
     with pytest.raises(ConfigError, match="no takeover"):
         read_dcarl(folder)
     (folder / "automode.txt").unlink()
-    with pytest.raises(ConfigError, match="automode.txt: missing"):
+    with pytest.raises(ConfigError, match=r"automode\.txt: missing"):
         read_dcarl(folder)

@@ -74,19 +74,23 @@ def test_gaps_are_bridged_up_to_max_gap_and_empty_yaws_come_from_the_motion(samp
     assert np.median(np.abs(err)) < 0.05
 
 
+HEADER = "t,id,kind,x,y,yaw,vx,vy,length,width\n"
+
+
 @pytest.mark.parametrize(
     ("text", "named"),
     [
-        ("t,id,kind,x,y\n", "lacks"),
-        ("t,id,kind,x,y,yaw,vx,vy,length,width\n1,ego,ego,0,0,,0,0,,\n1,a,tram,0,0,,0,0,,\n", "tram"),
-        ("t,id,kind,x,y,yaw,vx,vy,length,width\n1,ego,ego,0,zero,,0,0,,\n", "column y"),
-        ("t,id,kind,x,y,yaw,vx,vy,length,width\n1,a,vehicle,0,0,,0,0,,\n", "no ego rows"),
-        ("t,id,kind,x,y,yaw,vx,vy,length,width\n1,ego,vehicle,0,0,,0,0,,\n", "kind 'ego'"),
+        ("t,id,kind,x,y\n", "bad.csv:1: the header lacks"),
+        (HEADER + "1,ego,ego,0,0,,0,0,,\n1,a,tram,0,0,,0,0,,\n", "bad.csv:3: kind 'tram'"),
+        ("# a comment\n\n" + HEADER + "# another\n1,ego,ego,0,zero,,0,0,,\n", "bad.csv:5: column y"),
+        (HEADER + "1,a,vehicle,0,0,,0,0,,\n", "no ego rows"),
+        (HEADER + "1,ego,vehicle,0,0,,0,0,,\n", "bad.csv:2: the ego's rows"),
+        ("\ufeff" + HEADER + "1,ego,ego,0,zero,,0,0,,\n", "bad.csv:2: column y"),  # a BOM is fine
     ],
 )
 def test_a_bad_csv_is_one_error_naming_the_line(text, named, tmp_path):
     path = tmp_path / "bad.csv"
-    path.write_text(text)
+    path.write_text(text, encoding="utf-8")
     with pytest.raises(ConfigError, match=named):
         import_tracks_csv(path, net="two_lane_road", takeover_s=1.0)
 

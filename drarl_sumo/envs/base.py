@@ -189,8 +189,9 @@ class DrivingEnv(gym.Env, abc.ABC):
         self._episode_seed = int(self.np_random.integers(0, 2**31 - 1))
         rng = np.random.default_rng(self._episode_seed)
         if self._sim is None:
-            self._sim = SumoSim(SimConfig(net=cfg.net, seed=self._episode_seed))
-            self._sim.start()
+            sim = SumoSim(SimConfig(net=cfg.net, seed=self._episode_seed))
+            sim.start()
+            self._sim = sim  # only a started simulation: a failed start is tried again next reset
         else:
             self._sim.reload(seed=self._episode_seed)
         sim = self._sim

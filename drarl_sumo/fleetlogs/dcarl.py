@@ -22,6 +22,7 @@ text files, times in Unix seconds: ``automode.txt`` (``t mode``; 2 = autonomous,
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -174,7 +175,7 @@ def import_dcarl(
     tracks = {k: v for k, v in tracks.items() if v.t}
     ego_xy = np.asarray(tracks[EGO].values)[:, :2]
     net = synth_net(ego_xy)
-    name = Path(folder).resolve().name
+    name = re.sub(r"[^A-Za-z0-9_-]+", "_", Path(folder).resolve().name)[:40] or "log"
     return case_from_tracks(
         tracks,
         net=net,

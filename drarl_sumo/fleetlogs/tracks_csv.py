@@ -100,27 +100,28 @@ def read_tracks(path: str | Path) -> dict[str, _Rows]:
     """The CSV's rows by track id (checked: columns, numbers, kinds, one kind per id)."""
     path = Path(path)
     tracks: dict[str, _Rows] = {}
-    with path.open(newline="") as f:
-        rows = csv.reader(line for line in f if not line.lstrip().startswith("#"))
-        header = next(rows, None)
-        if header is None:
-            raise ConfigError(f"{path}: empty (expected a header row {','.join(COLUMNS)})")
-        header = [h.strip() for h in header]
-        missing = [c for c in COLUMNS if c not in header]
-        if missing:
-            raise ConfigError(f"{path}: the header lacks {missing} (columns: {','.join(COLUMNS)})")
-        col = {c: header.index(c) for c in COLUMNS}
-        for n, row in enumerate(rows, start=2):
-            if not row or all(not cell.strip() for cell in row):
-                continue
-            if len(row) < len(header):
-                raise ConfigError(f"{path}:{n}: {len(row)} cells, the header has {len(header)}")
-            oid, kind, numbers = _parse_row(path, n, {c: row[i].strip() for c, i in col.items()})
-            entry = tracks.setdefault(oid, _Rows(kind, [], []))
-            if entry.kind != kind:
-                raise ConfigError(f"{path}:{n}: {oid!r} was a {entry.kind}, is a {kind} here")
-            entry.t.append(numbers[0])
-            entry.values.append(numbers[1:])
+    # utf-8-sig: a spreadsheet's export starts with a byte-order mark; one line is one row (the
+    # format has no quoted newlines), so an error names the file's own line number
+    with path.open(newline="", encoding="utf-8-sig") as f:
+        lines = [(n, line) for n, line in enumerate(f, start=1) if not line.lstrip().startswith("#")]
+    lines = [(n, line) for n, line in lines if line.strip()]
+    if not lines:
+        raise ConfigError(f"{path}: empty (expected a header row {','.join(COLUMNS)})")
+    header = [h.strip() for h in next(csv.reader([lines[0][1]]))]
+    missing = [c for c in COLUMNS if c not in header]
+    if missing:
+        raise ConfigError(f"{path}:{lines[0][0]}: the header lacks {missing} (columns: {','.join(COLUMNS)})")
+    col = {c: header.index(c) for c in COLUMNS}
+    for n, line in lines[1:]:
+        row = next(csv.reader([line]))
+        if len(row) < len(header):
+            raise ConfigError(f"{path}:{n}: {len(row)} cells, the header has {len(header)}")
+        oid, kind, numbers = _parse_row(path, n, {c: row[i].strip() for c, i in col.items()})
+        entry = tracks.setdefault(oid, _Rows(kind, [], []))
+        if entry.kind != kind:
+            raise ConfigError(f"{path}:{n}: {oid!r} was a {entry.kind}, is a {kind} here")
+        entry.t.append(numbers[0])
+        entry.values.append(numbers[1:])
     if EGO not in tracks:
         raise ConfigError(f"{path}: no ego rows (id 'ego', kind 'ego')")
     return tracks

@@ -592,7 +592,9 @@ def _paint_polygon(layer: np.ndarray, gx: FloatArray, gy: FloatArray, poly: Floa
 
 def _box_average(layer: np.ndarray, k: int) -> np.ndarray:
     """Mean over a ``k x k`` box on each cell (zero padding; for an even ``k`` the box reaches
-    one cell further towards higher indices): ``scipy.ndimage.uniform_filter``."""
+    one cell further towards higher indices): ``scipy.ndimage.uniform_filter``. On the raster's
+    0/1 layers it equals the integral image it replaced bit for bit; on other float32 layers to
+    ~1e-4 (it sums in float64, the old code in float32)."""
     from scipy.ndimage import uniform_filter
 
     if k <= 1:
