@@ -72,18 +72,23 @@ def test_a_case_over_the_memory_limit_is_killed_and_the_next_one_works(
     assert worker.started == started + 1
 
 
-def test_a_subprocess_that_dies_on_a_case_is_reported_with_its_signal(
-    worker: ReasoningWorker, sample: bytes, heavy: bytes
-) -> None:
-    worker.reason_case(sample)  # make sure one runs
-    pid = worker.pid
-    assert pid is not None
-    threading.Timer(1.0, os.kill, (pid, signal.SIGKILL)).start()  # e.g. the kernel's OOM killer
-    ok, text = worker.reason_case(heavy)
-    assert not ok
-    assert text.startswith("worker died: the reasoning subprocess died on this case (killed by signal 9")
-    ok, _ = worker.reason_case(sample)
-    assert ok
+def test_a_subprocess_that_dies_on_a_case_is_reported_with_its_signal(sample: bytes, heavy: bytes) -> None:
+    # its own worker, whose memory limit the heavy case stays under: with the shared one's 400 MB
+    # the race was the watchdog's to win as soon as the case decoded fast enough (it did, once the
+    # fast case decoder landed), and the test saw "out of memory" instead of the signal
+    w = ReasoningWorker(resolve_predictor(None), FAST, WorkerLimits(memory_mb=6000, timeout_s=60))
+    try:
+        w.reason_case(sample)  # make sure one runs
+        pid = w.pid
+        assert pid is not None
+        threading.Timer(1.0, os.kill, (pid, signal.SIGKILL)).start()  # e.g. the kernel's OOM killer
+        ok, text = w.reason_case(heavy)
+        assert not ok
+        assert text.startswith("worker died: the reasoning subprocess died on this case (killed by signal 9")
+        ok, _ = w.reason_case(sample)
+        assert ok
+    finally:
+        w.close()
 
 
 def test_a_case_over_the_time_limit_is_killed(heavy: bytes, sample: bytes) -> None:
