@@ -263,7 +263,6 @@ def main() -> int:
         help="just the job row, or just the upload rows (with queries during the uploads)",
     )
     args = p.parse_args()
-    from drarl_sumo.mcap_io import case_to_bytes
     from drarl_sumo.service import bus, client
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_service_"))
@@ -276,10 +275,7 @@ def main() -> int:
         return 0
     samples = _samples()
     big = big_case(samples[0])
-    uploads = [
-        (f"big-{i:03d}", case_to_bytes(dataclasses.replace(big, case_id=f"big-{i:03d}")))
-        for i in range(args.uploads)
-    ]
+    uploads = _distinct(big, "big", args.uploads)
     size_mb = statistics.mean(len(b) for _, b in uploads) / 2**20
 
     ingest = _ingest_factory(tmp)
@@ -288,13 +284,7 @@ def main() -> int:
     port, proc = ingest("upload")
     session = bus.client([f"tcp/127.0.0.1:{port}"]).open()
     try:
-        t0 = time.perf_counter()
-        with ThreadPoolExecutor(4) as pool:
-            results = list(
-                pool.map(lambda c: client.upload_bytes(session, c[1], c[0], big.vehicle_id), uploads)
-            )
-        dt = time.perf_counter() - t0
-        assert all(r.status == "stored" for r in results), results[:3]
+        dt = _upload_all(session, uploads, big.vehicle_id, 4)
         print(
             json.dumps(
                 {
@@ -334,19 +324,37 @@ def main() -> int:
     return 0
 
 
+def _distinct(big, prefix: str, n: int) -> list[tuple[str, bytes]]:
+    """``n`` copies of ``big`` as MCAP bytes, each its own case id."""
+    from drarl_sumo.mcap_io import case_to_bytes
+
+    return [
+        (f"{prefix}-{i:03d}", case_to_bytes(dataclasses.replace(big, case_id=f"{prefix}-{i:03d}")))
+        for i in range(n)
+    ]
+
+
+def _upload_all(session, uploads: list[tuple[str, bytes]], vehicle_id: str, in_flight: int) -> float:
+    """Upload them ``in_flight`` at a time; the wall time [s] (every one must be stored)."""
+    from drarl_sumo.service import client
+
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(in_flight) as pool:
+        results = list(pool.map(lambda c: client.upload_bytes(session, c[1], c[0], vehicle_id), uploads))
+    dt = time.perf_counter() - t0
+    assert all(r.status == "stored" for r in results), results[:3]
+    return dt
+
+
 def bench_upload_with_queries(n_uploads: int, ingest, in_flight: int = 4) -> None:
     """``service_upload_busy``: distinct 1 MB uploads, ``in_flight`` at a time, while another
     client asks ``drarl/reasons/{vehicle}/{case}`` of a stored case as fast as it is answered."""
     import threading
 
-    from drarl_sumo.mcap_io import case_to_bytes
     from drarl_sumo.service import bus, client
 
     big = big_case(_samples()[0])
-    uploads = [
-        (f"busy-{i:03d}", case_to_bytes(dataclasses.replace(big, case_id=f"busy-{i:03d}")))
-        for i in range(n_uploads + 1)
-    ]
+    uploads = _distinct(big, "busy", n_uploads + 1)
     port, proc = ingest("upload_busy")
     session = bus.client([f"tcp/127.0.0.1:{port}"]).open()
     asker = bus.client([f"tcp/127.0.0.1:{port}"]).open()
@@ -364,15 +372,9 @@ def bench_upload_with_queries(n_uploads: int, ingest, in_flight: int = 4) -> Non
 
         asking = threading.Thread(target=ask, daemon=True)
         asking.start()
-        t0 = time.perf_counter()
-        with ThreadPoolExecutor(in_flight) as pool:
-            results = list(
-                pool.map(lambda c: client.upload_bytes(session, c[1], c[0], big.vehicle_id), uploads[1:])
-            )
-        dt = time.perf_counter() - t0
+        dt = _upload_all(session, uploads[1:], big.vehicle_id, in_flight)
         done.set()
         asking.join(timeout=30)
-        assert all(r.status == "stored" for r in results), results[:3]
         print(
             json.dumps(
                 {

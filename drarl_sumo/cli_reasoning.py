@@ -168,13 +168,14 @@ def _plot_path(base: Path, case_id: str, many: bool) -> Path:
     return base.with_name(f"{base.stem}-{case_id}{base.suffix or '.png'}") if many else base
 
 
-def _check_calibrated(calibrated: bool, model, path: Path) -> None:
-    """``--calibration`` with a predictor that has none is an error (not raw scores in silence)."""
-    if calibrated and getattr(model, "calibration", None) is None:
-        raise ConfigError(
-            f"--calibration: the predictor {path} has no tail calibration (calibration.json next to "
-            "it; `drarl predictor calibrate --fit` makes one)"
-        )
+def _check_calibrated(config, model, path: Path) -> None:
+    """``--calibration`` with a predictor that has none (or another's) stops before any case."""
+    from drarl_sumo.reasoning.reason import check_calibration
+
+    try:
+        check_calibration(model, config)
+    except ConfigError as exc:
+        raise ConfigError(f"--predictor {path}: {exc}") from None
 
 
 def cmd_reason(args: argparse.Namespace) -> int:
@@ -185,7 +186,7 @@ def cmd_reason(args: argparse.Namespace) -> int:
     path = resolve_predictor(args.predictor)
     model = load_predictor(path)
     config = _reason_config(args, args.radius)
-    _check_calibrated(config.calibrated, model, path)
+    _check_calibrated(config, model, path)
     failed = 0
     many = len(args.files) > 1
     for path, result, case in reason_files(
@@ -235,7 +236,7 @@ def cmd_eval_reasoning(args: argparse.Namespace) -> int:
             raise ConfigError(f"eval-reasoning --out: {err}") from None
     path = resolve_predictor(args.predictor)
     model = load_predictor(path)
-    _check_calibrated(args.calibration, model, path)
+    _check_calibrated(_reason_config(args, None), model, path)
     radii = [None] + [r for r in args.radius if r is not None]
     sweep = _sweep_points(args) if args.sweep else ()
     results = []

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from drarl_sumo.cases import DEFAULT_LIMITS, Case, CaseLimits
-from drarl_sumo.mcap_io import ExtraChannel, read_channels, write_case_with
+from drarl_sumo.mcap_io import TOPIC_DISENGAGEMENT, ExtraChannel, read_channels, write_case_with
 from drarl_sumo.reasons import ReasonRecord
 
 MAP_TOPIC = "/foxglove/map"
@@ -230,7 +230,8 @@ def export_foxglove(
 
 def read_export(path: str | Path) -> dict[str, Any]:
     """An export read back with the plain MCAP reader: ``{"schemas": {topic: name}, "counts":
-    {topic: n}, "first_log_time_ns", "map": SceneUpdate, "scenes": [SceneUpdate], "tf": [...]}``."""
+    {topic: n}, "first_log_time_ns", "disengagement_ns", "map": SceneUpdate, "scenes": [(log
+    time, SceneUpdate)], "tf": [FrameTransform]}``."""
     from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
@@ -246,6 +247,8 @@ def read_export(path: str | Path) -> dict[str, Any]:
             out["scenes"].append((log_time, SceneUpdate.FromString(data)))
         elif topic == TF_TOPIC:
             out["tf"].append(FrameTransform.FromString(data))
+        elif topic == TOPIC_DISENGAGEMENT:
+            out["disengagement_ns"] = log_time
     return out
 
 
@@ -268,7 +271,7 @@ def render_export(
         raise ValueError(f"{path}: no {SCENE_TOPIC} messages")
     t0 = scenes[0][0]
     if at_s is None:
-        d_ns = next((ns for _, _, ns, _ in read_channels(Path(path).read_bytes(), ["/disengagement"])), None)
+        d_ns = found.get("disengagement_ns")
         times = [ns for ns, _ in scenes]
         pick = len(scenes) - 1 if d_ns is None else max(0, bisect.bisect_right(times, d_ns) - 1)
     else:

@@ -31,7 +31,7 @@ import numpy as np
 from drarl_sumo.cases import Case
 from drarl_sumo.errors import ConfigError
 from drarl_sumo.fleetlogs.tracker import Detections, TrackerConfig, track
-from drarl_sumo.fleetlogs.tracks_csv import EGO, ImportConfig, _Rows, case_from_tracks
+from drarl_sumo.fleetlogs.tracks_csv import EGO, HEADING_MIN_SPEED_MPS, ImportConfig, _Rows, case_from_tracks
 
 SOURCE = "import:dcarl (net synthesised)"
 
@@ -117,21 +117,23 @@ def read_dcarl(folder: str | Path, config: DcarlConfig | None = None) -> DcarlLo
     return DcarlLog(ego[:, 0], ego[:, 3:5], tuple(frames), takeover)
 
 
+def _rows(kind: str, t: np.ndarray, xy: np.ndarray, v: np.ndarray) -> _Rows:
+    """Rows without yaw or size: the import faces each state along its motion
+    (:data:`~drarl_sumo.fleetlogs.tracks_csv.HEADING_MIN_SPEED_MPS`) and sizes it by its kind."""
+    nan = np.full((len(t), 1), np.nan)
+    return _Rows(kind, t.tolist(), np.column_stack([xy, nan, v, nan, nan]).tolist())
+
+
 def _ego_rows(log: DcarlLog, lo: float, hi: float) -> _Rows:
     t, xy = log.ego_t, log.ego_xy
-    v = np.zeros_like(xy)
-    for k in range(len(t)):  # central differences over ~0.5 s
-        a = int(np.searchsorted(t, t[k] - 0.25))
-        b = min(int(np.searchsorted(t, t[k] + 0.25)), len(t) - 1)
-        if t[b] > t[a]:
-            v[k] = (xy[b] - xy[a]) / (t[b] - t[a])
-    speed = np.hypot(v[:, 0], v[:, 1])
-    yaw = np.where(speed > 0.3, np.arctan2(v[:, 1], v[:, 0]), np.nan)
+    a = np.searchsorted(t, t - 0.25)  # central differences over ~0.5 s
+    b = np.minimum(np.searchsorted(t, t + 0.25), len(t) - 1)
+    span = t[b] - t[a]
+    v = np.where(span[:, None] > 0, (xy[b] - xy[a]) / np.where(span > 0, span, 1.0)[:, None], 0.0)
     keep = (t >= lo) & (t <= hi)
-    values = np.column_stack([xy, yaw, v, np.full((len(t), 2), np.nan)])[keep]
-    if np.isnan(values[:, 2]).all():
+    if not (np.hypot(v[keep, 0], v[keep, 1]) > HEADING_MIN_SPEED_MPS).any():
         raise ConfigError("the ego never moves in the case's span: no heading to give it")
-    return _Rows("ego", t[keep].tolist(), values.tolist())
+    return _rows("ego", t[keep], xy[keep], v[keep])
 
 
 def _kind(states: np.ndarray, cfg: DcarlConfig) -> str:
@@ -163,15 +165,10 @@ def import_dcarl(
     for tr in track(frames, cfg.tracker):
         if tr.t[-1] - tr.t[0] < cfg.min_track_s or tr.t[-1] < lo or tr.t[0] > hi:
             continue
-        states = tr.states()
-        inside = (np.asarray(tr.t) >= lo) & (np.asarray(tr.t) <= hi)
-        yaw = np.where(
-            np.hypot(states[:, 2], states[:, 3]) > 0.3, np.arctan2(states[:, 3], states[:, 2]), np.nan
-        )
-        values = np.column_stack([states[:, :2], yaw, states[:, 2:], np.full((len(states), 2), np.nan)])
-        tracks[f"obj{tr.track_id}"] = _Rows(
-            _kind(states, cfg), np.asarray(tr.t)[inside].tolist(), values[inside].tolist()
-        )
+        states, t = tr.states(), np.asarray(tr.t)
+        inside = (t >= lo) & (t <= hi)
+        kind = _kind(states, cfg)
+        tracks[f"obj{tr.track_id}"] = _rows(kind, t[inside], states[inside, :2], states[inside, 2:])
     tracks = {k: v for k, v in tracks.items() if v.t}
     ego_xy = np.asarray(tracks[EGO].values)[:, :2]
     net = synth_net(ego_xy)

@@ -44,6 +44,8 @@ DEFAULT_SIZE_M = {
     "cyclist": (1.8, 0.6),
     "static": (4.5, 1.8),
 }
+#: A row without a yaw faces its direction of motion when it moves at least this fast [m/s].
+HEADING_MIN_SPEED_MPS = 0.3
 #: Times above this are taken as Unix seconds (the case's created_at is then the first one).
 UNIX_EPOCH_FLOOR_S = 1e9
 
@@ -135,15 +137,18 @@ def _resample(rows: _Rows, frames: np.ndarray, max_gap_s: float) -> tuple[np.nda
     if np.any(np.diff(t) <= 0):
         raise ConfigError(f"a {rows.kind} track has two rows at the same time t = {t[np.diff(t) <= 0][0]!r}")
     yaw = v[:, 2].copy()
-    moving = np.hypot(v[:, 3], v[:, 4]) > 0.2
+    moving = np.hypot(v[:, 3], v[:, 4]) > HEADING_MIN_SPEED_MPS
     yaw = np.where(np.isnan(yaw) & moving, np.arctan2(v[:, 4], v[:, 3]), yaw)
     known = ~np.isnan(yaw)
     yaw = np.interp(np.arange(len(t)), np.flatnonzero(known), yaw[known]) if known.any() else np.zeros(len(t))
     yaw = np.unwrap(yaw)
     out = np.stack([np.interp(frames, t, col) for col in (v[:, 0], v[:, 1], yaw, v[:, 3], v[:, 4])])
     out[2] = (out[2] + math.pi) % (2 * math.pi) - math.pi
-    nearest = np.abs(t[np.clip(np.searchsorted(t, frames), 0, len(t) - 1)] - frames)
-    nearest = np.minimum(nearest, np.abs(t[np.clip(np.searchsorted(t, frames) - 1, 0, len(t) - 1)] - frames))
+    after = np.searchsorted(t, frames)
+    nearest = np.minimum(
+        np.abs(t[np.clip(after, 0, len(t) - 1)] - frames),
+        np.abs(t[np.clip(after - 1, 0, len(t) - 1)] - frames),
+    )
     present = (frames >= t[0] - 1e-9) & (frames <= t[-1] + 1e-9) & (nearest <= max_gap_s + 1e-9)
     return out, present
 

@@ -288,14 +288,31 @@ def score_samples(
     return e, np.concatenate(kept) if kept else np.zeros((0, config.samples, 2), np.float32)
 
 
+def check_calibration(model: TrajectoryCVAE, config: ReasonConfig) -> None:
+    """With ``config.calibrated``: the predictor has a tail calibration, fitted with these test
+    settings (:meth:`ReasonConfig.test_settings`); never raw scores in silence.
+
+    Raises:
+        ConfigError: no calibration, or one fitted with other settings.
+    """
+    if not config.calibrated:
+        return
+    if model.calibration is None:
+        raise ConfigError(
+            "calibrated scores asked for, but the predictor has no tail calibration (calibration.json "
+            "next to it; `drarl predictor calibrate --fit` makes one)"
+        )
+    model.calibration.check_settings(config.test_settings())
+
+
 def calibrated_scores(
     model: TrajectoryCVAE, config: ReasonConfig, e: np.ndarray, kind_index: np.ndarray, step: np.ndarray
 ) -> np.ndarray:
-    """``e`` as the test compares it with ``e_o``: the predictor's tail calibration applied
-    when it has one and ``config.calibrated`` (else the raw scores)."""
-    if not config.calibrated or model.calibration is None:
+    """``e`` as the test compares it with ``e_o``: with ``config.calibrated`` the predictor's tail
+    calibration applied (:func:`check_calibration`), else the raw scores."""
+    if not config.calibrated:
         return e
-    model.calibration.check_settings(config.test_settings())
+    check_calibration(model, config)
     return model.calibration.apply(e, kind_index, step, KINDS)
 
 

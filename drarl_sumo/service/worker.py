@@ -297,21 +297,16 @@ def main(argv: list[str] | None = None) -> int:
     from drarl_sumo.cases import DEFAULT_LIMITS
     from drarl_sumo.mcap_io import case_from_bytes
     from drarl_sumo.reasoning.cvae import load_predictor
-    from drarl_sumo.reasoning.reason import ReasonConfig, reason_case
+    from drarl_sumo.reasoning.reason import ReasonConfig, check_calibration, reason_case
 
     torch.set_num_threads(1)
     model = load_predictor(Path(args.predictor))
     config = ReasonConfig(**json.loads(args.reason))
-    if config.calibrated:
-        try:  # no calibration, or one fitted with other settings: say so, before any case
-            if model.calibration is None:
-                raise ConfigError(
-                    f"calibrated = true but the predictor {args.predictor} has no calibration.json"
-                )
-            model.calibration.check_settings(config.test_settings())
-        except ConfigError as exc:
-            _write_frame(out, json.dumps({"ready": False, "error": str(exc)}).encode())
-            return 2
+    try:  # calibrated without a calibration, or one fitted with other settings: before any case
+        check_calibration(model, config)
+    except ConfigError as exc:
+        _write_frame(out, json.dumps({"ready": False, "error": f"{args.predictor}: {exc}"}).encode())
+        return 2
     # the ingest role validated these bytes with its own limits (an upload limit over 64 MiB, an
     # --allow-no-crc fleet): read them again without refusing what it accepted
     limits = dataclasses.replace(DEFAULT_LIMITS, max_bytes=MAX_FRAME, require_crcs=False)
