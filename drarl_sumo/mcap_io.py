@@ -33,6 +33,7 @@ import zlib
 from array import array
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
+from itertools import chain
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -846,7 +847,9 @@ def _frame_time(topic: str, k: int, body: dict[str, Any]) -> float:
 # A valid upload's time went to its ~40 000 object states (1 MB compressed, 5.9 MB of JSON),
 # decoded by ``json`` into dicts and checked field by field in Python. The fast path decodes
 # each message with msgspec straight into typed structs (the types, a non-empty id and a known
-# kind are checked in C), copies the numbers into compact arrays at once, and runs the other
+# kind are checked in C), copies the numbers of a batch of messages into compact arrays a column
+# at a time (batches of a few thousand states: kept longer, the structs cost more in cache misses
+# than the copy saves; 12 % faster than a copy per message), and runs the other
 # checks over the whole case with numpy (finite numbers, one kind and one size per object, no
 # id twice in a frame, the object limits; /ego: times increasing, one box size). It only ever
 # *accepts*: on any doubt it gives up (``_FallbackError``) and the case is read again by the
@@ -894,7 +897,8 @@ class _FastEgo(_FastBox, gc=False, forbid_unknown_fields=True):
 _FAST_DECODER = msgspec.json.Decoder(_FastObjects)
 _FAST_EGO_DECODER = msgspec.json.Decoder(_FastEgo)
 _FAST_EGO = operator.attrgetter("t", *_STATE, *_BOX)
-_FAST_VALUES = operator.attrgetter(*_STATE, *_BOX)
+_FAST_COLUMNS = tuple(operator.attrgetter(name) for name in (*_STATE, *_BOX))
+_FAST_BATCH_STATES = 4096  # states decoded before they are copied (bounds the structs alive at once)
 _FAST_ID = operator.attrgetter("id")
 _FAST_KIND = operator.attrgetter("kind")
 _KIND_CODE = {kind: code for code, kind in enumerate(OBJECT_KINDS)}
@@ -982,40 +986,51 @@ class _ObjectTable:
         self._boxes = array("d")  # the fast path: each state's (length, width), checked in finish()
         self._codes = array("b")  # ... and its kind code
         self._counts: list[int] = []  # ... and the states of each frame
+        self._pending: list[list[_FastObject]] = []  # decoded messages not yet copied (_flush)
+        self._pending_states = 0
 
     def _add_fast(self, k: int, message: Message) -> None:
-        """One /objects message the fast way (see the section comment): decoded, copied, unchecked."""
+        """One /objects message the fast way (see the section comment): decoded and kept until
+        :meth:`_flush` copies a batch of messages into the arrays; unchecked."""
         try:
             decoded = _FAST_DECODER.decode(message.data)
         except (msgspec.MsgspecError, RecursionError):
             raise _FallbackError from None
         listed = decoded.objects
-        n = len(listed)
-        if n > self.limits.max_objects:
+        if len(listed) > self.limits.max_objects:
             raise _FallbackError
-        ids = list(map(_FAST_ID, listed))
-        if len(set(ids)) != n:
-            raise _FallbackError  # an id twice in the frame
-        index = self.index
-        rows = list(map(index.get, ids))
-        if None in rows:  # objects seen for the first time (a few frames of a case)
-            for j, oid in enumerate(ids):
-                if rows[j] is None:
-                    rows[j] = index[oid] = len(index)
-            if len(index) > self.limits.max_objects:
-                raise _FallbackError
-        values = np.array(list(map(_FAST_VALUES, listed)), dtype=np.float64).reshape(n, 7)
-        self.rows.extend(rows)  # compact as they come (a hostile but valid case: 1.5 M states)
-        self.values.frombytes(np.ascontiguousarray(values[:, :5]).tobytes())
-        self._boxes.frombytes(np.ascontiguousarray(values[:, 5:]).tobytes())
-        self._codes.extend(map(_KIND_CODE.__getitem__, map(_FAST_KIND, listed)))
-        self._counts.append(n)
+        self._pending.append(listed)
+        self._pending_states += len(listed)
+        self._counts.append(len(listed))
         self.times.append(decoded.t)
+        if self._pending_states >= _FAST_BATCH_STATES:
+            self._flush()
+
+    def _flush(self) -> None:
+        """Copy the pending messages' states into the compact arrays, a column at a time (a few
+        C loops over every state of the batch instead of Python work per state or message)."""
+        listed = list(chain.from_iterable(self._pending))
+        self._pending, self._pending_states = [], 0
+        n, index = len(listed), self.index
+        ids = list(map(_FAST_ID, listed))
+        for oid in dict.fromkeys(ids):  # new objects in order of first appearance
+            if oid not in index:
+                index[oid] = len(index)
+        if len(index) > self.limits.max_objects:
+            raise _FallbackError
+        self.rows.frombytes(np.fromiter(map(index.__getitem__, ids), np.int32, n).tobytes())
+        values = np.empty((n, len(_FAST_COLUMNS)))
+        for j, column in enumerate(_FAST_COLUMNS):
+            values[:, j] = np.fromiter(map(column, listed), np.float64, n)
+        self.values.frombytes(values[:, :5].tobytes())
+        self._boxes.frombytes(values[:, 5:].tobytes())
+        self._codes.frombytes(np.fromiter(map(_KIND_CODE.__getitem__, map(_FAST_KIND, listed)), np.int8, n))
 
     def finish(self) -> None:
         """The fast path's checks over the whole case; then the tables are the slow path's."""
         if not self.fast:
             return
+        self._flush()
         times = np.frombuffer(self.times, dtype=np.float64)
         values = np.frombuffer(self.values, dtype=np.float64)
         boxes = np.frombuffer(self._boxes, dtype=np.float64).reshape(-1, 2)
@@ -1030,9 +1045,13 @@ class _ObjectTable:
         codes = np.frombuffer(self._codes, dtype=np.int8)
         if (codes != codes[first][rows]).any() or (boxes != boxes[first][rows]).any():
             raise _FallbackError  # an object whose kind or size changes
+        frames = np.repeat(np.arange(len(times), dtype=np.int32), self._counts)
+        cells = np.sort(frames.astype(np.int64) * n + rows)
+        if (cells[1:] == cells[:-1]).any():
+            raise _FallbackError  # an id twice in a frame
         self.kinds = [OBJECT_KINDS[c] for c in codes[first].tolist()]
         self.sizes = [(a, b) for a, b in boxes[first].tolist()]
-        self.frames = array("i", np.repeat(np.arange(len(times), dtype=np.int32), self._counts).tobytes())
+        self.frames = array("i", frames.tobytes())
         self._boxes, self._codes, self._counts = array("d"), array("b"), []
         self.fast = False
 

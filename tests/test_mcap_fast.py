@@ -56,7 +56,16 @@ def test_the_fast_path_reads_the_sample_cases_as_the_slow_one(path):
     _same_case(case_from_bytes(data, check_net=False), _slow(data))
 
 
-def test_the_fast_path_takes_the_valid_case(monkeypatch):
+@pytest.fixture(params=["one batch", "a batch of 3 states"])
+def batch(request, monkeypatch):
+    """The fast path copies states in batches of messages (``_FAST_BATCH_STATES``); with 3, the
+    small cases below span many batches, objects appearing and leaving between them."""
+    if request.param != "one batch":
+        monkeypatch.setattr(mcap_io, "_FAST_BATCH_STATES", 3)
+    return request.param
+
+
+def test_the_fast_path_takes_the_valid_case(monkeypatch, batch):
     """A valid case never falls back (else the speed-up would be lost without a sign)."""
     data = case_to_bytes(make_case(num_objects=12, num_frames=30))
 
@@ -158,7 +167,7 @@ def _mutations() -> dict[str, Callable[[object], None]]:
 
 
 @pytest.mark.parametrize("name", sorted(_mutations()))
-def test_a_mutation_is_judged_as_the_slow_path_judges_it(name):
+def test_a_mutation_is_judged_as_the_slow_path_judges_it(name, batch):
     raw = copy.deepcopy(raw_from_case(make_case(num_objects=4, num_frames=12)))
     _mutations()[name](raw)
     data = raw_mcap_bytes(raw)
