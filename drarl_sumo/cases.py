@@ -28,7 +28,11 @@ import numpy as np
 
 from drarl_sumo.errors import CaseFormatError
 
-SCHEMA_VERSION = "drarl.case/1"
+CASE_V1 = "drarl.case/1"  # /objects as JSON objects, one per object and frame
+CASE_V2 = "drarl.case/2"  # /objects as columns (base64 arrays) beside one /object_table
+#: The version the writer writes; the reader reads every one of ``SCHEMA_VERSIONS``.
+SCHEMA_VERSION = CASE_V2
+SCHEMA_VERSIONS = (CASE_V1, CASE_V2)
 OBJECT_KINDS = ("vehicle", "pedestrian", "cyclist", "static")
 
 #: Largest difference [s] between a frame step ``t[i+1] - t[i]`` and ``dt``.

@@ -190,7 +190,11 @@ def cmd_reason(args: argparse.Namespace) -> int:
     failed = 0
     many = len(args.files) > 1
     for path, result, case in reason_files(
-        args.files, model, config, limits=_limits(args), keep_samples=args.plot is not None
+        args.files,
+        model,
+        config,
+        limits=_limits(args),
+        keep_samples=args.plot is not None or args.foxglove is not None,
     ):
         if case is None:
             failed += 1
@@ -204,10 +208,11 @@ def cmd_reason(args: argparse.Namespace) -> int:
 
             plot_reason(case, result, _plot_path(Path(args.plot), case.case_id, many))
         if args.foxglove is not None:
-            from drarl_sumo.foxglove import export_foxglove
+            from drarl_sumo.foxglove import Clouds, export_foxglove
 
             Path(args.foxglove).mkdir(parents=True, exist_ok=True)
-            export_foxglove(case, Path(args.foxglove) / f"{case.case_id}.foxglove.mcap", result)
+            out = Path(args.foxglove) / f"{case.case_id}.foxglove.mcap"
+            export_foxglove(case, out, result, clouds=Clouds.of(result))
         if args.json:
             print(json.dumps(result.to_json()), flush=True)
             continue
@@ -516,7 +521,8 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         default=None,
         type=output_dir,
         metavar="DIR",
-        help="also write each case as a Foxglove scene with its reason: DIR/<case_id>.foxglove.mcap",
+        help="also write each case as a Foxglove scene with its reason and the predicted clouds: "
+        "DIR/<case_id>.foxglove.mcap",
     )
     _add_limit_args(p)
     p.set_defaults(func=cmd_reason)

@@ -14,7 +14,15 @@ case's JSON topics:
   objects in magenta from their onset ``b`` on, labelled ``reason``; each update first deletes
   the previous frame's entities (objects come and go);
 - ``/foxglove/tf`` (``foxglove.FrameTransform`` per frame): ``map`` -> ``ego``, so a panel can
-  follow the ego.
+  follow the ego;
+- ``/foxglove/predictions`` (``foxglove.PointCloud`` per frame, only with :class:`Clouds`, as
+  ``drarl reason --foxglove`` writes): at each tested frame t, where the predictor expected
+  each tested object ``gamma`` later (the first ``CLOUD_POINTS`` of its samples, in the
+  object's colour, magenta where the pair is OOD: ``e < e_o``; a ``log10_e`` field to colour
+  by), the convention of the paper's figure and ``drarl reason --plot``; and in
+  ``/foxglove/scene`` the real position at t + gamma as a small sphere (entity
+  ``<id>@t+gamma``, its ``e`` in the entity's metadata). Frames without tested pairs get an
+  empty cloud, so no stale cloud stays on screen.
 
 The schemas are Foxglove's published protobuf definitions (the ``foxglove-schemas-protobuf``
 package, written as ``FileDescriptorSet`` schemas, the encoding Foxglove decodes natively):
@@ -28,6 +36,7 @@ from __future__ import annotations
 import bisect
 import math
 from collections.abc import Iterable
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -41,6 +50,10 @@ from drarl_sumo.reasons import ReasonRecord
 MAP_TOPIC = "/foxglove/map"
 SCENE_TOPIC = "/foxglove/scene"
 TF_TOPIC = "/foxglove/tf"
+PREDICTIONS_TOPIC = "/foxglove/predictions"
+#: Predicted positions drawn per tested pair (the first of its ``samples``; iid draws, so a fair
+#: subsample): with all 1 000, the export of the cut_in sample is 1.24 MB instead of 0.36.
+CLOUD_POINTS = 100
 WORLD_FRAME = "map"
 EGO_FRAME = "ego"
 #: Box height of each kind [m] (cases carry length and width only).
@@ -77,22 +90,61 @@ def _descriptor_set(message_class) -> bytes:
     return out.SerializeToString()
 
 
-def _channels() -> list[ExtraChannel]:
+#: A cloud point as ``PREDICTIONS_TOPIC`` packs it (Foxglove reads ``red`` .. ``alpha`` as colour).
+_POINT = np.dtype(
+    [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
+     ("alpha", "u1"), ("log10_e", "<f4")]
+)  # fmt: skip
+
+
+@dataclass(frozen=True, eq=False)
+class Clouds:
+    """The predicted positions of a reasoned case's tested pairs (:class:`PairScores` of
+    :mod:`drarl_sumo.reasoning.reason`, kept samples), to draw beside the scene.
+
+    Attributes:
+        object_row: (P,) object row of each pair; ``time``: (P,) its t [s].
+        samples: (P, S, 2) predicted world positions at t + gamma [m] (S <= ``CLOUD_POINTS``).
+        real: (P, 2) where the object really was at t + gamma [m]; ``e``: (P,) its OOD score.
+        e_o: the threshold the reasoning used (a pair with ``e < e_o`` is OOD).
+    """
+
+    object_row: np.ndarray
+    time: np.ndarray
+    samples: np.ndarray
+    real: np.ndarray
+    e: np.ndarray
+    e_o: float
+
+    @classmethod
+    def of(cls, reason: Any, points: int = CLOUD_POINTS) -> Clouds:
+        """From a :class:`~drarl_sumo.reasoning.reason.Reason` reasoned with ``keep_samples``."""
+        s = reason.scores
+        if s.samples is None:
+            raise ValueError("the clouds need the predicted samples (reason_case(..., keep_samples=True))")
+        return cls(s.object_row, s.time, s.samples[:, :points], s.real, s.e, float(reason.config.e_o))
+
+    def at(self, t: float) -> np.ndarray:
+        """The pairs tested at frame time ``t``."""
+        return np.flatnonzero(np.abs(self.time - t) < 1e-6)
+
+
+def _channels(clouds: bool = False) -> list[ExtraChannel]:
     from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
+    def channel(topic: str, message_class, schema: bytes | None = None) -> ExtraChannel:
+        schema = _descriptor_set(message_class) if schema is None else schema
+        return ExtraChannel(topic, message_class.DESCRIPTOR.full_name, "protobuf", schema, "protobuf")
+
     scene = _descriptor_set(SceneUpdate)
-    return [
-        ExtraChannel(MAP_TOPIC, SceneUpdate.DESCRIPTOR.full_name, "protobuf", scene, "protobuf"),
-        ExtraChannel(SCENE_TOPIC, SceneUpdate.DESCRIPTOR.full_name, "protobuf", scene, "protobuf"),
-        ExtraChannel(
-            TF_TOPIC,
-            FrameTransform.DESCRIPTOR.full_name,
-            "protobuf",
-            _descriptor_set(FrameTransform),
-            "protobuf",
-        ),
+    channels = [
+        channel(MAP_TOPIC, SceneUpdate, scene),
+        channel(SCENE_TOPIC, SceneUpdate, scene),
+        channel(TF_TOPIC, FrameTransform),
     ]
+    return [*channels, channel(PREDICTIONS_TOPIC, PointCloud)] if clouds else channels
 
 
 def clock_of(case: Case) -> float:
@@ -135,7 +187,52 @@ def _map_update(case: Case, seconds: float):
     return update
 
 
-def _frame_messages(case: Case, reason: ReasonRecord | None, clock_s: float):
+def _cloud_message(case: Case, clouds: Clouds, pairs: np.ndarray, kind_rgba: dict, seconds: float):
+    """The ``foxglove.PointCloud`` of the pairs tested at one frame (see the module docstring)."""
+    from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+
+    msg = PointCloud(frame_id=WORLD_FRAME, point_stride=_POINT.itemsize)
+    _stamp(msg.timestamp, seconds)
+    msg.pose.orientation.w = 1.0
+    for name in _POINT.names:
+        kind = PackedElementField.UINT8 if _POINT[name] == np.uint8 else PackedElementField.FLOAT32
+        msg.fields.add(name=name, offset=_POINT.fields[name][1], type=kind)
+    S = clouds.samples.shape[1]
+    points = np.zeros((pairs.size, S), dtype=_POINT)
+    for j, p in enumerate(pairs.tolist()):
+        ood = clouds.e[p] < clouds.e_o
+        kind = case.objects.kinds[clouds.object_row[p]]
+        rgba = REASON_RGBA if ood else kind_rgba.get(kind, (0.5, 0.5, 0.5, 1.0))
+        row = points[j]
+        row["x"], row["y"] = clouds.samples[p, :, 0], clouds.samples[p, :, 1]
+        row["z"] = 0.1
+        row["red"], row["green"], row["blue"] = (round(255 * c) for c in rgba[:3])
+        row["alpha"] = 200 if ood else 110
+        row["log10_e"] = math.log10(max(float(clouds.e[p]), 1e-300))
+    msg.data = points.tobytes()
+    return msg
+
+
+def _add_real_positions(update, case: Case, clouds: Clouds, pairs: np.ndarray, seconds: float) -> None:
+    """Where each object tested at this frame really was at t + gamma: a small sphere."""
+    for p in pairs.tolist():
+        oid = case.objects.ids[clouds.object_row[p]]
+        entity = update.entities.add(frame_id=WORLD_FRAME, id=f"{oid}@t+gamma")
+        _stamp(entity.timestamp, seconds)
+        entity.metadata.add(key="e", value=f"{float(clouds.e[p]):.3g}")
+        sphere = entity.spheres.add()
+        sphere.pose.position.x, sphere.pose.position.y = (float(v) for v in clouds.real[p])
+        sphere.pose.position.z = 0.3
+        sphere.pose.orientation.w = 1.0
+        sphere.size.x = sphere.size.y = sphere.size.z = 0.6
+        ood = clouds.e[p] < clouds.e_o
+        sphere.color.r, sphere.color.g, sphere.color.b, sphere.color.a = (
+            REASON_RGBA if ood else (0.05, 0.05, 0.05, 1.0)
+        )
+
+
+def _frame_messages(case: Case, reason: ReasonRecord | None, clock_s: float, clouds: Clouds | None = None):
     """``extra_messages(k)`` for :func:`~drarl_sumo.mcap_io.write_case_with`."""
     from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
     from foxglove_schemas_protobuf.SceneEntityDeletion_pb2 import SceneEntityDeletion
@@ -186,7 +283,14 @@ def _frame_messages(case: Case, reason: ReasonRecord | None, clock_s: float):
                 f"{oid} (reason)" if hot else oid,
                 seconds,
             )
-        yield SCENE_TOPIC, update.SerializeToString()
+        if clouds is None:
+            yield SCENE_TOPIC, update.SerializeToString()
+        else:
+            pairs = clouds.at(t)
+            _add_real_positions(update, case, clouds, pairs, seconds)
+            yield SCENE_TOPIC, update.SerializeToString()
+            cloud = _cloud_message(case, clouds, pairs, kind_rgba, seconds)
+            yield PREDICTIONS_TOPIC, cloud.SerializeToString()
         tf = FrameTransform(parent_frame_id=WORLD_FRAME, child_frame_id=EGO_FRAME)
         _stamp(tf.timestamp, seconds)
         tf.translation.x, tf.translation.y = float(ego.x[k]), float(ego.y[k])
@@ -198,7 +302,12 @@ def _frame_messages(case: Case, reason: ReasonRecord | None, clock_s: float):
 
 
 def export_foxglove(
-    case: Case, out: str | Path, reason: ReasonRecord | None = None, *, limits: CaseLimits | None = None
+    case: Case,
+    out: str | Path,
+    reason: ReasonRecord | None = None,
+    *,
+    clouds: Clouds | None = None,
+    limits: CaseLimits | None = None,
 ) -> Path:
     """Write ``case`` as a Foxglove scene to ``out`` (see the module docstring).
 
@@ -207,6 +316,8 @@ def export_foxglove(
         out: the ``.mcap`` to write (atomically).
         reason: its reason (``drarl reason --json``): the reason objects are highlighted from
             their onset on; None: no highlight.
+        clouds: the predicted positions of its tested pairs (``Clouds.of(reason)``), drawn on
+            ``/foxglove/predictions``; None: no such topic.
         limits: the limits the export must still be a case under (default: the defaults; the
             Foxglove channels count against ``max_decoded_bytes`` too).
 
@@ -222,8 +333,8 @@ def export_foxglove(
         case,
         out,
         clock_s=clock_s,
-        extra=_channels(),
-        extra_messages=_frame_messages(case, reason, clock_s),
+        extra=_channels(clouds is not None),
+        extra_messages=_frame_messages(case, reason, clock_s, clouds),
         limits=limits or DEFAULT_LIMITS,
     )
 
@@ -231,11 +342,13 @@ def export_foxglove(
 def read_export(path: str | Path) -> dict[str, Any]:
     """An export read back with the plain MCAP reader: ``{"schemas": {topic: name}, "counts":
     {topic: n}, "first_log_time_ns", "disengagement_ns", "map": SceneUpdate, "scenes": [(log
-    time, SceneUpdate)], "tf": [FrameTransform]}``."""
+    time, SceneUpdate)], "tf": [FrameTransform], "predictions": {log time: PointCloud}}``."""
     from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
     out: dict[str, Any] = {"schemas": {}, "counts": {}, "first_log_time_ns": None, "scenes": [], "tf": []}
+    out["predictions"] = {}
     for topic, schema, log_time, data in read_channels(Path(path).read_bytes()):
         out["schemas"][topic] = schema
         out["counts"][topic] = out["counts"].get(topic, 0) + 1
@@ -247,23 +360,85 @@ def read_export(path: str | Path) -> dict[str, Any]:
             out["scenes"].append((log_time, SceneUpdate.FromString(data)))
         elif topic == TF_TOPIC:
             out["tf"].append(FrameTransform.FromString(data))
+        elif topic == PREDICTIONS_TOPIC:
+            out["predictions"][log_time] = PointCloud.FromString(data)
         elif topic == TOPIC_DISENGAGEMENT:
             out["disengagement_ns"] = log_time
     return out
 
 
+def cloud_points(cloud) -> np.ndarray:
+    """A ``foxglove.PointCloud`` of ``/foxglove/predictions`` as a structured array (``_POINT``);
+    its fields and stride are checked against the layout this module writes."""
+    fields = {f.name: f.offset for f in cloud.fields}
+    if cloud.point_stride != _POINT.itemsize or fields != {n: _POINT.fields[n][1] for n in _POINT.names}:
+        raise ValueError(f"not a {PREDICTIONS_TOPIC} cloud of this exporter: fields {fields}")
+    return np.frombuffer(cloud.data, dtype=_POINT)
+
+
+def _draw_map(ax, found: dict[str, Any]) -> None:
+    for entity in found["map"].entities if "map" in found else ():
+        for line in entity.lines:
+            pts = np.array([[p.x, p.y] for p in line.points])
+            if len(pts):
+                pts = np.vstack([pts, pts[:1]])
+                ax.plot(pts[:, 0], pts[:, 1], color=(line.color.r, line.color.g, line.color.b), linewidth=0.6)
+
+
+def _draw_update(ax, update) -> dict[str, tuple[float, float]]:
+    """One scene update's boxes, real positions at t + gamma and labels; returns each box's xy."""
+    from matplotlib.patches import Polygon
+
+    from drarl_sumo.sim.geometry import box_corners
+
+    centres: dict[str, tuple[float, float]] = {}
+    for entity in update.entities:
+        for cube in entity.cubes:
+            q = cube.pose.orientation
+            yaw = 2 * math.atan2(q.z, q.w)
+            corners = box_corners(cube.pose.position.x, cube.pose.position.y, yaw, cube.size.x, cube.size.y)
+            colour = (cube.color.r, cube.color.g, cube.color.b)
+            ax.add_patch(Polygon(corners, closed=True, facecolor=colour, edgecolor="black", linewidth=0.5))
+            centres[entity.id] = (cube.pose.position.x, cube.pose.position.y)
+        for sphere in entity.spheres:
+            at, colour = sphere.pose.position, (sphere.color.r, sphere.color.g, sphere.color.b)
+            ax.plot(at.x, at.y, "x", color=colour, markersize=6, mew=1.2, zorder=5)
+        for text in entity.texts:
+            if entity.id != "ego":
+                reason = "(reason)" in text.text
+                ax.annotate(
+                    text.text,
+                    (text.pose.position.x, text.pose.position.y),
+                    textcoords="offset points",
+                    xytext=(4, 6),
+                    fontsize=7,
+                    color="#c000c0" if reason else "0.25",
+                    fontweight="bold" if reason else "normal",
+                    bbox={"facecolor": "white", "alpha": 0.7, "linewidth": 0, "pad": 1},
+                )
+    return centres
+
+
 def render_export(
-    path: str | Path, png: str | Path, *, at_s: float | None = None, view_m: float = 70.0
+    path: str | Path,
+    png: str | Path,
+    *,
+    at_s: float | None = None,
+    view_m: float = 70.0,
+    focus: str = "ego",
 ) -> Path:
     """Draw an export's scene from its messages alone: the map's lines and the scene update at
-    ``at_s`` seconds after the first (default: the last before the disengagement), top-down."""
+    ``at_s`` seconds after the first (default: the last before the disengagement), top-down,
+    ``view_m`` wide around the entity ``focus`` (an object id, or the ego); with
+    ``/foxglove/predictions``, that frame's predicted clouds and real positions (x).
+
+    Raises:
+        ValueError: no scene in the export, or no ``focus`` in the frame drawn.
+    """
     import matplotlib as mpl
 
     mpl.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Polygon
-
-    from drarl_sumo.sim.geometry import box_corners
 
     found = read_export(path)
     scenes = found["scenes"]
@@ -278,38 +453,24 @@ def render_export(
         pick = int(np.argmin([abs((ns - t0) / 1e9 - at_s) for ns, _ in scenes]))
     log_time, update = scenes[pick]
     fig, ax = plt.subplots(figsize=(8, 8))
-    for entity in found["map"].entities if "map" in found else ():
-        for line in entity.lines:
-            pts = np.array([[p.x, p.y] for p in line.points])
-            if len(pts):
-                pts = np.vstack([pts, pts[:1]])
-                ax.plot(pts[:, 0], pts[:, 1], color=(line.color.r, line.color.g, line.color.b), linewidth=0.6)
-    ego_xy = (0.0, 0.0)
-    for entity in update.entities:
-        for cube in entity.cubes:
-            q = cube.pose.orientation
-            yaw = 2 * math.atan2(q.z, q.w)
-            corners = box_corners(cube.pose.position.x, cube.pose.position.y, yaw, cube.size.x, cube.size.y)
-            colour = (cube.color.r, cube.color.g, cube.color.b)
-            ax.add_patch(Polygon(corners, closed=True, facecolor=colour, edgecolor="black", linewidth=0.5))
-            if entity.id == "ego":
-                ego_xy = (cube.pose.position.x, cube.pose.position.y)
-        for text in entity.texts:
-            if entity.id != "ego":
-                reason = "(reason)" in text.text
-                ax.annotate(
-                    text.text,
-                    (text.pose.position.x, text.pose.position.y),
-                    textcoords="offset points",
-                    xytext=(4, 6),
-                    fontsize=7,
-                    color="#c000c0" if reason else "0.25",
-                    fontweight="bold" if reason else "normal",
-                )
-    half = view_m / 2
-    ax.set_xlim(ego_xy[0] - half, ego_xy[0] + half)
-    ax.set_ylim(ego_xy[1] - half, ego_xy[1] + half)
+    cloud = found["predictions"].get(log_time)
+    if cloud is not None and cloud.data:
+        pts = cloud_points(cloud)
+        rgba = np.stack([pts["red"], pts["green"], pts["blue"], pts["alpha"]], axis=1) / 255.0
+        ax.scatter(pts["x"], pts["y"], s=4, c=rgba, linewidths=0, zorder=6)  # over the x: often on it
+        ax.scatter([], [], s=8, color="0.4", label="predicted positions at t + gamma (a dot a sample)")
+        ax.plot([], [], "x", color="black", label="real position at t + gamma")
+    _draw_map(ax, found)
+    centres = _draw_update(ax, update)
+    if focus not in centres:
+        plt.close(fig)
+        raise ValueError(f"{path}: no entity {focus!r} in the scene at {(log_time - t0) / 1e9:.2f} s")
+    half, (cx, cy) = view_m / 2, centres[focus]
+    ax.set_xlim(cx - half, cx + half)
+    ax.set_ylim(cy - half, cy + half)
     ax.set_aspect("equal")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
     when = datetime.fromtimestamp(log_time / 1e9, tz=UTC).isoformat(timespec="milliseconds")
     ax.set_title(
         f"{Path(path).name}: {SCENE_TOPIC} at {when}\n(drawn from the exported messages)", fontsize=9

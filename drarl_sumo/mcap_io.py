@@ -1,4 +1,5 @@
-"""Disengagement cases to and from MCAP (schema ``drarl.case/1``); the only module importing mcap.
+"""Disengagement cases to and from MCAP (schemas ``drarl.case/2`` and ``/1``); the only module
+importing mcap.
 
 File layout (profile ``"drarl"``, library ``"drarl-sumo"``, ZSTD chunks, data-section CRC):
 
@@ -7,15 +8,22 @@ File layout (profile ``"drarl"``, library ``"drarl-sumo"``, ZSTD chunks, data-se
   ``disengagement_time``, ``source``, ``created_at``;
 * channel ``/ego`` (JSON, schema ``drarl.EgoState``): one message per frame,
   ``{"t", "x", "y", "yaw", "vx", "vy", "length", "width"}``;
-* channel ``/objects`` (JSON, schema ``drarl.ObjectList``): one message per frame,
-  ``{"t", "objects": [{"id", "kind", "x", "y", "yaw", "vx", "vy", "length", "width"}]}``
-  listing only the objects present in that frame;
+* ``drarl.case/2`` (what :func:`write_case` writes): channel ``/object_table`` (JSON, schema
+  ``drarl.ObjectTable``), one message before the first ``/objects`` one, ``{"ids", "kinds",
+  "length", "width"}`` (a list each, the case's objects in order of first appearance), and
+  channel ``/objects`` (JSON, schema ``drarl.ObjectColumns``), one message per frame,
+  ``{"t", "rows", "state"}``: ``rows`` the table rows of the objects present (little-endian
+  int32, strictly increasing), ``state`` their ``x, y, yaw, vx, vy`` (little-endian float64,
+  row after row), both base64 strings;
+* ``drarl.case/1`` (read, and written on request): channel ``/objects`` (JSON, schema
+  ``drarl.ObjectList``), one message per frame, ``{"t", "objects": [{"id", "kind", "x", "y",
+  "yaw", "vx", "vy", "length", "width"}]}`` listing only the objects present in that frame;
 * channel ``/disengagement`` (JSON, schema ``drarl.Disengagement``): one message ``{"t": d}``.
 
 Every message's log time is ``round(t * 1e9)`` ns. Floats are written with Python's ``json``
-(shortest repr), so they read back bit for bit. Reading takes objects in order of first
-appearance and an object's size from its first frame, so ``read(write(case))`` equals
-``case.canonical()``.
+(shortest repr) or as their 8 bytes, so they read back bit for bit. Reading takes objects in
+order of first appearance and an object's size from its first frame, so ``read(write(case))``
+equals ``case.canonical()`` in either version. Why a second version: README "Case format".
 
 Reading raises only :class:`~drarl_sumo.errors.CaseFormatError`; its message starts with a
 short label (``"truncated MCAP:"``, ``"missing channel:"``, ...) followed by the detail.
@@ -23,6 +31,7 @@ short label (``"truncated MCAP:"``, ``"missing channel:"``, ...) followed by the
 
 from __future__ import annotations
 
+import base64
 import io
 import json
 import math
@@ -49,9 +58,12 @@ from mcap.writer import CompressionType, Writer
 
 from drarl_sumo import nets
 from drarl_sumo.cases import (
+    CASE_V1,
+    CASE_V2,
     DEFAULT_LIMITS,
     OBJECT_KINDS,
     SCHEMA_VERSION,
+    SCHEMA_VERSIONS,
     Case,
     CaseLimits,
     EgoTrack,
@@ -77,6 +89,7 @@ METADATA_KEYS = (
 )
 TOPIC_EGO = "/ego"
 TOPIC_OBJECTS = "/objects"
+TOPIC_OBJECT_TABLE = "/object_table"
 TOPIC_DISENGAGEMENT = "/disengagement"
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -110,19 +123,88 @@ _OBJECT_PROPERTIES = {
 }
 _DRAFT = "https://json-schema.org/draft/2020-12/schema"
 
-#: topic -> (schema name, JSON schema)
-SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
-    TOPIC_EGO: (
-        "drarl.EgoState",
+_EGO_SCHEMA = (
+    "drarl.EgoState",
+    {
+        "$schema": _DRAFT,
+        "title": "drarl.EgoState",
+        "description": "The ego vehicle in one frame.",
+        "type": "object",
+        "properties": _STATE_PROPERTIES,
+        "required": list(_STATE_PROPERTIES),
+    },
+)
+_DISENGAGEMENT_SCHEMA = (
+    "drarl.Disengagement",
+    {
+        "$schema": _DRAFT,
+        "title": "drarl.Disengagement",
+        "description": "The moment the safety driver took over.",
+        "type": "object",
+        "properties": {"t": _number_schema("disengagement time d [s]")},
+        "required": ["t"],
+    },
+)
+
+
+def _base64_schema(description: str) -> dict[str, str]:
+    return {"type": "string", "contentEncoding": "base64", "description": description}
+
+
+def _list_schema(items: dict[str, Any], description: str) -> dict[str, Any]:
+    return {"type": "array", "items": items, "description": description}
+
+
+_COLUMNS_PROPERTIES = {
+    "t": _STATE_PROPERTIES["t"],
+    "rows": _base64_schema(
+        "the /object_table rows of the objects present in this frame, strictly increasing: "
+        "little-endian int32"
+    ),
+    "state": _base64_schema(
+        "for each of those rows: x, y [m] (box centre, SUMO network coordinates), yaw [rad] "
+        "(counter-clockwise from +x), vx, vy [m/s] (world frame): little-endian float64, row after row"
+    ),
+}
+_TABLE_PROPERTIES = {
+    "ids": _list_schema(_OBJECT_PROPERTIES["id"], "object ids, unique, in order of first appearance"),
+    "kinds": _list_schema(_OBJECT_PROPERTIES["kind"], "each object's kind"),
+    "length": _list_schema(_STATE_PROPERTIES["length"], "each object's box length [m]"),
+    "width": _list_schema(_STATE_PROPERTIES["width"], "each object's box width [m]"),
+}
+
+#: version -> topic -> (schema name, JSON schema)
+FORMATS: dict[str, dict[str, tuple[str, dict[str, Any]]]] = {}
+FORMATS[CASE_V2] = {
+    TOPIC_EGO: _EGO_SCHEMA,
+    TOPIC_OBJECT_TABLE: (
+        "drarl.ObjectTable",
         {
             "$schema": _DRAFT,
-            "title": "drarl.EgoState",
-            "description": "The ego vehicle in one frame.",
+            "title": "drarl.ObjectTable",
+            "description": "Every surrounding object of the case, once (before the first /objects).",
             "type": "object",
-            "properties": _STATE_PROPERTIES,
-            "required": list(_STATE_PROPERTIES),
+            "properties": _TABLE_PROPERTIES,
+            "required": list(_TABLE_PROPERTIES),
+            "additionalProperties": False,
         },
     ),
+    TOPIC_OBJECTS: (
+        "drarl.ObjectColumns",
+        {
+            "$schema": _DRAFT,
+            "title": "drarl.ObjectColumns",
+            "description": "The states of the objects present in one frame, as columns.",
+            "type": "object",
+            "properties": _COLUMNS_PROPERTIES,
+            "required": list(_COLUMNS_PROPERTIES),
+            "additionalProperties": False,
+        },
+    ),
+    TOPIC_DISENGAGEMENT: _DISENGAGEMENT_SCHEMA,
+}
+FORMATS[CASE_V1] = {
+    TOPIC_EGO: _EGO_SCHEMA,
     TOPIC_OBJECTS: (
         "drarl.ObjectList",
         {
@@ -144,17 +226,14 @@ SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
             "required": ["t", "objects"],
         },
     ),
-    TOPIC_DISENGAGEMENT: (
-        "drarl.Disengagement",
-        {
-            "$schema": _DRAFT,
-            "title": "drarl.Disengagement",
-            "description": "The moment the safety driver took over.",
-            "type": "object",
-            "properties": {"t": _number_schema("disengagement time d [s]")},
-            "required": ["t"],
-        },
-    ),
+    TOPIC_DISENGAGEMENT: _DISENGAGEMENT_SCHEMA,
+}
+#: the written version's topics (``FORMATS[SCHEMA_VERSION]``)
+SCHEMAS = FORMATS[SCHEMA_VERSION]
+#: every topic of some version -> the schema names it may have
+_SCHEMA_NAMES: dict[str, tuple[str, ...]] = {
+    topic: tuple(dict.fromkeys(f[topic][0] for f in FORMATS.values() if topic in f))
+    for topic in dict.fromkeys(topic for f in FORMATS.values() for topic in f)
 }
 
 
@@ -169,9 +248,9 @@ def _json(obj: Any) -> bytes:
     return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode()
 
 
-def _metadata_of(case: Case) -> dict[str, str]:
+def _metadata_of(case: Case, version: str) -> dict[str, str]:
     return {
-        "schema_version": SCHEMA_VERSION,
+        "schema_version": version,
         "case_id": case.case_id,
         "vehicle_id": case.vehicle_id,
         "net": case.net,
@@ -184,23 +263,50 @@ def _metadata_of(case: Case) -> dict[str, str]:
     }
 
 
-def _frame_messages(case: Case) -> Iterator[tuple[int, dict[str, Any], dict[str, Any]]]:
-    """(frame index, /ego message, /objects message) for every frame."""
-    ego, objs = case.ego, case.objects
-    ego_cols = [getattr(ego, k).tolist() for k in _STATE]
+def _ego_messages(case: Case) -> list[dict[str, Any]]:
+    ego = case.ego
+    cols = [getattr(ego, k).tolist() for k in _STATE]
+    return [
+        {"t": t, **{name: col[k] for name, col in zip(_STATE, cols, strict=True)},
+         "length": ego.length_m, "width": ego.width_m}
+        for k, t in enumerate(case.t.tolist())
+    ]  # fmt: skip
+
+
+def _object_lists(case: Case) -> Iterator[bytes]:
+    """``drarl.case/1``: each frame's ``/objects`` message, an object a JSON object."""
+    objs = case.objects
     obj_cols = [getattr(objs, k).tolist() for k in _STATE]
     lengths, widths = objs.length_m.tolist(), objs.width_m.tolist()
     present = [np.flatnonzero(col).tolist() for col in objs.valid.T] if objs.num_objects else None
     for k, t in enumerate(case.t.tolist()):
-        ego_msg = {"t": t, **{name: col[k] for name, col in zip(_STATE, ego_cols, strict=True)}}
-        ego_msg.update(length=ego.length_m, width=ego.width_m)
         listed = []
         for i in present[k] if present is not None else ():
             obj = {"id": objs.ids[i], "kind": objs.kinds[i]}
             obj.update({name: col[i][k] for name, col in zip(_STATE, obj_cols, strict=True)})
             obj.update(length=lengths[i], width=widths[i])
             listed.append(obj)
-        yield k, ego_msg, {"t": t, "objects": listed}
+        yield _json({"t": t, "objects": listed})
+
+
+def _object_columns(case: Case) -> Iterator[bytes]:
+    """``drarl.case/2``: each frame's ``/objects`` message, the present rows and their states."""
+    objs = case.objects
+    states = np.stack([getattr(objs, k) for k in _STATE], axis=-1)  # (N, T, 5)
+    for k, t in enumerate(case.t.tolist()):
+        rows = np.flatnonzero(objs.valid[:, k]) if objs.num_objects else np.zeros(0, dtype=np.int64)
+        state = np.ascontiguousarray(states[rows, k], dtype="<f8")
+        yield _json({"t": t, "rows": _b64(rows.astype("<i4")), "state": _b64(state)})
+
+
+def _b64(array: np.ndarray) -> str:
+    return base64.b64encode(array.tobytes()).decode("ascii")
+
+
+def _object_table(case: Case) -> bytes:
+    objs = case.objects
+    return _json({"ids": list(objs.ids), "kinds": list(objs.kinds), "length": objs.length_m.tolist(),
+                  "width": objs.width_m.tolist()})  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -233,12 +339,16 @@ def _write_mcap(
     clock_s: float = 0.0,
     extra: Sequence[ExtraChannel] = (),
     extra_messages: ExtraMessages | None = None,
+    version: str = SCHEMA_VERSION,
 ) -> None:
     """Write ``case`` (log time = ``clock_s`` + t); ``extra_messages(k)`` is written with frame k."""
+    if version not in FORMATS:
+        raise ConfigError(f"unknown case format {version!r} (known: {', '.join(FORMATS)})")
+    case = case.canonical()  # objects in order of first appearance: the /object_table's order
     writer = Writer(stream, compression=CompressionType.ZSTD, enable_data_crcs=True)
     writer.start(profile=PROFILE, library=LIBRARY)
     channel = {}
-    for topic, (schema_name, schema) in SCHEMAS.items():
+    for topic, (schema_name, schema) in FORMATS[version].items():
         schema_id = writer.register_schema(
             name=schema_name, encoding=SchemaEncoding.JSONSchema, data=_json(schema)
         )
@@ -254,7 +364,7 @@ def _write_mcap(
         channel[ch.topic] = writer.register_channel(
             topic=ch.topic, message_encoding=ch.message_encoding, schema_id=schema_id
         )
-    writer.add_metadata(METADATA_NAME, _metadata_of(case))
+    writer.add_metadata(METADATA_NAME, _metadata_of(case, version))
 
     d = case.disengagement_time
     d_written = False
@@ -263,15 +373,18 @@ def _write_mcap(
         ns = _log_time(clock_s + d)
         writer.add_message(channel[TOPIC_DISENGAGEMENT], log_time=ns, data=_json({"t": d}), publish_time=ns)
 
-    for k, ego_msg, objects_msg in _frame_messages(case):
+    objects = _object_columns(case) if version == CASE_V2 else _object_lists(case)
+    for k, (ego_msg, objects_msg) in enumerate(zip(_ego_messages(case), objects, strict=True)):
         if not d_written and ego_msg["t"] > d:  # keep the file in log-time order
             write_disengagement()
             d_written = True
         ns = _log_time(clock_s + ego_msg["t"])
         writer.add_message(channel[TOPIC_EGO], log_time=ns, data=_json(ego_msg), publish_time=ns, sequence=k)
-        writer.add_message(
-            channel[TOPIC_OBJECTS], log_time=ns, data=_json(objects_msg), publish_time=ns, sequence=k
-        )
+        if k == 0 and version == CASE_V2:
+            writer.add_message(
+                channel[TOPIC_OBJECT_TABLE], log_time=ns, data=_object_table(case), publish_time=ns
+            )
+        writer.add_message(channel[TOPIC_OBJECTS], log_time=ns, data=objects_msg, publish_time=ns, sequence=k)
         for topic, payload in extra_messages(k) if extra_messages is not None else ():
             writer.add_message(channel[topic], log_time=ns, data=payload, publish_time=ns, sequence=k)
     if not d_written:
@@ -279,13 +392,14 @@ def _write_mcap(
     writer.finish()
 
 
-def case_to_bytes(case: Case, *, limits: CaseLimits | None = None) -> bytes:
+def case_to_bytes(case: Case, *, limits: CaseLimits | None = None, version: str = SCHEMA_VERSION) -> bytes:
     """Serialise a case to MCAP bytes.
 
     Args:
         case: the case; validated first.
         limits: bounds the case and the resulting bytes must respect (default :class:`CaseLimits`),
             so that whatever is written can be read back with the same limits.
+        version: the format (``drarl.case/2``, or ``drarl.case/1`` for a reader of the old one).
 
     Raises:
         CaseFormatError: the case is invalid or exceeds ``limits``.
@@ -293,7 +407,7 @@ def case_to_bytes(case: Case, *, limits: CaseLimits | None = None) -> bytes:
     limits = DEFAULT_LIMITS if limits is None else limits
     case.validate(limits)
     buffer = io.BytesIO()
-    _write_mcap(case, buffer)
+    _write_mcap(case, buffer, version=version)
     data = buffer.getvalue()
     if len(data) > limits.max_bytes:
         raise CaseFormatError(f"too many bytes: case is {len(data)} bytes > max_bytes = {limits.max_bytes}")
@@ -336,7 +450,13 @@ def read_channels(data: bytes, topics: Sequence[str] | None = None) -> Iterator[
         raise CaseFormatError(f"not a readable MCAP: {exc}") from None
 
 
-def write_case(case: Case, path: str | os.PathLike[str], *, limits: CaseLimits | None = None) -> Path:
+def write_case(
+    case: Case,
+    path: str | os.PathLike[str],
+    *,
+    limits: CaseLimits | None = None,
+    version: str = SCHEMA_VERSION,
+) -> Path:
     """Write a case to an MCAP file atomically.
 
     The bytes go to a temporary file in the same folder, which is flushed, fsynced and then
@@ -346,7 +466,7 @@ def write_case(case: Case, path: str | os.PathLike[str], *, limits: CaseLimits |
     Args:
         case: the case; validated before anything touches the disk.
         path: destination file; its folder must exist.
-        limits: see :func:`case_to_bytes`.
+        limits, version: see :func:`case_to_bytes`.
 
     Returns:
         ``path`` as a :class:`~pathlib.Path`.
@@ -355,7 +475,7 @@ def write_case(case: Case, path: str | os.PathLike[str], *, limits: CaseLimits |
         CaseFormatError: the case is invalid (nothing is written).
         OSError: the file system refused the write.
     """
-    return write_bytes_atomic(Path(path), case_to_bytes(case, limits=limits))
+    return write_bytes_atomic(Path(path), case_to_bytes(case, limits=limits, version=version))
 
 
 # ==================================================================================== reading
@@ -708,7 +828,7 @@ class _Scan:
             return
         record = _read_record(Channel, body, where)
         known = self.channels.setdefault(record.id, record)
-        if record.topic in SCHEMAS and known is record:
+        if record.topic in _SCHEMA_NAMES and known is record:
             for other in self.channels.values():
                 if other is not record and other.topic == record.topic:
                     raise CaseFormatError(f"duplicate channel: {record.topic!r} is declared 2 times")
@@ -722,11 +842,15 @@ class _Scan:
                     f"corrupt MCAP: a message on channel {message.channel_id} comes before its Channel record"
                 )
             topic = self._topic_of[message.channel_id] = (
-                _check_channel(channel, self.schemas) if channel.topic in SCHEMAS else None
+                _check_channel(channel, self.schemas, _SCHEMA_NAMES[channel.topic])
+                if channel.topic in _SCHEMA_NAMES
+                else None
             )
+            if topic == TOPIC_OBJECTS:  # the /objects channel's schema says how its messages read
+                self.objects.columns = self.schemas[channel.schema_id].name == FORMATS[CASE_V2][topic][0]
         if topic is None:
             return  # another channel's message: not part of the case, not kept
-        limit = self.limits.max_message_bytes(topic == TOPIC_OBJECTS)
+        limit = self.limits.max_message_bytes(topic in (TOPIC_OBJECTS, TOPIC_OBJECT_TABLE))
         if len(message.data) > limit:
             raise CaseFormatError(
                 f"too many bytes: a {topic} message of {len(message.data)} bytes > {limit} "
@@ -736,6 +860,8 @@ class _Scan:
             self.ego.add(message)
         elif topic == TOPIC_OBJECTS:
             self.objects.add_frame(message)
+        elif topic == TOPIC_OBJECT_TABLE:
+            self.objects.set_table(message)
         else:
             if self.disengagements:
                 raise CaseFormatError(
@@ -744,27 +870,32 @@ class _Scan:
             body = _load(TOPIC_DISENGAGEMENT, 0, message)
             self.disengagements.append(_number(body, "t", f"{TOPIC_DISENGAGEMENT} message 0"))
 
-    def check_channels(self) -> None:
-        """Every topic of the case is declared (a channel without messages is still checked)."""
-        for topic in SCHEMAS:
+    def check_channels(self, version: str) -> None:
+        """Every topic of the case's version is declared with that version's schema (a channel
+        without messages is still checked), and no topic of another version is."""
+        topics = FORMATS[version]
+        for topic, (name, _) in topics.items():
             matches = [c for c in self.channels.values() if c.topic == topic]
             if not matches:
                 raise CaseFormatError(f"missing channel: {topic!r}")
-            _check_channel(matches[0], self.schemas)
+            _check_channel(matches[0], self.schemas, (name,))
+        for channel in self.channels.values():
+            if channel.topic in _SCHEMA_NAMES and channel.topic not in topics:
+                raise CaseFormatError(f"bad channel: {channel.topic!r} is not a channel of {version}")
 
 
-def _check_channel(channel: Channel, schemas: dict[int, Schema]) -> str:
+def _check_channel(channel: Channel, schemas: dict[int, Schema], expected: tuple[str, ...]) -> str:
     """The topic of one of the case's channels, after checking its encoding and schema."""
     topic = channel.topic
     if channel.message_encoding != MessageEncoding.JSON:
         raise CaseFormatError(
             f"bad channel: {topic!r} has message encoding {channel.message_encoding!r} (expected 'json')"
         )
-    expected = SCHEMAS[topic][0]
     schema = schemas.get(channel.schema_id)
-    if schema is None or schema.name != expected:
+    if schema is None or schema.name not in expected:
         name = None if schema is None else schema.name
-        raise CaseFormatError(f"bad channel: {topic!r} has schema {name!r} (expected {expected!r})")
+        names = " or ".join(map(repr, expected))
+        raise CaseFormatError(f"bad channel: {topic!r} has schema {name!r} (expected {names})")
     return topic
 
 
@@ -777,10 +908,10 @@ def _metadata(found: _Scan) -> dict[str, str]:
     meta = records[0].metadata
     if "schema_version" not in meta:
         raise CaseFormatError(f"missing metadata key: 'schema_version' in {METADATA_NAME!r}")
-    if meta["schema_version"] != SCHEMA_VERSION:
+    if meta["schema_version"] not in SCHEMA_VERSIONS:
         raise CaseFormatError(
             f"unknown schema version: schema_version = {meta['schema_version']!r} "
-            f"(supported: {SCHEMA_VERSION!r})"
+            f"(supported: {', '.join(map(repr, SCHEMA_VERSIONS))})"
         )
     for key in METADATA_KEYS:
         if key not in meta:
@@ -904,6 +1035,41 @@ _FAST_KIND = operator.attrgetter("kind")
 _KIND_CODE = {kind: code for code, kind in enumerate(OBJECT_KINDS)}
 
 
+# ------------------------------------------------------------------ drarl.case/2 objects
+# The columns need no fast and slow path: decoding a frame is one msgspec call (the base64 is
+# decoded in C) and two ``np.frombuffer``; every check is vectorised over the whole case
+# (``_ObjectTable._check_columns``) and words its own error. The checks of the object values
+# themselves (finite, plausible, sizes, ids, kinds, no object absent in every frame) are the
+# case model's (``Case.validate``), as for drarl.case/1.
+
+
+class _Columns(msgspec.Struct, gc=False, forbid_unknown_fields=True):
+    t: float
+    rows: bytes
+    state: bytes
+
+
+class _Table(msgspec.Struct, gc=False, forbid_unknown_fields=True):
+    ids: list[str]
+    kinds: list[str]
+    length: list[float]
+    width: list[float]
+
+
+_COLUMNS_DECODER = msgspec.json.Decoder(_Columns)
+_TABLE_DECODER = msgspec.json.Decoder(_Table)
+_STATE_BYTES = 8 * len(_STATE)  # a state in the columns: x, y, yaw, vx, vy as float64
+
+
+def _decode_strict(decoder: msgspec.json.Decoder, topic: str, k: int, message: Message) -> Any:
+    try:
+        return decoder.decode(message.data)
+    except msgspec.ValidationError as exc:
+        raise CaseFormatError(f"bad message: {topic} message {k}: {exc}") from None
+    except (msgspec.DecodeError, RecursionError) as exc:
+        raise CaseFormatError(f"bad message: {topic} message {k} is not JSON ({exc})") from None
+
+
 class _EgoTable:
     """``/ego`` frames as they are read: rows ``(t, x, y, yaw, vx, vy, length, width)``."""
 
@@ -988,6 +1154,108 @@ class _ObjectTable:
         self._counts: list[int] = []  # ... and the states of each frame
         self._pending: list[list[_FastObject]] = []  # decoded messages not yet copied (_flush)
         self._pending_states = 0
+        self.columns = False  # drarl.case/2: /objects as columns, the objects from /object_table
+        self.table: tuple[str, ...] | None = None
+
+    def set_table(self, message: Message) -> None:
+        """The ``/object_table`` message (drarl.case/2): the objects, in row order."""
+        if self.table is not None:
+            raise CaseFormatError(f"bad object table: more than one {TOPIC_OBJECT_TABLE} message")
+        table = _decode_strict(_TABLE_DECODER, TOPIC_OBJECT_TABLE, 0, message)
+        n = len(table.ids)
+        if not n == len(table.kinds) == len(table.length) == len(table.width):
+            raise CaseFormatError(
+                f"bad object table: {TOPIC_OBJECT_TABLE} lists {n} ids, {len(table.kinds)} kinds, "
+                f"{len(table.length)} lengths and {len(table.width)} widths (one of each per object)"
+            )
+        if n > self.limits.max_objects:
+            raise CaseFormatError(
+                f"too many objects: {n} in {TOPIC_OBJECT_TABLE} > max_objects = {self.limits.max_objects}"
+            )
+        self.index = {oid: i for i, oid in enumerate(table.ids)}
+        if len(self.index) != n:
+            twice = next(oid for i, oid in enumerate(table.ids) if self.index[oid] != i)
+            raise CaseFormatError(
+                f"duplicate object id: {_short(twice)} is listed twice in {TOPIC_OBJECT_TABLE}"
+            )
+        self.table = tuple(table.ids)
+        self.kinds = list(table.kinds)  # checked by Case.validate, as the sizes
+        self.sizes = list(zip(table.length, table.width, strict=True))
+
+    def _add_columns(self, k: int, message: Message) -> None:
+        """One ``/objects`` message of drarl.case/2, copied; its rows are checked in
+        :meth:`_check_columns`, its states by ``Case.validate``."""
+        if self.table is None:
+            raise CaseFormatError(
+                f"missing object table: {TOPIC_OBJECTS} message {k} comes before any "
+                f"{TOPIC_OBJECT_TABLE} message"
+            )
+        frame = _decode_strict(_COLUMNS_DECODER, TOPIC_OBJECTS, k, message)
+        if not math.isfinite(frame.t):
+            raise CaseFormatError(f"non-finite value: {TOPIC_OBJECTS} message {k} field 't' = {frame.t!r}")
+        n, odd = divmod(len(frame.rows), 4)
+        if odd:
+            raise CaseFormatError(
+                f"bad message: {TOPIC_OBJECTS} t={frame.t!r} field 'rows' holds {len(frame.rows)} bytes "
+                "(not a whole number of int32)"
+            )
+        if n > self.limits.max_objects:
+            raise CaseFormatError(
+                f"too many objects: {n} listed at {TOPIC_OBJECTS} t={frame.t!r} "
+                f"> max_objects = {self.limits.max_objects}"
+            )
+        if len(frame.state) != n * _STATE_BYTES:
+            raise CaseFormatError(
+                f"bad message: {TOPIC_OBJECTS} t={frame.t!r} field 'state' holds {len(frame.state)} bytes, "
+                f"but {n} rows need {n * _STATE_BYTES} ({len(_STATE)} float64 each)"
+            )
+        self.rows.frombytes(np.frombuffer(frame.rows, dtype="<i4").astype(np.int32).tobytes())
+        self.values.frombytes(np.frombuffer(frame.state, dtype="<f8").astype(np.float64).tobytes())
+        self._counts.append(n)
+        self.times.append(frame.t)
+        self._check_cells(len(self.table), k + 1)
+
+    def _check_columns(self) -> None:
+        """Every row is one of the table's, each at most once a frame (rows increasing), and
+        the table lists the objects in order of first appearance, none never seen."""
+        N, times = len(self.index), np.frombuffer(self.times, dtype=np.float64)
+        rows = np.frombuffer(self.rows, dtype=np.int32)
+        frames = np.repeat(np.arange(len(self._counts), dtype=np.int32), self._counts)
+        self.frames = array("i", frames.tobytes())
+
+        def at(j: int) -> str:
+            return f"{TOPIC_OBJECTS} t={float(times[frames[j]])!r}"
+
+        bad = np.flatnonzero((rows < 0) | (rows >= N))
+        if bad.size:
+            j = int(bad[0])
+            raise CaseFormatError(
+                f"unknown object row: {at(j)} lists row {int(rows[j])}, {TOPIC_OBJECT_TABLE} has {N} objects"
+            )
+        down = np.flatnonzero((frames[1:] == frames[:-1]) & (rows[1:] <= rows[:-1]))
+        if down.size:
+            j = int(down[0]) + 1
+            raise CaseFormatError(
+                f"rows not increasing: {at(j)} lists row {int(rows[j])} ({_short(self.table[rows[j]])}) "
+                f"after row {int(rows[j - 1])} (each object once a frame, in increasing row order)"
+            )
+        first = np.full(N, len(times), dtype=np.int64)  # each row's first frame (frames ascend)
+        seen, at_first = np.unique(rows, return_index=True)
+        first[seen] = frames[at_first]
+        never = np.flatnonzero(first == len(times))
+        if never.size:
+            raise CaseFormatError(
+                f"object never seen: {_short(self.table[never[0]])} is in {TOPIC_OBJECT_TABLE} "
+                f"but in no {TOPIC_OBJECTS} frame"
+            )
+        late = np.flatnonzero(first[1:] < first[:-1])
+        if late.size:
+            i = int(late[0])
+            raise CaseFormatError(
+                f"object table out of order: {_short(self.table[i])} (first seen at t="
+                f"{float(times[first[i]])!r}) is listed before {_short(self.table[i + 1])} (first seen at "
+                f"t={float(times[first[i + 1]])!r}); the table lists objects in order of first appearance"
+            )
 
     def _add_fast(self, k: int, message: Message) -> None:
         """One /objects message the fast way (see the section comment): decoded and kept until
@@ -1028,7 +1296,8 @@ class _ObjectTable:
 
     def finish(self) -> None:
         """The fast path's checks over the whole case; then the tables are the slow path's."""
-        if not self.fast:
+        if not self.fast or self.columns:
+            self.fast = False
             return
         self._flush()
         times = np.frombuffer(self.times, dtype=np.float64)
@@ -1061,6 +1330,9 @@ class _ObjectTable:
             raise CaseFormatError(
                 f"too many frames: more than max_frames = {self.limits.max_frames} {TOPIC_OBJECTS} messages"
             )
+        if self.columns:
+            self._add_columns(k, message)
+            return
         if self.fast:
             self._add_fast(k, message)
             return
@@ -1150,6 +1422,8 @@ class _ObjectTable:
                 f"but t = {float(times[k])!r} on {TOPIC_OBJECTS}"
             )
         self._check_cells(N, T)
+        if self.columns:
+            self._check_columns()
         state = np.full((5, N, T), np.nan)
         valid = np.zeros((N, T), dtype=bool)
         if self.rows:
@@ -1254,7 +1528,7 @@ def case_from_bytes(
     dt = _metadata_float(meta, "dt")
     metadata_d = _metadata_float(meta, "disengagement_time")
     route = _metadata_route(meta)
-    found.check_channels()
+    found.check_channels(meta["schema_version"])
     t, ego = found.ego.frames()
     objects = found.objects.tracks(t)
     d = _disengagement(found, metadata_d)

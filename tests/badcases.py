@@ -31,7 +31,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from drarl_sumo import nets
-from drarl_sumo.cases import OBJECT_KINDS, SCHEMA_VERSION, Case, CaseLimits, EgoTrack, ObjectTracks
+from drarl_sumo.cases import CASE_V1, OBJECT_KINDS, Case, CaseLimits, EgoTrack, ObjectTracks
 from drarl_sumo.errors import ConfigError
 from drarl_sumo.mcap_io import case_to_bytes, write_case
 
@@ -148,7 +148,7 @@ class RawCase:
 def raw_from_case(case: Case) -> RawCase:
     """The ``drarl.case/1`` content of ``case``, built from the format description alone."""
     metadata = {
-        "schema_version": SCHEMA_VERSION,
+        "schema_version": CASE_V1,
         "case_id": case.case_id,
         "vehicle_id": case.vehicle_id,
         "net": case.net,

@@ -53,13 +53,13 @@ _META = {
     "source": "bomb",
     "created_at": "2026-12-17T00:00:00+00:00",
 }
-_CHANNEL_IDS = {topic: i + 1 for i, topic in enumerate(mcap_io.SCHEMAS)}
+_CHANNEL_IDS = {topic: i + 1 for i, topic in enumerate(mcap_io.FORMATS["drarl.case/1"])}
 
 
 def _case_records(metadata: bool = True) -> list[McapRecord]:
     """Schemas and channels of the three topics (top level, before any chunk) and the metadata."""
     out: list[McapRecord] = []
-    for topic, (name, schema) in mcap_io.SCHEMAS.items():
+    for topic, (name, schema) in mcap_io.FORMATS["drarl.case/1"].items():
         sid = _CHANNEL_IDS[topic]
         out.append(Schema(id=sid, name=name, encoding="jsonschema", data=json.dumps(schema).encode()))
         out.append(Channel(id=sid, schema_id=sid, topic=topic, message_encoding="json", metadata={}))

@@ -15,7 +15,7 @@ from mcap.reader import make_reader
 
 from drarl_sumo.cli import main
 from drarl_sumo.errors import ConfigError
-from drarl_sumo.foxglove import REASON_RGBA, export_foxglove, render_export
+from drarl_sumo.foxglove import REASON_RGBA, Clouds, cloud_points, export_foxglove, read_export, render_export
 from drarl_sumo.mcap_io import read_case
 from drarl_sumo.reasons import ObjectReason, ReasonRecord
 from drarl_sumo.sim.netgeom import lane_shapes
@@ -137,10 +137,63 @@ def test_reason_writes_the_scene_with_its_overlay(tmp_path, capsys):
     export = tmp_path / "fx" / f"{found['case_id']}.foxglove.mcap"
     _, _, messages = _messages(export)
     last = [SceneUpdate.FromString(m.data) for _, c, m in messages if c.topic == "/foxglove/scene"][-1]
-    labels = {e.id: e.texts[0].text for e in last.entities}
+    labels = {e.id: e.texts[0].text for e in last.entities if e.texts}
     for obj in found["objects"]:  # each reason the command found is marked in the scene
         assert labels[obj["id"]] == f"{obj['id']} (reason)"
     assert found["objects"]
+    exported = read_export(export)  # with the predicted clouds, 100 points a tested pair
+    sizes = [len(cloud_points(c)) for c in exported["predictions"].values()]
+    assert len(sizes) == exported["counts"]["/foxglove/scene"]
+    assert max(sizes) > 0
+    assert all(n % 100 == 0 for n in sizes)
+
+
+def _clouds(case) -> Clouds:
+    """Two tested pairs at frame 10 (one OOD), one at frame 11, 7 samples each, known positions."""
+    rows = np.array([case.objects.ids.index("bg_veh24"), 0, 0])
+    time = case.t[[10, 10, 11]]
+    samples = np.arange(3 * 7 * 2, dtype=np.float32).reshape(3, 7, 2) + 100.0
+    real = np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]])
+    return Clouds(rows, time, samples, real, e=np.array([1e-9, 0.4, 0.2]), e_o=1e-3)
+
+
+def test_the_clouds_are_the_predicted_positions_of_each_frames_pairs(case, tmp_path):
+    clouds = _clouds(case)
+    out = export_foxglove(case, tmp_path / "clouds.mcap", _reason(case), clouds=clouds)
+    schemas, encodings, _ = _messages(out)
+    assert schemas["/foxglove/predictions"].name == "foxglove.PointCloud"
+    assert encodings["/foxglove/predictions"] == "protobuf"
+    found = read_export(out)
+    assert found["counts"]["/foxglove/predictions"] == case.num_frames  # an empty cloud clears the last
+    by_frame = [found["predictions"][ns] for ns, _ in found["scenes"]]
+    assert [len(cloud_points(c)) for c in by_frame[9:13]] == [0, 14, 7, 0]
+    pts = cloud_points(by_frame[10])
+    assert np.array_equal(np.stack([pts["x"], pts["y"]], -1), clouds.samples[:2].reshape(-1, 2))
+    magenta = tuple(round(255 * c) for c in REASON_RGBA[:3])
+    colours = [tuple(int(v) for v in (q["red"], q["green"], q["blue"])) for q in pts]
+    assert colours[:7] == [magenta] * 7  # the OOD pair (e = 1e-9 < e_o)
+    assert magenta not in colours[7:]
+    assert pts["log10_e"][0] == pytest.approx(-9.0)
+    scene = found["scenes"][10][1]
+    real = {e.id: e for e in scene.entities if e.spheres}
+    assert set(real) == {"bg_veh24@t+gamma", f"{case.objects.ids[0]}@t+gamma"}
+    sphere = real["bg_veh24@t+gamma"].spheres[0]
+    assert (sphere.pose.position.x, sphere.pose.position.y) == (1.0, 2.0)
+    assert real["bg_veh24@t+gamma"].metadata[0].value == "1e-09"
+    read_case(out)  # still the case
+    assert render_export(out, tmp_path / "clouds.png", at_s=float(case.t[10] - case.t[0])).is_file()
+
+
+def test_clouds_need_kept_samples(case):
+    from types import SimpleNamespace
+
+    c = _clouds(case)
+    scores = SimpleNamespace(object_row=c.object_row, time=c.time, samples=None, real=c.real, e=c.e)
+    with pytest.raises(ValueError, match="keep_samples"):
+        Clouds.of(SimpleNamespace(scores=scores, config=SimpleNamespace(e_o=1e-3)))
+    kept = Clouds.of(SimpleNamespace(scores=SimpleNamespace(**{**vars(scores), "samples": c.samples}),
+                                     config=SimpleNamespace(e_o=1e-3)), points=3)  # fmt: skip
+    assert kept.samples.shape == (3, 3, 2)
 
 
 def test_an_export_too_large_to_be_a_case_is_refused(case, tmp_path):
@@ -149,6 +202,7 @@ def test_an_export_too_large_to_be_a_case_is_refused(case, tmp_path):
     import dataclasses
 
     from drarl_sumo.cases import DEFAULT_LIMITS
+
     # the sample's chunks hold 0.78 MB of JSON; its scene another 1.3 MB
     tight = dataclasses.replace(DEFAULT_LIMITS, max_decoded_bytes=1_100_000)
     read_case(SAMPLE, limits=tight)  # the case itself fits

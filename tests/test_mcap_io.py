@@ -20,7 +20,7 @@ from mcap.writer import CompressionType
 
 from drarl_sumo import mcap_io, nets
 from drarl_sumo.cases import ID_PATTERN, OBJECT_KINDS, Case, CaseLimits, EgoTrack, ObjectTracks, cases_equal
-from drarl_sumo.errors import CaseFormatError
+from drarl_sumo.errors import CaseFormatError, ConfigError
 from drarl_sumo.mcap_io import case_from_bytes, case_metadata, case_to_bytes, read_case, write_case
 
 FINITE = st.floats(allow_nan=False, allow_infinity=False)
@@ -140,14 +140,13 @@ def test_an_ego_size_that_changes_in_a_later_frame_is_refused(later: float) -> N
 # ------------------------------------------------------------------------------ file layout
 
 
-def test_file_layout_matches_the_format(fake_nets: Path) -> None:
-    case = make_case(num_objects=3, num_frames=20)
-    reader = make_reader(io.BytesIO(case_to_bytes(case)))
+def _layout(case, version: str):
+    reader = make_reader(io.BytesIO(case_to_bytes(case, version=version)))
     header = reader.get_header()
     assert (header.profile, header.library) == ("drarl", "drarl-sumo")
     [meta] = list(reader.iter_metadata())
     assert meta.name == "drarl.case"
-    assert meta.metadata["schema_version"] == "drarl.case/1"
+    assert meta.metadata["schema_version"] == version
     assert json.loads(meta.metadata["ego_route"]) == list(case.ego_route)
     assert float(meta.metadata["dt"]) == case.dt
     assert all(isinstance(v, str) for v in meta.metadata.values())
@@ -155,19 +154,15 @@ def test_file_layout_matches_the_format(fake_nets: Path) -> None:
     assert summary is not None
     assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
     schemas = {ch.topic: summary.schemas[ch.schema_id] for ch in summary.channels.values()}
-    assert {topic: s.name for topic, s in schemas.items()} == {
-        "/ego": "drarl.EgoState",
-        "/objects": "drarl.ObjectList",
-        "/disengagement": "drarl.Disengagement",
-    }
     for schema in schemas.values():
         assert schema.encoding == "jsonschema"
         assert json.loads(schema.data)["type"] == "object"
     assert {ch.message_encoding for ch in summary.channels.values()} == {"json"}
-
     messages: dict[str, list[tuple[int, dict]]] = {}
-    for _, channel, message in reader.iter_messages():
+    order = []
+    for _, channel, message in reader.iter_messages(log_time_order=False):
         messages.setdefault(channel.topic, []).append((message.log_time, json.loads(message.data)))
+        order.append(channel.topic)
     assert [ns for ns, _ in messages["/ego"]] == [round(t * 1e9) for t in case.t]
     assert messages["/disengagement"] == [
         (round(case.disengagement_time * 1e9), {"t": case.disengagement_time})
@@ -175,12 +170,59 @@ def test_file_layout_matches_the_format(fake_nets: Path) -> None:
     ego0 = messages["/ego"][0][1]
     assert set(ego0) == {"t", "x", "y", "yaw", "vx", "vy", "length", "width"}
     assert ego0["x"] == case.ego.x[0]
+    return {topic: s.name for topic, s in schemas.items()}, messages, order
+
+
+def test_file_layout_matches_the_format_v1(fake_nets: Path) -> None:
+    case = make_case(num_objects=3, num_frames=20)
+    schemas, messages, _ = _layout(case, "drarl.case/1")
+    assert schemas == {
+        "/ego": "drarl.EgoState",
+        "/objects": "drarl.ObjectList",
+        "/disengagement": "drarl.Disengagement",
+    }
     for k, (_, frame) in enumerate(messages["/objects"]):  # only the objects present in the frame
         assert [o["id"] for o in frame["objects"]] == [
             case.objects.ids[i] for i in np.flatnonzero(case.objects.valid[:, k])
         ]
     obj = messages["/objects"][0][1]["objects"][0]
     assert set(obj) == {"id", "kind", "x", "y", "yaw", "vx", "vy", "length", "width"}
+
+
+def test_file_layout_matches_the_format_v2(fake_nets: Path) -> None:
+    import base64
+
+    case = make_case(num_objects=5, num_frames=20)
+    schemas, messages, order = _layout(case, "drarl.case/2")
+    assert schemas == {"/ego": "drarl.EgoState", "/object_table": "drarl.ObjectTable",
+                       "/objects": "drarl.ObjectColumns",
+                       "/disengagement": "drarl.Disengagement"}  # fmt: skip
+    assert order.index("/object_table") < order.index("/objects")  # the table comes first
+    [(ns, table)] = messages["/object_table"]
+    assert ns == round(case.t[0] * 1e9)
+    objs = case.objects
+    assert table == {"ids": list(objs.ids), "kinds": list(objs.kinds), "length": objs.length_m.tolist(),
+                     "width": objs.width_m.tolist()}  # fmt: skip
+    for k, (_, frame) in enumerate(messages["/objects"]):
+        assert set(frame) == {"t", "rows", "state"}
+        assert frame["t"] == case.t[k]
+        rows = np.frombuffer(base64.b64decode(frame["rows"]), dtype="<i4")
+        assert rows.tolist() == np.flatnonzero(objs.valid[:, k]).tolist()  # increasing rows
+        state = np.frombuffer(base64.b64decode(frame["state"]), dtype="<f8").reshape(-1, 5)
+        for j, name in enumerate(("x", "y", "yaw", "vx", "vy")):
+            assert np.array_equal(state[:, j], getattr(objs, name)[rows, k])  # bit for bit
+
+
+def test_both_versions_read_as_the_same_case(fake_nets: Path) -> None:
+    case = make_case(num_objects=9, num_frames=40)
+    shuffled = dataclasses.replace(case, objects=case.objects.take(np.arange(9)[::-1]))  # not in order
+    for c in (case, shuffled):
+        v1 = case_from_bytes(case_to_bytes(c, version="drarl.case/1"), check_net=False)
+        v2 = case_from_bytes(case_to_bytes(c, version="drarl.case/2"), check_net=False)
+        assert cases_equal(v1, v2)
+        assert cases_equal(v2, c.canonical())
+    with pytest.raises(ConfigError, match="unknown case format"):
+        case_to_bytes(case, version="drarl.case/3")
 
 
 # -------------------------------------------------------------------------------- bad files
