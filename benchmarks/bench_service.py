@@ -75,8 +75,9 @@ def _samples():
     return [read_case(p) for p in sorted((ROOT / "scenarios" / "samples").glob("*/cases/*.mcap"))]
 
 
-def big_case(base, target_bytes: int = 2**20):
-    """``base`` with its objects copied (shifted 3 m per copy, jittered) until the MCAP is >= target."""
+def big_case(base, target_bytes: int = 2**20, version: str | None = None):
+    """``base`` with its objects copied (shifted 3 m per copy, jittered) until the MCAP (in format
+    ``version``, default the writer's) is >= target."""
     from drarl_sumo.cases import ObjectTracks
     from drarl_sumo.mcap_io import case_to_bytes
 
@@ -110,9 +111,13 @@ def big_case(base, target_bytes: int = 2**20):
             },
         )
         case = dataclasses.replace(base, objects=tracks)
-        if len(case_to_bytes(case)) >= target_bytes:
+        if len(case_to_bytes(case, **_version(version))) >= target_bytes:
             return case
         copies += 1
+
+
+def _version(version: str | None) -> dict[str, str]:
+    return {} if version is None else {"version": version}
 
 
 def bench_reasoning(n_workers: int, samples, n_cases: int, ingest, tmp: Path) -> None:
@@ -257,6 +262,11 @@ def main() -> int:
         "--validate-workers", type=int, default=None, help="the ingest's validating processes (upload rows)"
     )
     p.add_argument(
+        "--format",
+        default=None,
+        help="the uploads' case format (default: the writer's, drarl.case/2; drarl.case/1 for the old one)",
+    )
+    p.add_argument(
         "--only",
         choices=("job", "upload"),
         default=None,
@@ -268,14 +278,14 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="bench_service_"))
     if args.only == "upload":
         extra = [] if args.validate_workers is None else ["--validate-workers", str(args.validate_workers)]
-        bench_upload_with_queries(args.uploads, _ingest_factory(tmp, extra))
+        bench_upload_with_queries(args.uploads, _ingest_factory(tmp, extra), version=args.format)
         return 0
     if args.only == "job":
         bench_job(args.job_frames, args.job_cases, _ingest_factory(tmp), tmp)
         return 0
     samples = _samples()
-    big = big_case(samples[0])
-    uploads = _distinct(big, "big", args.uploads)
+    big = big_case(samples[0], version=args.format)
+    uploads = _distinct(big, "big", args.uploads, args.format)
     size_mb = statistics.mean(len(b) for _, b in uploads) / 2**20
 
     ingest = _ingest_factory(tmp)
@@ -324,12 +334,15 @@ def main() -> int:
     return 0
 
 
-def _distinct(big, prefix: str, n: int) -> list[tuple[str, bytes]]:
+def _distinct(big, prefix: str, n: int, version: str | None = None) -> list[tuple[str, bytes]]:
     """``n`` copies of ``big`` as MCAP bytes, each its own case id."""
     from drarl_sumo.mcap_io import case_to_bytes
 
     return [
-        (f"{prefix}-{i:03d}", case_to_bytes(dataclasses.replace(big, case_id=f"{prefix}-{i:03d}")))
+        (
+            f"{prefix}-{i:03d}",
+            case_to_bytes(dataclasses.replace(big, case_id=f"{prefix}-{i:03d}"), **_version(version)),
+        )
         for i in range(n)
     ]
 
@@ -346,15 +359,15 @@ def _upload_all(session, uploads: list[tuple[str, bytes]], vehicle_id: str, in_f
     return dt
 
 
-def bench_upload_with_queries(n_uploads: int, ingest, in_flight: int = 4) -> None:
+def bench_upload_with_queries(n_uploads: int, ingest, in_flight: int = 4, version: str | None = None) -> None:
     """``service_upload_busy``: distinct 1 MB uploads, ``in_flight`` at a time, while another
     client asks ``drarl/reasons/{vehicle}/{case}`` of a stored case as fast as it is answered."""
     import threading
 
     from drarl_sumo.service import bus, client
 
-    big = big_case(_samples()[0])
-    uploads = _distinct(big, "busy", n_uploads + 1)
+    big = big_case(_samples()[0], version=version)
+    uploads = _distinct(big, "busy", n_uploads + 1, version)
     port, proc = ingest("upload_busy")
     session = bus.client([f"tcp/127.0.0.1:{port}"]).open()
     asker = bus.client([f"tcp/127.0.0.1:{port}"]).open()
@@ -382,6 +395,7 @@ def bench_upload_with_queries(n_uploads: int, ingest, in_flight: int = 4) -> Non
                     "uploads": n_uploads,
                     "in_flight": in_flight,
                     "mb_per_case": round(statistics.mean(len(b) for _, b in uploads) / 2**20, 2),
+                    "object_states_per_case": int(big.objects.valid.sum()),
                     "uploads_per_s": round(n_uploads / dt, 2),
                     "queries": len(lat),
                     "query_median_ms": round(statistics.median(lat), 3),

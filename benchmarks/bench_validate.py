@@ -1,15 +1,18 @@
 """Validation alone: ``case_from_bytes`` of the 1 MB case of ``bench_service.py``, and its floor.
 
 Rows (medians of ``--repeat`` runs, every variant run once per round, round after round, so a
-busy machine slows them alike):
+busy machine slows them alike), the ratio against ``before`` (else the field-by-field path):
 
-* ``fast path``: ``case_from_bytes`` as the service runs it;
-* ``field-by-field path``: the same with the fast decoder off (the reader that words errors);
-* ``before`` (with ``--before FILE``): ``case_from_bytes`` of another ``mcap_io.py``, e.g. the
-  code before issue 16 (``git show dc180ab:drarl_sumo/mcap_io.py > /tmp/mcap_io_before.py``);
-* the floor of any JSON reader of this format: ``zstd + CRC`` (the chunks decompressed and
-  checked, nothing decoded) and ``msgspec decode only`` (every /objects and /ego message
-  decoded into the fast path's structs, nothing copied or checked).
+* ``v1 1 MB``, the ``drarl.case/1`` case of ``bench_service.py`` (37 539 object states):
+  ``fast path`` (``case_from_bytes`` as the service runs it); ``field-by-field path`` (the
+  fast decoder off: the reader that words errors); ``before`` (with ``--before FILE``:
+  ``case_from_bytes`` of another ``mcap_io.py``, e.g. the code before issue 16, ``git show
+  dc180ab:drarl_sumo/mcap_io.py > /tmp/mcap_io_before.py``); and the floor of any JSON reader of
+  drarl.case/1: ``zstd + CRC`` (the chunks decompressed and checked, nothing decoded) and
+  ``msgspec decode only`` (every /objects and /ego message decoded into the fast path's structs,
+  nothing copied or checked);
+* ``v2 same case``: that case written as ``drarl.case/2`` (the same states, fewer bytes);
+* ``v2 1 MB``: the bench's 1 MB case in ``drarl.case/2`` (more states in the same bytes).
 
     python benchmarks/bench_validate.py [--before /tmp/mcap_io_before.py] [--repeat 15]
 """
@@ -82,22 +85,28 @@ def main() -> int:
     from bench_service import _samples, big_case
 
     from drarl_sumo import mcap_io
+    from drarl_sumo.cases import CASE_V1, CASE_V2
 
-    case = big_case(_samples()[0])
-    data = mcap_io.case_to_bytes(case)
+    case = big_case(_samples()[0], version=CASE_V1)
+    data = mcap_io.case_to_bytes(case, version=CASE_V1)
+    same_v2 = mcap_io.case_to_bytes(case, version=CASE_V2)
+    case_v2 = big_case(_samples()[0], version=CASE_V2)
+    mb_v2 = mcap_io.case_to_bytes(case_v2, version=CASE_V2)
 
     def slow() -> None:
         found = mcap_io._Scan(mcap_io.DEFAULT_LIMITS).run(data, crc_checked=False)
         assert found.objects.rows
 
     variants: dict[str, Callable[[], object]] = {
-        "fast path": lambda: mcap_io.case_from_bytes(data),
-        "field-by-field path (scan only)": slow,
+        "v1 1 MB: fast path": lambda: mcap_io.case_from_bytes(data),
+        "v1 1 MB: field-by-field path (scan only)": slow,
     }
     if args.before:
         before = _load(args.before)
-        variants["before"] = lambda: before.case_from_bytes(data)
-    variants.update(_floors(data))
+        variants["v1 1 MB: before"] = lambda: before.case_from_bytes(data)
+    variants.update({f"v1 1 MB: {name}": fn for name, fn in _floors(data).items()})
+    variants["v2 same case"] = lambda: mcap_io.case_from_bytes(same_v2)
+    variants["v2 1 MB"] = lambda: mcap_io.case_from_bytes(mb_v2)
     times: dict[str, list[float]] = {name: [] for name in variants}
     for _ in range(args.repeat):
         for name, fn in variants.items():
@@ -105,12 +114,14 @@ def main() -> int:
             fn()
             times[name].append(time.perf_counter() - t0)
     med = {name: statistics.median(ts) * 1e3 for name, ts in times.items()}
-    print(f"case: {len(data)} bytes, {int(case.objects.valid.sum())} object states, {case.num_frames} frames")
-    ref = med.get("before", med["field-by-field path (scan only)"])
+    print(f"v1 1 MB: {len(data)} bytes, {int(case.objects.valid.sum())} object states")
+    states_v2 = int(case_v2.objects.valid.sum())
+    print(f"v2 same case: {len(same_v2)} bytes; v2 1 MB: {len(mb_v2)} bytes, {states_v2} states")
+    ref = med.get("v1 1 MB: before", med["v1 1 MB: field-by-field path (scan only)"])
     for name, ms in med.items():
-        print(f"{name:34s} {ms:8.1f} ms   {ref / ms:5.1f}x")
-    floor = med["zstd + CRC"] + med["msgspec decode only"]
-    print(f"{'floor (zstd + CRC + decode)':34s} {floor:8.1f} ms   {ref / floor:5.1f}x")
+        print(f"{name:44s} {ms:8.1f} ms   {ref / ms:5.1f}x")
+    floor = med["v1 1 MB: zstd + CRC"] + med["v1 1 MB: msgspec decode only"]
+    print(f"{'v1 1 MB: floor (zstd + CRC + decode)':44s} {floor:8.1f} ms   {ref / floor:5.1f}x")
     return 0
 
 

@@ -406,7 +406,6 @@ class Case:
         ego_xy = self.ego.xy
         distance = float(np.sum(np.hypot(*np.diff(ego_xy, axis=0).T))) if self.num_frames > 1 else 0.0
         return {
-            "schema_version": SCHEMA_VERSION,
             "case_id": self.case_id,
             "vehicle_id": self.vehicle_id,
             "net": self.net,

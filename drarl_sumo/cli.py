@@ -123,11 +123,17 @@ def cmd_record(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_case_show(args: argparse.Namespace) -> int:
-    from drarl_sumo.mcap_io import read_case
+def _read_versioned(args: argparse.Namespace):
+    """(the case of ``args.file``, the format version its file is written in)."""
+    from drarl_sumo.mcap_io import case_metadata, read_case
 
     case = read_case(args.file, limits=_limits(args))
-    s = case.summary()
+    return case, case_metadata(Path(args.file).read_bytes(), limits=_limits(args))["schema_version"]
+
+
+def cmd_case_show(args: argparse.Namespace) -> int:
+    case, version = _read_versioned(args)
+    s = {"schema_version": version, **case.summary()}
     if args.json:
         _print_json(s)
         return 0
@@ -232,22 +238,20 @@ def _add_import_parsers(sub: argparse._SubParsersAction, nets: Sequence[str]) ->
 
 def cmd_case_validate(args: argparse.Namespace) -> int:
     from drarl_sumo.errors import CaseFormatError
-    from drarl_sumo.mcap_io import read_case
 
     try:
-        case = read_case(args.file, limits=_limits(args))
+        case, version = _read_versioned(args)
     except CaseFormatError as err:
         if not args.json:
             raise
         _print_json({"file": str(args.file), "valid": False, "error": _one_line(str(err))})
         return EXIT_BAD_INPUT
-    summary = case.summary()
     if args.json:
         _print_json(
             {
                 "file": str(args.file),
                 "valid": True,
-                "schema_version": summary["schema_version"],
+                "schema_version": version,
                 "case_id": case.case_id,
                 "net": case.net,
                 "frames": case.num_frames,
@@ -256,9 +260,19 @@ def cmd_case_validate(args: argparse.Namespace) -> int:
         )
         return 0
     print(
-        f"{args.file}: valid {summary['schema_version']} case {case.case_id!r} on {case.net}, "
+        f"{args.file}: valid {version} case {case.case_id!r} on {case.net}, "
         f"{case.num_frames} frames, {case.objects.num_objects} objects"
     )
+    return 0
+
+
+def cmd_case_convert(args: argparse.Namespace) -> int:
+    from drarl_sumo.mcap_io import write_case
+
+    case, version = _read_versioned(args)
+    out = write_case(case, args.out, limits=_limits(args), version=args.format)
+    before = Path(args.file).stat().st_size
+    print(f"wrote {out}: {args.format} (was {version}), {out.stat().st_size} bytes (was {before})")
     return 0
 
 
@@ -581,6 +595,8 @@ def _add_gallery_parser(sub: argparse._SubParsersAction) -> None:
 
 def _add_case_parsers(sub: argparse._SubParsersAction) -> argparse._SubParsersAction:
     """``drarl case show|validate|plot``; returns the ``case`` subcommands (more are added)."""
+    from drarl_sumo.cases import SCHEMA_VERSION, SCHEMA_VERSIONS
+
     case = sub.add_parser("case", help="inspect case files").add_subparsers(
         dest="case_command", required=True, parser_class=_Parser
     )
@@ -625,6 +641,17 @@ def _add_case_parsers(sub: argparse._SubParsersAction) -> argparse._SubParsersAc
     )
     _add_limit_args(p)
     p.set_defaults(func=cmd_case_export)
+    p = case.add_parser("convert", help="the case again in another format version (e.g. for an old reader)")
+    p.add_argument("file", type=_existing_file)
+    p.add_argument("--out", required=True, type=output_file, help="output .mcap case")
+    p.add_argument(
+        "--format",
+        choices=SCHEMA_VERSIONS,
+        default=SCHEMA_VERSION,
+        help=f"the version to write (default {SCHEMA_VERSION}, what every command writes)",
+    )
+    _add_limit_args(p)
+    p.set_defaults(func=cmd_case_convert)
     return case
 
 

@@ -1190,9 +1190,7 @@ class _ObjectTable:
                 f"missing object table: {TOPIC_OBJECTS} message {k} comes before any "
                 f"{TOPIC_OBJECT_TABLE} message"
             )
-        frame = _decode_strict(_COLUMNS_DECODER, TOPIC_OBJECTS, k, message)
-        if not math.isfinite(frame.t):
-            raise CaseFormatError(f"non-finite value: {TOPIC_OBJECTS} message {k} field 't' = {frame.t!r}")
+        frame = _decode_strict(_COLUMNS_DECODER, TOPIC_OBJECTS, k, message)  # t finite: msgspec's check
         n, odd = divmod(len(frame.rows), 4)
         if odd:
             raise CaseFormatError(

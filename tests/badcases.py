@@ -15,11 +15,13 @@ as the one the ``fake_nets`` fixture provides (``BadCase.needs_net``).
 
 from __future__ import annotations
 
+import base64
 import copy
 import dataclasses
 import hashlib
 import io
 import json
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -198,6 +200,44 @@ def raw_from_case(case: Case) -> RawCase:
     return RawCase(
         metadata=metadata,
         messages={"/ego": ego_msgs, "/objects": obj_msgs, "/disengagement": [(round(d * 1e9), {"t": d})]},
+    )
+
+
+SCHEMA_NAMES_V2 = {
+    "/ego": "drarl.EgoState",
+    "/object_table": "drarl.ObjectTable",
+    "/objects": "drarl.ObjectColumns",
+    "/disengagement": "drarl.Disengagement",
+}
+
+
+def raw_v2_from_case(case: Case) -> RawCase:
+    """The ``drarl.case/2`` content of ``case`` (its objects already in order of first
+    appearance), built from the format description alone: the /object_table first, then each
+    frame's rows and states as base64 little-endian int32 / float64."""
+    v1 = raw_from_case(case)
+    objs = case.objects
+    table = {"ids": list(objs.ids), "kinds": list(objs.kinds), "length": [float(v) for v in objs.length_m],
+             "width": [float(v) for v in objs.width_m]}  # fmt: skip
+    frames = []
+    for k, (ns, _) in enumerate(v1.messages["/objects"]):
+        rows = [i for i in range(objs.num_objects) if objs.valid[i, k]]
+        values = [float(getattr(objs, name)[i, k]) for i in rows for name in ("x", "y", "yaw", "vx", "vy")]
+        frame = {
+            "t": float(case.t[k]),
+            "rows": base64.b64encode(struct.pack(f"<{len(rows)}i", *rows)).decode(),
+            "state": base64.b64encode(struct.pack(f"<{len(values)}d", *values)).decode(),
+        }
+        frames.append((ns, frame))
+    return RawCase(
+        metadata={**v1.metadata, "schema_version": "drarl.case/2"},
+        messages={
+            "/ego": v1.messages["/ego"],
+            "/object_table": [(v1.messages["/ego"][0][0], table)],
+            "/objects": frames,
+            "/disengagement": v1.messages["/disengagement"],
+        },
+        schema_names=dict(SCHEMA_NAMES_V2),
     )
 
 

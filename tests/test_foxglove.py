@@ -61,8 +61,8 @@ def test_the_export_has_foxglove_schemas_and_one_scene_per_frame(case, export):
     for _, channel, _ in messages:
         counts[channel.topic] = counts.get(channel.topic, 0) + 1
     T = case.num_frames
-    assert counts == {"/ego": T, "/objects": T, "/disengagement": 1, "/foxglove/map": 1,
-                      "/foxglove/scene": T, "/foxglove/tf": T}  # fmt: skip
+    assert counts == {"/ego": T, "/object_table": 1, "/objects": T, "/disengagement": 1,
+                      "/foxglove/map": 1, "/foxglove/scene": T, "/foxglove/tf": T}  # fmt: skip
 
 
 def test_log_times_are_on_the_cases_real_clock(case, export):

@@ -209,11 +209,23 @@ class Validators:
                 )
             return self._pool
 
-    def close(self) -> None:
+    def close(self, grace_s: float = 5.0) -> None:
+        """End the pool: validations in flight get ``grace_s`` to finish, then the workers are
+        killed. Pitfall: not ``shutdown(wait=True)``: a worker that died while idle may have held
+        the pool's call-queue lock, and then the others never read their stop sentinel, and the
+        shutdown waits forever (seen: the service's stop hung; ``tests/test_validators.py``)."""
         with self._lock:
             pool, self._pool = self._pool, None
-        if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
+        if pool is None:
+            return
+        workers = list(getattr(pool, "_processes", {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        deadline = time.monotonic() + grace_s
+        for proc in workers:
+            proc.join(max(0.0, deadline - time.monotonic()))
+            if proc.is_alive():
+                proc.kill()
+                proc.join(5.0)
 
 
 @dataclass
