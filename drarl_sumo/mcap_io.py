@@ -1427,8 +1427,13 @@ class _ObjectTable:
         if self.rows:
             rows = np.frombuffer(self.rows, dtype=np.int32)
             frames = np.frombuffer(self.frames, dtype=np.int32)
-            state[:, rows, frames] = np.frombuffer(self.values, dtype=np.float64).reshape(-1, 5).T
-            valid[rows, frames] = True
+            cells = rows.astype(np.int64) * T + frames  # flat (N, T) indices: no (5, states) temporary
+            values = np.frombuffer(self.values, dtype=np.float64).reshape(-1, 5)
+            for j in range(5):
+                state[j].ravel()[cells] = values[:, j]
+            valid.ravel()[cells] = True
+            del cells, values
+            self.rows, self.frames, self.values = array("i"), array("i"), array("d")  # the memory back
         sizes = np.asarray(self.sizes, dtype=np.float64).reshape(N, 2)
         return ObjectTracks(
             ids=tuple(self.index),

@@ -244,6 +244,31 @@ def largest_valid_case(num_objects: int = 333, num_frames: int = 6000, window: i
     return assemble([*_case_records(metadata=False), Metadata(mcap_io.METADATA_NAME, meta), *chunks])
 
 
+def largest_valid_case_v2(num_objects: int = 333, num_frames: int = 6000) -> bytes:
+    """The same bound in drarl.case/2, by the project's writer: its columns (~59 bytes a state)
+    fit the whole 2.0 M object-frames into the decode budget, every object in every frame."""
+    import numpy as np
+
+    from drarl_sumo import nets
+    from drarl_sumo.cases import Case, EgoTrack, ObjectTracks
+
+    T, N = num_frames, num_objects
+    t = np.round(np.arange(T) * 0.1, 1)
+    rng = np.random.default_rng(0)
+    zeros = np.zeros((N, T))
+    objects = ObjectTracks(ids=tuple(f"o{i}" for i in range(N)), kinds=("static",) * N,
+                           x=rng.uniform(-100, 100, (N, T)), y=rng.uniform(-100, 100, (N, T)), yaw=zeros,
+                           vx=zeros, vy=zeros, length_m=np.full(N, 4.0), width_m=np.full(N, 2.0),
+                           valid=np.ones((N, T), dtype=bool))  # fmt: skip
+    ego = EgoTrack(x=t * 1.0, y=np.zeros(T), yaw=np.zeros(T), vx=np.ones(T), vy=np.zeros(T),
+                   length_m=4.5, width_m=1.8)  # fmt: skip
+    case = Case(case_id="largest-v2", vehicle_id="av-1", net="intersection",
+                net_sha256=nets.get_net("intersection").sha256, dt=0.1, t=t, ego_route=("W2C", "C2E"),
+                disengagement_time=float(t[-1]), source="bomb", created_at="2026-12-17T00:00:00+00:00",
+                ego=ego, objects=objects)  # fmt: skip
+    return mcap_io.case_to_bytes(case, version="drarl.case/2")
+
+
 #: name -> (builder, a substring of the error the reader must raise)
 BOMBS: dict[str, tuple[Callable[[], bytes], str]] = {
     "zstd_lies": (

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 from badcases import make_case, raw_from_case, raw_mcap_bytes
-from bombs import BOMBS, largest_valid_case
+from bombs import BOMBS, largest_valid_case, largest_valid_case_v2
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -28,7 +28,8 @@ from drarl_sumo.errors import CaseFormatError
 REPO = Path(__file__).resolve().parents[1]
 #: Peak RSS of `drarl case validate` on any bomb [MB] (measured: 38-58 MB; imports alone: 36 MB).
 BOMB_PEAK_MB = 100
-#: Peak RSS of validating the largest valid case the default limits allow [MB] (measured: 278).
+#: Peak RSS of validating the largest valid case the default limits allow [MB] (measured: 239 for
+#: drarl.case/1's, 261 for /2's; 278 before the object arrays were filled a field at a time).
 VALID_PEAK_MB = 300
 
 
@@ -83,6 +84,16 @@ def test_the_largest_valid_case_stays_under_the_bound(tmp_path: Path) -> None:
     # (max_decoded_bytes 128 MiB): what a hostile but valid upload can make the reader hold
     path = tmp_path / "largest.mcap"
     path.write_bytes(largest_valid_case())
+    code, err, peak_mb = _validate(path)
+    assert code == 0, err
+    assert peak_mb <= VALID_PEAK_MB, f"peak {peak_mb:.0f} MB"
+
+
+def test_the_largest_valid_columnar_case_stays_under_the_bound(tmp_path: Path) -> None:
+    # drarl.case/2: 2.0 M object states (every cell of max_object_frames) in ~118 MB of columns
+    path = tmp_path / "largest_v2.mcap"
+    path.write_bytes(largest_valid_case_v2())
+    assert mcap_io.case_metadata(path.read_bytes())["schema_version"] == "drarl.case/2"
     code, err, peak_mb = _validate(path)
     assert code == 0, err
     assert peak_mb <= VALID_PEAK_MB, f"peak {peak_mb:.0f} MB"

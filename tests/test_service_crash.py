@@ -48,9 +48,15 @@ def _wait(predicate, timeout: float, what: str) -> None:
 
 @pytest.fixture(scope="module")
 def heavy() -> tuple[str, str, bytes]:
-    """(vehicle, case id, bytes) of a valid case that takes its subprocess ~7 s and ~1.3 GB."""
+    """(vehicle, case id, bytes) of a valid case that takes its subprocess ~8 s (with
+    ``HEAVY_TOML``: every pair tested, not only those within 20 m of the ego; 39 000 pairs)."""
     case = make_case(num_objects=300, num_frames=1200)
     return case.vehicle_id, case.case_id, case_to_bytes(case)
+
+
+#: appended to FAST_TOML's [reasoner.reason]: the heavy case's reasoning long enough to be killed
+#: in the middle on any machine (at the 20 m default it took ~2 s once its case decoded faster)
+HEAVY_TOML = "radius_m = 1000.0\n"
 
 
 def _config(tmp_path: Path, extra: str = "") -> Path:
@@ -72,7 +78,7 @@ def _row(data: Path, vehicle: str, case_id: str) -> tuple[int, int, str]:
 
 def test_a_heavy_case_survives_three_service_kills(tmp_path: Path, heavy) -> None:
     port, data = free_port(), tmp_path / "data"
-    args = ["--listen", endpoint(port), "--data", str(data), "--config", str(_config(tmp_path))]
+    args = ["--listen", endpoint(port), "--data", str(data), "--config", str(_config(tmp_path, HEAVY_TOML))]
     vehicle, case_id, heavy = heavy
     for kill in range(4):
         proc = Serve(args, tmp_path / f"serve{kill}.log")
@@ -86,7 +92,7 @@ def test_a_heavy_case_survives_three_service_kills(tmp_path: Path, heavy) -> Non
                 assert "verdict" in done[case_id], done
                 break
             _wait(lambda s=s: client.status(s)["counts"]["claimed"] == 1, 60, "the claim")
-            time.sleep(1.5)  # well inside its ~7 s of reasoning
+            time.sleep(1.5)  # well inside its ~8 s of reasoning
         finally:
             s.close()
         workers = _children(proc.proc.pid)

@@ -4,7 +4,7 @@ A dataset folder::
 
     DIR/
       labels.jsonl          one ground-truth line per case (drarl_sumo.scenarios.labels)
-      cases/<case_id>.mcap  the case (drarl.case/1): the last record_s seconds up to the takeover
+      cases/<case_id>.mcap  the case (drarl.case/2): the last record_s seconds up to the takeover
       specs/<case_id>.json  the scenario that produced it (drarl.scenario/1), to re-run it
       generate.json         what was asked for and what it took (attempts per accepted case)
 
