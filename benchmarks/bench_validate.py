@@ -28,6 +28,8 @@ import zlib
 from collections.abc import Callable
 from pathlib import Path
 
+from drarl_sumo.cases import CASE_V1
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
@@ -36,6 +38,8 @@ def _load(path: Path):
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # its dataclasses look their module up
     spec.loader.exec_module(module)
+    # code from before drarl.case/2 compares with the version it imported, now the new one
+    module.SCHEMA_VERSION = CASE_V1
     return module
 
 
