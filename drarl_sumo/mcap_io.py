@@ -1059,6 +1059,10 @@ class _Table(msgspec.Struct, gc=False, forbid_unknown_fields=True):
 _COLUMNS_DECODER = msgspec.json.Decoder(_Columns)
 _TABLE_DECODER = msgspec.json.Decoder(_Table)
 _STATE_BYTES = 8 * len(_STATE)  # a state in the columns: x, y, yaw, vx, vy as float64
+_TABLE_IN_V1 = (
+    f"bad channel: {TOPIC_OBJECT_TABLE} beside {TOPIC_OBJECTS} messages of schema 'drarl.ObjectList' "
+    "(the table is drarl.case/2's, whose /objects are 'drarl.ObjectColumns')"
+)
 
 
 def _decode_strict(decoder: msgspec.json.Decoder, topic: str, k: int, message: Message) -> Any:
@@ -1161,6 +1165,8 @@ class _ObjectTable:
         """The ``/object_table`` message (drarl.case/2): the objects, in row order."""
         if self.table is not None:
             raise CaseFormatError(f"bad object table: more than one {TOPIC_OBJECT_TABLE} message")
+        if self.times and not self.columns:
+            raise CaseFormatError(_TABLE_IN_V1)
         table = _decode_strict(_TABLE_DECODER, TOPIC_OBJECT_TABLE, 0, message)
         n = len(table.ids)
         if not n == len(table.kinds) == len(table.length) == len(table.width):
@@ -1331,6 +1337,8 @@ class _ObjectTable:
         if self.columns:
             self._add_columns(k, message)
             return
+        if self.table is not None:  # its rows would not be the ones the objects get here
+            raise CaseFormatError(_TABLE_IN_V1)
         if self.fast:
             self._add_fast(k, message)
             return

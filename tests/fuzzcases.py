@@ -1,6 +1,7 @@
 """Seeded, deterministic mutations of the real case files: the inputs of the fuzz test and benchmark.
 
-The seeds are the shipped sample cases (``scenarios/samples/*/cases/*.mcap``, 80-170 KB each).
+The seeds are the shipped sample cases (``scenarios/samples/*/cases/*.mcap``, 80-170 KB each,
+drarl.case/1), and for half of the byte-level mutations the same cases in drarl.case/2.
 Input ``index`` of stream ``seed`` is built by :func:`mutation` from its own ``random.Random``,
 so any input can be rebuilt alone from ``(seed, index)``; :func:`mutations` yields the first
 ``n``. Kinds take turns (input ``index`` has kind ``KINDS[index % len(KINDS)]``), so every kind
@@ -71,6 +72,14 @@ def seed_bytes() -> tuple[bytes, ...]:
     if not SEED_FILES:
         raise FileNotFoundError(f"no seed cases under {REPO / 'scenarios' / 'samples'}")
     return tuple(path.read_bytes() for path in SEED_FILES)
+
+
+@cache
+def seed_bytes_v2() -> tuple[bytes, ...]:
+    """The seed files written again as drarl.case/2 (the shipped samples are drarl.case/1)."""
+    from drarl_sumo.mcap_io import case_to_bytes
+
+    return tuple(case_to_bytes(read_case(path), version="drarl.case/2") for path in SEED_FILES)
 
 
 @cache
@@ -421,8 +430,9 @@ def mutation(seed: int, index: int) -> tuple[str, bytes]:
     """Input ``index`` of stream ``seed``: ``(kind, data)``, the same on every call."""
     rng, which = _draw(seed, index)
     kind = KINDS[index % len(KINDS)]
-    if kind in BYTE_MUTATORS:
-        return kind, BYTE_MUTATORS[kind](rng, seed_bytes()[which])
+    if kind in BYTE_MUTATORS:  # half of them on the seed in drarl.case/2 (its own stream of draws)
+        v2 = random.Random(seed * 7_919 + index).random() < 0.5
+        return kind, BYTE_MUTATORS[kind](rng, (seed_bytes_v2() if v2 else seed_bytes())[which])
     raw = _copy(seed_raws()[which])
     STRUCTURE_MUTATORS[kind](rng, raw)
     return kind, encode(raw, rng)

@@ -141,6 +141,21 @@ def _mutations() -> dict[str, tuple[Callable[[object], None], str]]:
         ns, _ = raw.messages["/objects"][2]
         raw.messages["/objects"][2] = (ns, b'{"t": 1e400, "rows": "", "state": ""}')
 
+    def table_in_v1(first: bool):
+        def mutate(raw):
+            v1 = raw_from_case(CASE)
+            table = raw.messages["/object_table"]
+            raw.messages.clear()
+            raw.metadata["schema_version"] = "drarl.case/1"
+            raw.schema_names["/objects"] = "drarl.ObjectList"
+            if first:
+                raw.messages["/object_table"] = table
+            raw.messages.update(v1.messages)
+            if not first:
+                raw.messages["/object_table"] = table
+
+        return mutate
+
     def frame_time(raw):
         raw.messages["/objects"][3][1]["t"] += 0.05
 
@@ -184,11 +199,10 @@ def _mutations() -> dict[str, tuple[Callable[[object], None], str]]:
         "a table object never seen": (extra_object, "object never seen: 'ghost'"),
         "the table out of order": (table_out_of_order, "object table out of order"),
         "frame times that disagree": (frame_time, "frame times disagree"),
+        "a table before v1 objects": (table_in_v1(True), "bad channel: /object_table beside /objects"),
+        "a table after v1 objects": (table_in_v1(False), "bad channel: /object_table beside /objects"),
         "v2 channels under v1 metadata": (as_version("drarl.case/1"), "bad channel:"),
-        "v1 objects under v2 metadata": (
-            v1_channels_in_v2,
-            "bad channel: '/objects' has schema 'drarl.ObjectList'",
-        ),
+        "v1 objects under v2 metadata": (v1_channels_in_v2, "bad channel: /object_table beside /objects"),
     }
 
 
@@ -201,6 +215,12 @@ def test_a_broken_columnar_case_is_refused_with_a_clear_error(name):
         _read(raw)
     assert str(info.value).startswith(expected) or expected in str(info.value), str(info.value)
     assert "\n" not in str(info.value)
+
+
+def test_a_case_without_objects():
+    empty = make_case(num_objects=0, num_frames=5)
+    assert cases_equal(_read(copy.deepcopy(raw_v2_from_case(empty))), empty)
+    assert cases_equal(case_from_bytes(case_to_bytes(empty), check_net=False), empty)
 
 
 def test_the_object_limits_hold_for_the_table_and_the_frames():
