@@ -97,6 +97,12 @@ class CaseLimits:
         single message is parsed beyond what the object limit allows."""
         return 4096 + (self.max_objects * 1024 if topic_objects else 0)
 
+    def max_table_bytes(self) -> int:
+        """Largest ``/object_table`` message (drarl.case/2) accepted [bytes]: 4 KiB plus 2 KiB per
+        object, so that every object fits with the longest id escaped (128 characters of 12
+        bytes each, ``\\ud83d\\ude00`` in JSON), its kind and its two sizes."""
+        return 4096 + self.max_objects * 2048
+
 
 #: The default limits (a module constant, usable as a default argument).
 DEFAULT_LIMITS = CaseLimits()
@@ -637,6 +643,13 @@ def _validate_objects(
         _check_str(f"objects.ids[{i}]", obj_id)
         if not obj_id:
             raise CaseFormatError(f"empty id: objects.ids[{i}] = ''")
+        if not obj_id.isascii():  # a lone surrogate (JSON "\ud800") is no text: no file, key or log takes it
+            try:
+                obj_id.encode("utf-8")
+            except UnicodeEncodeError:
+                raise CaseFormatError(
+                    f"bad id: objects.ids[{i}] = {obj_id[:32]!r} is not text (a lone UTF-16 surrogate)"
+                ) from None
         if len(obj_id) > MAX_OBJECT_ID_CHARS:
             raise CaseFormatError(
                 f"bad id: objects.ids[{i}] = {obj_id[:32]!r}... has {len(obj_id)} characters "

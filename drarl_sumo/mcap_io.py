@@ -842,7 +842,7 @@ class _Scan:
                     f"corrupt MCAP: a message on channel {message.channel_id} comes before its Channel record"
                 )
             topic = self._topic_of[message.channel_id] = (
-                _check_channel(channel, self.schemas, _SCHEMA_NAMES[channel.topic])
+                _check_channel(channel, self.schemas, self._schema_names(channel.topic))
                 if channel.topic in _SCHEMA_NAMES
                 else None
             )
@@ -850,11 +850,14 @@ class _Scan:
                 self.objects.columns = self.schemas[channel.schema_id].name == FORMATS[CASE_V2][topic][0]
         if topic is None:
             return  # another channel's message: not part of the case, not kept
-        limit = self.limits.max_message_bytes(topic in (TOPIC_OBJECTS, TOPIC_OBJECT_TABLE))
+        if topic == TOPIC_OBJECT_TABLE:
+            limit = self.limits.max_table_bytes()
+        else:
+            limit = self.limits.max_message_bytes(topic == TOPIC_OBJECTS)
         if len(message.data) > limit:
             raise CaseFormatError(
                 f"too many bytes: a {topic} message of {len(message.data)} bytes > {limit} "
-                f"(max_objects = {self.limits.max_objects} allows that much)"
+                f"(the most a message of it may have with max_objects = {self.limits.max_objects})"
             )
         if topic == TOPIC_EGO:
             self.ego.add(message)
@@ -869,6 +872,17 @@ class _Scan:
                 )
             body = _load(TOPIC_DISENGAGEMENT, 0, message)
             self.disengagements.append(_number(body, "t", f"{TOPIC_DISENGAGEMENT} message 0"))
+
+    def _schema_names(self, topic: str) -> tuple[str, ...]:
+        """The schema names a channel of ``topic`` may have: once the case's metadata is read (our
+        writer puts it before the messages), its version's, so that a file of another version
+        says so first (not some later error of reading it the wrong way); before, any version's."""
+        if not self.metadata:
+            return _SCHEMA_NAMES[topic]
+        version = _check_version(self.metadata[0].metadata)
+        if topic not in FORMATS[version]:
+            raise CaseFormatError(f"bad channel: {topic!r} is not a channel of {version}")
+        return (FORMATS[version][topic][0],)
 
     def check_channels(self, version: str) -> None:
         """Every topic of the case's version is declared with that version's schema (a channel
@@ -899,13 +913,8 @@ def _check_channel(channel: Channel, schemas: dict[int, Schema], expected: tuple
     return topic
 
 
-def _metadata(found: _Scan) -> dict[str, str]:
-    records = [m for m in found.metadata if m.name == METADATA_NAME]
-    if not records:
-        raise CaseFormatError(f"missing metadata: no {METADATA_NAME!r} metadata record")
-    if len(records) > 1:
-        raise CaseFormatError(f"duplicate metadata: {len(records)} {METADATA_NAME!r} metadata records")
-    meta = records[0].metadata
+def _check_version(meta: dict[str, str]) -> str:
+    """The metadata's ``schema_version``, one this reader reads."""
     if "schema_version" not in meta:
         raise CaseFormatError(f"missing metadata key: 'schema_version' in {METADATA_NAME!r}")
     if meta["schema_version"] not in SCHEMA_VERSIONS:
@@ -913,6 +922,17 @@ def _metadata(found: _Scan) -> dict[str, str]:
             f"unknown schema version: schema_version = {meta['schema_version']!r} "
             f"(supported: {', '.join(map(repr, SCHEMA_VERSIONS))})"
         )
+    return meta["schema_version"]
+
+
+def _metadata(found: _Scan) -> dict[str, str]:
+    records = [m for m in found.metadata if m.name == METADATA_NAME]
+    if not records:
+        raise CaseFormatError(f"missing metadata: no {METADATA_NAME!r} metadata record")
+    if len(records) > 1:
+        raise CaseFormatError(f"duplicate metadata: {len(records)} {METADATA_NAME!r} metadata records")
+    meta = records[0].metadata
+    _check_version(meta)
     for key in METADATA_KEYS:
         if key not in meta:
             raise CaseFormatError(f"missing metadata key: {key!r} in {METADATA_NAME!r}")

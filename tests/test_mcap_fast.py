@@ -173,7 +173,7 @@ def test_a_mutation_is_judged_as_the_slow_path_judges_it(name, batch):
     data = raw_mcap_bytes(raw)
     fast = _outcome(lambda: case_from_bytes(data, check_net=False))
     assert fast == _outcome(lambda: _slow(data))
-    if name not in ("a lone surrogate id", "an unknown field"):  # json accepts these
+    if name != "an unknown field":  # json accepts it (a lone surrogate id: refused by the case model)
         assert fast.startswith("error: "), fast
 
 

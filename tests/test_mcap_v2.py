@@ -141,12 +141,12 @@ def _mutations() -> dict[str, tuple[Callable[[object], None], str]]:
         ns, _ = raw.messages["/objects"][2]
         raw.messages["/objects"][2] = (ns, b'{"t": 1e400, "rows": "", "state": ""}')
 
-    def table_in_v1(first: bool):
+    def table_in_v1(first: bool, metadata: bool = True):
         def mutate(raw):
             v1 = raw_from_case(CASE)
             table = raw.messages["/object_table"]
             raw.messages.clear()
-            raw.metadata["schema_version"] = "drarl.case/1"
+            raw.metadata = {**raw.metadata, "schema_version": "drarl.case/1"} if metadata else None
             raw.schema_names["/objects"] = "drarl.ObjectList"
             if first:
                 raw.messages["/object_table"] = table
@@ -199,10 +199,27 @@ def _mutations() -> dict[str, tuple[Callable[[object], None], str]]:
         "a table object never seen": (extra_object, "object never seen: 'ghost'"),
         "the table out of order": (table_out_of_order, "object table out of order"),
         "frame times that disagree": (frame_time, "frame times disagree"),
-        "a table before v1 objects": (table_in_v1(True), "bad channel: /object_table beside /objects"),
-        "a table after v1 objects": (table_in_v1(False), "bad channel: /object_table beside /objects"),
+        "a table before v1 objects": (
+            table_in_v1(True),
+            "bad channel: '/object_table' is not a channel of drarl.case/1",
+        ),
+        "a table after v1 objects": (
+            table_in_v1(False),
+            "bad channel: '/object_table' is not a channel of drarl.case/1",
+        ),
+        "a table beside v1 objects, no metadata yet": (
+            table_in_v1(True, metadata=False),
+            "bad channel: /object_table beside /objects",
+        ),
+        "a future version": (
+            as_version("drarl.case/3"),
+            "unknown schema version: schema_version = 'drarl.case/3'",
+        ),
         "v2 channels under v1 metadata": (as_version("drarl.case/1"), "bad channel:"),
-        "v1 objects under v2 metadata": (v1_channels_in_v2, "bad channel: /object_table beside /objects"),
+        "v1 objects under v2 metadata": (
+            v1_channels_in_v2,
+            "bad channel: '/objects' has schema 'drarl.ObjectList' (expected 'drarl.ObjectColumns')",
+        ),
     }
 
 
@@ -272,3 +289,33 @@ def test_convert_goes_both_ways_and_back_to_the_same_bytes(tmp_path, capsys):
     assert "valid drarl.case/2 case" in capsys.readouterr().out
     assert main(["case", "convert", str(v2), "--out", str(v1), "--format", "drarl.case/1"]) == 0
     assert v1.read_bytes() == sample.read_bytes()
+
+
+def test_the_longest_ids_fit_the_table():
+    """1 000 objects with 128-character ids of astral characters (12 bytes each in JSON's
+    escapes): the table (1.5 MB) is within its limit, so what the writer writes is read back
+    (the limit was the 1 KiB an object of an /objects message: 1.03 MB, and such a case was
+    written but refused)."""
+    import dataclasses
+
+    case = make_case(num_objects=1000, num_frames=3)
+    ids = tuple(f"{i:04d}" + "\U0001f600" * 124 for i in range(1000))
+    case = dataclasses.replace(case, objects=dataclasses.replace(case.objects, ids=ids))
+    back = case_from_bytes(case_to_bytes(case), check_net=False)
+    assert back.objects.ids == ids
+
+
+def test_a_lone_surrogate_id_is_refused_in_both_versions():
+    """JSON can spell a lone UTF-16 surrogate ("\\ud800"); no file name, zenoh key or log line
+    takes it, and drarl.case/1 used to accept it."""
+    v1 = raw_from_case(CASE)
+    for _, frame in v1.messages["/objects"]:
+        for obj in frame["objects"]:
+            if obj["id"] == CASE.objects.ids[0]:
+                obj["id"] = "car\ud800"
+    with pytest.raises(CaseFormatError, match="is not text"):
+        _read(v1)
+    v2 = _raw()
+    _table(v2)["ids"][0] = "car\ud800"
+    with pytest.raises(CaseFormatError, match="bad message: /object_table message 0"):
+        _read(v2)
