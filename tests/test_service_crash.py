@@ -80,25 +80,31 @@ def test_a_heavy_case_survives_three_service_kills(tmp_path: Path, heavy) -> Non
     port, data = free_port(), tmp_path / "data"
     args = ["--listen", endpoint(port), "--data", str(data), "--config", str(_config(tmp_path, HEAVY_TOML))]
     vehicle, case_id, heavy = heavy
-    for kill in range(4):
-        proc = Serve(args, tmp_path / f"serve{kill}.log")
-        proc.wait_ready()
-        s = bus.client([endpoint(port)]).open()
-        try:
-            if kill == 0:
-                assert client.upload_bytes(s, heavy, case_id, vehicle).status == "stored"
-            if kill == 3:
-                done = client.wait_for_reasons(s, [case_id], vehicle, timeout=120)
-                assert "verdict" in done[case_id], done
-                break
-            _wait(lambda s=s: client.status(s)["counts"]["claimed"] == 1, 60, "the claim")
-            time.sleep(1.5)  # well inside its ~8 s of reasoning
-        finally:
-            s.close()
-        workers = _children(proc.proc.pid)
-        assert workers, "the reasoning runs in a subprocess"
-        proc.kill()  # kill -9 of the whole service while the case is being reasoned
-        _wait(lambda ws=workers: not any(_alive(w) for w in ws), 10, "the orphaned reasoning to end")
+    proc = None
+    try:
+        for kill in range(4):
+            proc = Serve(args, tmp_path / f"serve{kill}.log")
+            proc.wait_ready()
+            s = bus.client([endpoint(port)]).open()
+            try:
+                if kill == 0:
+                    assert client.upload_bytes(s, heavy, case_id, vehicle).status == "stored"
+                if kill == 3:
+                    done = client.wait_for_reasons(s, [case_id], vehicle, timeout=120)
+                    assert "verdict" in done[case_id], done
+                    break
+                _wait(lambda s=s: client.status(s)["counts"]["claimed"] == 1, 60, "the claim")
+                time.sleep(1.5)  # well inside its ~8 s of reasoning
+            finally:
+                s.close()
+            workers = _children(proc.proc.pid)
+            assert workers, "the reasoning runs in a subprocess"
+            proc.kill()  # kill -9 of the whole service while the case is being reasoned
+            _wait(lambda ws=workers: not any(_alive(w) for w in ws), 10, "the orphaned reasoning to end")
+    except BaseException:  # a failed wait must not leave the service running
+        if proc is not None and proc.proc.poll() is None:
+            proc.kill()
+        raise
     assert proc.stop() == 0, proc.text()
     attempts, failures, status = _row(data, vehicle, case_id)
     assert (status, failures) == ("reasoned", 0)  # the kills were not the case's fault
