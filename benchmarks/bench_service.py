@@ -116,6 +116,11 @@ def big_case(base, target_bytes: int = 2**20, version: str | None = None):
         copies += 1
 
 
+def _latency_ms(lat: list[float]) -> tuple[float, float]:
+    """(median, p99) of latencies [ms], rounded for the JSON rows."""
+    return round(statistics.median(lat), 3), round(float(np.percentile(lat, 99)), 3)
+
+
 def _version(version: str | None) -> dict[str, str]:
     return {} if version is None else {"version": version}
 
@@ -318,8 +323,7 @@ def main() -> int:
                 {
                     "bench": "service_query",
                     "queries": len(lat),
-                    "median_ms": round(statistics.median(lat), 3),
-                    "p99_ms": round(float(np.percentile(lat, 99)), 3),
+                    **dict(zip(("median_ms", "p99_ms"), _latency_ms(lat), strict=True)),
                 }
             ),
             flush=True,
@@ -398,8 +402,7 @@ def bench_upload_with_queries(n_uploads: int, ingest, in_flight: int = 4, versio
                     "object_states_per_case": int(big.objects.valid.sum()),
                     "uploads_per_s": round(n_uploads / dt, 2),
                     "queries": len(lat),
-                    "query_median_ms": round(statistics.median(lat), 3),
-                    "query_p99_ms": round(float(np.percentile(lat, 99)), 3),
+                    **dict(zip(("query_median_ms", "query_p99_ms"), _latency_ms(lat), strict=True)),
                 }
             ),
             flush=True,

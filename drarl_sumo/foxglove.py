@@ -38,6 +38,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -124,9 +125,16 @@ class Clouds:
             raise ValueError("the clouds need the predicted samples (reason_case(..., keep_samples=True))")
         return cls(s.object_row, s.time, s.samples[:, :points], s.real, s.e, float(reason.config.e_o))
 
-    def at(self, t: float) -> np.ndarray:
-        """The pairs tested at frame time ``t``."""
-        return np.flatnonzero(np.abs(self.time - t) < 1e-6)
+    def by_frame(self, t: np.ndarray) -> list[np.ndarray]:
+        """The pairs tested at each of the frame times ``t`` (T,), ascending, found in one pass."""
+        k = np.searchsorted(t, self.time - 1e-6)
+        hit = k < len(t)
+        hit[hit] = np.abs(t[k[hit]] - self.time[hit]) < 1e-6
+        pairs = np.flatnonzero(hit)
+        frames = k[pairs]
+        order = np.argsort(frames, kind="stable")  # stable: each frame's pairs stay ascending
+        bounds = np.searchsorted(frames[order], np.arange(len(t) + 1))
+        return [pairs[order[a:b]] for a, b in pairwise(bounds.tolist())]
 
 
 def _channels(clouds: bool = False) -> list[ExtraChannel]:
@@ -242,6 +250,7 @@ def _frame_messages(case: Case, reason: ReasonRecord | None, clock_s: float, clo
 
     kind_rgba = {kind: _rgba(colour) for kind, colour in KIND_COLOURS.items()}
     onsets = {o.id: o.b_time for o in reason.objects} if reason is not None else {}
+    cloud_pairs = clouds.by_frame(case.t) if clouds is not None else []
     obj, ego = case.objects, case.ego
 
     def box(update, entity_id: str, x, y, yaw, length, width, height, rgba, label: str, seconds: float):
@@ -286,7 +295,7 @@ def _frame_messages(case: Case, reason: ReasonRecord | None, clock_s: float, clo
         if clouds is None:
             yield SCENE_TOPIC, update.SerializeToString()
         else:
-            pairs = clouds.at(t)
+            pairs = cloud_pairs[k]
             _add_real_positions(update, case, clouds, pairs, seconds)
             yield SCENE_TOPIC, update.SerializeToString()
             cloud = _cloud_message(case, clouds, pairs, kind_rgba, seconds)

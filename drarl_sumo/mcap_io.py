@@ -1239,13 +1239,19 @@ class _ObjectTable:
         self.times.append(frame.t)
         self._check_cells(len(self.table), k + 1)
 
+    def _state_frames(self) -> np.ndarray:
+        """The frame of each state copied from the per-frame counts (kept as ``self.frames``,
+        which the slow path fills as it goes)."""
+        frames = np.repeat(np.arange(len(self._counts), dtype=np.int32), self._counts)
+        self.frames = array("i", frames.tobytes())
+        return frames
+
     def _check_columns(self) -> None:
         """Every row is one of the table's, each at most once a frame (rows increasing), and
         the table lists the objects in order of first appearance, none never seen."""
         N, times = len(self.index), np.frombuffer(self.times, dtype=np.float64)
         rows = np.frombuffer(self.rows, dtype=np.int32)
-        frames = np.repeat(np.arange(len(self._counts), dtype=np.int32), self._counts)
-        self.frames = array("i", frames.tobytes())
+        frames = self._state_frames()
 
         def at(j: int) -> str:
             return f"{TOPIC_OBJECTS} t={float(times[frames[j]])!r}"
@@ -1338,13 +1344,12 @@ class _ObjectTable:
         codes = np.frombuffer(self._codes, dtype=np.int8)
         if (codes != codes[first][rows]).any() or (boxes != boxes[first][rows]).any():
             raise _FallbackError  # an object whose kind or size changes
-        frames = np.repeat(np.arange(len(times), dtype=np.int32), self._counts)
+        frames = self._state_frames()
         cells = np.sort(frames.astype(np.int64) * n + rows)
         if (cells[1:] == cells[:-1]).any():
             raise _FallbackError  # an id twice in a frame
         self.kinds = [OBJECT_KINDS[c] for c in codes[first].tolist()]
         self.sizes = [(a, b) for a, b in boxes[first].tolist()]
-        self.frames = array("i", frames.tobytes())
         self._boxes, self._codes, self._counts = array("d"), array("b"), []
         self.fast = False
 
